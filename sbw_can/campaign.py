@@ -1,0 +1,244 @@
+"""Statistical campaigns over seeds, speeds and manoeuvres.
+
+- fault-free peaks of the residuals, from which thresholds are set as the paper
+  did (no false positive over the runs, plus a stated margin);
+- fault runs with the onset phase varied over a slalom period;
+- the smallest detectable fault magnitude per fault and speed.
+
+Runs are independent, so they are spread over the machine's cores.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, replace
+from multiprocessing import get_context
+
+import numpy as np
+
+import firmware_model as fm
+from sbw_can.design import DesignChoice, choice_from_settings, design
+from sbw_can.maneuvers import NO_FAULT_SET
+from sbw_can.params import load_settings, load_vehicle
+from sbw_can.simulate import Scenario, run_scenario
+
+THRESHOLD_SPEEDS_M_S = (3.0, 4.5, 6.5, 10.0, 15.0, 20.0, 30.0, 40.0)
+MARGIN = 1.25  # thresholds = MARGIN x worst fault-free peak of the calibration runs
+CAL_SEEDS = range(0, 20)  # seeds that set thresholds
+VAL_SEEDS = range(1000, 1020)  # seeds that validate them (never used to set them)
+SLALOM_PERIOD_S = 2.5  # the default (paper) slalom, 0.4 Hz
+
+
+def _pool_map(fn: Callable, items: Sequence, workers: int | None = None) -> list:
+    """Map over a pool of forked workers; the parent first designs the calibrations and
+    loads the compiled kernels, so the children inherit them instead of redoing it."""
+    for choice in {item[0] for item in items}:
+        run_scenario(Scenario(duration_s=0.1), calibration_for(choice))
+    workers = workers or min(os.cpu_count() or 1, 8)
+    if workers <= 1 or len(items) < 4:
+        return [fn(x) for x in items]
+    with ProcessPoolExecutor(workers, mp_context=get_context("fork")) as ex:
+        return list(ex.map(fn, items, chunksize=max(1, len(items) // (4 * workers))))
+
+
+_CAL: dict[DesignChoice, fm.Calibration] = {}
+
+
+def calibration_for(choice: DesignChoice) -> fm.Calibration:
+    if choice not in _CAL:
+        _CAL[choice] = design(load_vehicle(), choice)
+    return _CAL[choice]
+
+
+GAIN_GRID = np.linspace(0.0, 1.0, 201)  # candidate threshold gains g (rad/rad)
+
+
+@dataclass(frozen=True)
+class NoFaultStats:
+    """What a set of fault-free runs says about thresholds, per speed (arrays lead with speed).
+
+    peak: (speeds, 4) worst |rho1'|, |rho2'|, |rho1|, |rho2| (rad);
+    bound: (speeds, 2, len(GAIN_GRID)) max_k(|rho_j'(k)| - g E(k)) for each candidate g;
+    mean_excitation: (speeds,) mean E over the active samples (rad);
+    by_maneuver: (speeds, manoeuvres, 4) worst peaks per manoeuvre.
+    """
+
+    speeds: tuple[float, ...]
+    maneuvers: tuple[str, ...]
+    peak: np.ndarray
+    bound: np.ndarray
+    mean_excitation: np.ndarray
+    by_maneuver: np.ndarray
+
+
+def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple[np.ndarray, np.ndarray, float]:
+    choice, sc = args
+    tr = run_scenario(sc, calibration_for(choice)).trace
+    act = tr.status == fm.Status.ACTIVE
+    f = np.abs(tr.rho_f_rad[act])
+    e = tr.excitation_rad[act]
+    peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
+    bound = np.stack([(f[:, j, None] - e[:, None] * GAIN_GRID[None, :]).max(axis=0) for j in (0, 1)])
+    return peak, bound, float(e.mean())
+
+
+def no_fault_stats(
+    choice: DesignChoice,
+    speeds: Iterable[float] = THRESHOLD_SPEEDS_M_S,
+    maneuvers: Iterable[str] = NO_FAULT_SET,
+    seeds: Iterable[int] = CAL_SEEDS,
+    duration_s: float = 60.0,
+) -> NoFaultStats:
+    """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them."""
+    speeds, maneuvers, seeds = tuple(speeds), tuple(maneuvers), tuple(seeds)
+    jobs = [
+        (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s))
+        for v in speeds
+        for m in maneuvers
+        for s in seeds
+    ]
+    out = _pool_map(_stats_job, jobs)
+    shape = (len(speeds), len(maneuvers), len(seeds))
+    peak = np.array([o[0] for o in out]).reshape(*shape, 4)
+    bound = np.array([o[1] for o in out]).reshape(*shape, 2, GAIN_GRID.size)
+    mean_e = np.array([o[2] for o in out]).reshape(shape)
+    return NoFaultStats(speeds, maneuvers, peak.max(axis=(1, 2)), bound.max(axis=(1, 2)),
+                        mean_e.mean(axis=(1, 2)), peak.max(axis=2))
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """Fitted schedule: thr_j = margin (thr0_j + g_j E); raw_j for the unfiltered residuals."""
+
+    speeds: tuple[float, ...]
+    thr0: np.ndarray  # (speeds, 2) rad, margin included
+    gain: np.ndarray  # (speeds, 2) rad/rad, margin included
+    raw: np.ndarray  # (speeds, 2) rad, fixed thresholds of the unfiltered residuals
+    margin: float
+
+
+def fit_thresholds(stats: NoFaultStats, adaptive: bool, margin: float = MARGIN) -> Thresholds:
+    """The tightest line thr0 + g E above every fault-free sample, times the margin.
+
+    g minimises the mean threshold over the runs, thr0(g) + g mean(E); `adaptive=False`
+    forces g = 0, the paper's fixed threshold (then thr0 = worst peak).
+    """
+    thr0 = np.zeros((len(stats.speeds), 2))
+    gain = np.zeros_like(thr0)
+    for s in range(len(stats.speeds)):
+        for j in (0, 1):
+            b = stats.bound[s, j]
+            cost = b + GAIN_GRID * stats.mean_excitation[s]
+            q = int(np.argmin(cost)) if adaptive else 0
+            thr0[s, j], gain[s, j] = b[q], GAIN_GRID[q]
+    return Thresholds(stats.speeds, margin * thr0, margin * gain, margin * stats.peak[:, 2:], margin)
+
+
+def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:
+    return replace(
+        choice,
+        threshold_speeds_m_s=tuple(float(v) for v in thr.speeds),
+        threshold1_rad=tuple(float(t) for t in thr.thr0[:, 0]),
+        threshold2_rad=tuple(float(t) for t in thr.thr0[:, 1]),
+        threshold_gain1=tuple(float(t) for t in thr.gain[:, 0]),
+        threshold_gain2=tuple(float(t) for t in thr.gain[:, 1]),
+    )
+
+
+def onset_for(seed_index: int, n_seeds: int, fault: str, base_s: float = 5.0) -> float:
+    """Onset varied over one slalom period; for the multiplicative motor fault only
+    over the parts of the period where the command (and so the current) is large."""
+    u = (seed_index + 0.5) / n_seeds
+    if fault == "motor-constant-drop":
+        # |sin| >= 0.7 on [0.247, 0.753] of each half period.
+        half = SLALOM_PERIOD_S / 2
+        k = seed_index % 2
+        frac = 0.247 + 0.506 * ((seed_index // 2 + 0.5) / math.ceil(n_seeds / 2))
+        return base_s + k * half + frac * half
+    return base_s + u * SLALOM_PERIOD_S
+
+
+@dataclass(frozen=True)
+class FaultRun:
+    fault: str
+    magnitude: float
+    speed_m_s: float
+    seed: int
+    onset_s: float
+    diagnosis: str
+    delay_s: float | None
+    false_alarm: bool
+    peak_rho1_after_deg: float
+    peak_rho2_after_deg: float
+
+
+def _fault_job(args: tuple[DesignChoice, Scenario]) -> FaultRun:
+    choice, sc = args
+    s = run_scenario(sc, calibration_for(choice)).summary()
+    return FaultRun(sc.fault, sc.magnitude_value, sc.speed_m_s, sc.seed, sc.onset_s, s["diagnosis"],
+                    s["detection_delay_s"], s["false_alarm"], s["peak_rho1_after"], s["peak_rho2_after"])
+
+
+def fault_runs(
+    choice: DesignChoice,
+    fault: str,
+    speeds: Iterable[float],
+    seeds: Sequence[int] = tuple(VAL_SEEDS),
+    magnitude: float | None = None,
+    maneuver: str = "slalom",
+    duration_s: float = 8.0,
+) -> list[FaultRun]:
+    jobs = [
+        (choice, Scenario(fault=fault, magnitude=magnitude, speed_m_s=v, seed=s, maneuver=maneuver,
+                          duration_s=duration_s, onset_s=onset_for(j, len(seeds), fault)))
+        for v in speeds
+        for j, s in enumerate(seeds)
+    ]
+    return _pool_map(_fault_job, jobs)
+
+
+EXPECTED = {
+    "steer-angle-bias": "STEER_ANGLE_SENSOR",
+    "yaw-rate-bias": "YAW_RATE_SENSOR",
+    "current-sensor-bias": "MOTOR_OR_CURRENT_SENSOR",
+    "motor-constant-drop": "MOTOR_OR_CURRENT_SENSOR",
+}
+
+
+def success(runs: Iterable[FaultRun], deadline_s: float = math.inf) -> tuple[int, int]:
+    """(correct isolations within the deadline and without false alarm, runs)."""
+    runs = list(runs)
+    ok = sum(
+        1
+        for r in runs
+        if r.diagnosis == EXPECTED[r.fault] and not r.false_alarm and r.delay_s is not None and r.delay_s <= deadline_s
+    )
+    return ok, len(runs)
+
+
+def smallest_detectable(
+    choice: DesignChoice,
+    fault: str,
+    speed_m_s: float,
+    seeds: Sequence[int] = tuple(range(1000, 1010)),
+    lo: float = 0.0,
+    hi: float | None = None,
+    iterations: int = 8,
+) -> float:
+    """Bisect the smallest magnitude isolated correctly in every seed (fault's unit)."""
+    hi = hi or {"steer-angle-bias": 4.0, "yaw-rate-bias": 12.0, "current-sensor-bias": 20.0,
+                "motor-constant-drop": 1.0}[fault]
+    if success(fault_runs(choice, fault, [speed_m_s], seeds, hi))[0] < len(seeds):
+        return math.inf
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        ok, n = success(fault_runs(choice, fault, [speed_m_s], seeds, mid))
+        lo, hi = (lo, mid) if ok == n else (mid, hi)
+    return hi
+
+
+def shipped_choice(variant: str | None = None) -> DesignChoice:
+    return choice_from_settings(load_settings(), variant)

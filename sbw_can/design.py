@@ -1,0 +1,194 @@
+"""Design time: the model of eq. (4), the observer gains of eq. (5), discretisation.
+
+Uses scipy; its product is a `firmware_model.Calibration`, which is all the
+runtime needs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+from firmware_model import Calibration
+from sbw_can.params import VehicleParams, load_settings, load_vehicle
+
+C = np.array([[0.0, 1.0, 0.0, 0.0]])  # measured output: yaw rate r
+
+
+def A_matrix(p: VehicleParams, V_m_s: float) -> np.ndarray:
+    """State matrix A(V) of eq. (4), x = [beta, r, delta, delta_dot]."""
+    m, Iz, a, b, V = p.m_kg, p.Iz_kg_m2, p.a_m, p.b_m, V_m_s
+    Caf, Car = p.C_af_N_rad, p.C_ar_N_rad
+    C0 = Caf + Car
+    C1 = Car * b - Caf * a
+    C2 = Caf * a**2 + Car * b**2
+    C3 = p.C3_N_m_rad
+    Jw, bw = p.J_w_kg_m2, p.b_w_N_m_s_rad
+    return np.array(
+        [
+            [-C0 / (m * V), -1.0 + C1 / (m * V**2), Caf / (m * V), 0.0],
+            [C1 / Iz, -C2 / (Iz * V), a * Caf / Iz, 0.0],
+            [0.0, 0.0, 0.0, 1.0],
+            [C3 / Jw, a * C3 / (Jw * V), -C3 / Jw, -bw / Jw],
+        ]
+    )
+
+
+def B_matrix(p: VehicleParams) -> np.ndarray:
+    """Input matrix B of eq. (4), input motor current i (A)."""
+    return np.array([[0.0], [0.0], [0.0], [p.torque_per_amp_N_m_A / p.J_w_kg_m2]])
+
+
+def kalman_L(A: np.ndarray, B: np.ndarray, ratio: float) -> np.ndarray:
+    """Observer gain L of eq. (5) from the steady-state continuous Kalman problem.
+
+    Process noise w enters through the current input (x' = A x + B (i + w)), sensor
+    noise v on the measured yaw rate; `ratio` = E[w^2] / E[v^2] in A^2 / (rad/s)^2.
+    Returns L (4x1) with the paper's sign, x_hat' = A x_hat + B i + L (r_hat - r),
+    i.e. L = -K with K = P C' / R the Kalman gain.
+    """
+    if not ratio > 0:
+        raise ValueError("noise ratio must be positive")
+    # Scale R = 1 and Q = ratio: only the ratio shapes the gain.
+    P = scipy.linalg.solve_continuous_are(A.T, C.T, ratio * (B @ B.T), np.eye(1))
+    K = P @ C.T
+    return -K
+
+
+def observer_poles(A: np.ndarray, L: np.ndarray) -> np.ndarray:
+    """Eigenvalues of the error dynamics A + L C (paper's sign of L)."""
+    return np.linalg.eigvals(A + L @ C)
+
+
+def discretise_observer(A: np.ndarray, B: np.ndarray, L: np.ndarray, T_s: float) -> tuple[np.ndarray, ...]:
+    """Exact zero-order-hold discretisation of eq. (5) with inputs [i, r].
+
+    x_hat' = (A + L C) x_hat + B i - L r  ->  x_hat[k+1] = Phi x_hat[k] + Gi i[k] + Gr r[k].
+    """
+    F = A + L @ C
+    G = np.hstack([B, -L])
+    n = F.shape[0]
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n] = F
+    M[:n, n:] = G
+    E = scipy.linalg.expm(M * T_s)
+    return E[:n, :n], E[:n, n : n + 1], E[:n, n + 1 : n + 2]
+
+
+def residual_filter(T_s: float) -> tuple[float, float, float, float, float]:
+    """Bilinear discretisation of H(s) = s^2 / (s^2 + 20 s + 100), eq. (6).
+
+    Returns (b0, b1, b2, a1, a2) of H(z) = (b0 + b1 z^-1 + b2 z^-2) / (1 + a1 z^-1 + a2 z^-2).
+    """
+    b, a = scipy.signal.bilinear([1.0, 0.0, 0.0], [1.0, 20.0, 100.0], fs=1.0 / T_s)
+    b = b / a[0]
+    a = a / a[0]
+    return float(b[0]), float(b[1]), float(b[2]), float(a[1]), float(a[2])
+
+
+def speed_grid(v_min: float, v_max: float, n: int) -> np.ndarray:
+    """Logarithmic speed grid of the calibration tables (same law as the core's lookup)."""
+    return v_min * np.exp(np.arange(n) * (math.log(v_max / v_min) / (n - 1)))
+
+
+@dataclass(frozen=True)
+class DesignChoice:
+    """What a calibration is designed from, beyond the vehicle parameters."""
+
+    T_s_s: float = 0.005
+    n_grid: int = 521
+    ratio1: float = 1e-4
+    ratio2: float = 1e4
+    isolation_window_steps: int = 4
+    warmup_s: float = 1.0
+    variant: str = "paper"
+    # Threshold schedule: breakpoints (m/s) and filtered thresholds (rad), linear in between.
+    threshold_speeds_m_s: tuple[float, ...] = (3.0, 40.0)
+    threshold1_rad: tuple[float, ...] = (1e-3, 1e-3)
+    threshold2_rad: tuple[float, ...] = (1e-3, 1e-3)
+    # Growth of each threshold with the driver's steering activity E (rad/rad), per breakpoint.
+    threshold_gain1: tuple[float, ...] = (0.0, 0.0)
+    threshold_gain2: tuple[float, ...] = (0.0, 0.0)
+    excitation_tau_s: float = 1.0
+    excitation_cap_deg: float = 5.0
+
+
+def choice_from_settings(settings: dict, variant: str | None = None) -> DesignChoice:
+    """Build a `DesignChoice` from calibration.toml for one of its variants."""
+    try:
+        variant = variant or settings["default_variant"]
+        core = settings["core"]
+        var = settings["variant"][variant]
+        thr = settings["thresholds"][variant]
+        return DesignChoice(
+            T_s_s=float(core["T_s_s"]),
+            n_grid=int(core["n_grid"]),
+            isolation_window_steps=int(core["isolation_window_steps"]),
+            warmup_s=float(core["warmup_s"]),
+            ratio1=float(var["ratio1_A2_per_rad2_s2"]),
+            ratio2=float(var["ratio2_A2_per_rad2_s2"]),
+            variant=variant,
+            threshold_speeds_m_s=tuple(float(v) for v in thr["speeds_m_s"]),
+            threshold1_rad=tuple(math.radians(v) for v in thr["rho1_deg"]),
+            threshold2_rad=tuple(math.radians(v) for v in thr["rho2_deg"]),
+            threshold_gain1=tuple(float(v) for v in thr.get("gain1", [0.0] * len(thr["speeds_m_s"]))),
+            threshold_gain2=tuple(float(v) for v in thr.get("gain2", [0.0] * len(thr["speeds_m_s"]))),
+            excitation_tau_s=float(core["excitation_tau_s"]),
+            excitation_cap_deg=float(core["excitation_cap_deg"]),
+        )
+    except KeyError as exc:
+        raise ValueError(f"calibration settings: missing {exc} (variant {variant!r})") from exc
+
+
+def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
+    """Tabulate both observers over the speed grid and package the calibration."""
+    sched = (choice.threshold1_rad, choice.threshold2_rad, choice.threshold_gain1, choice.threshold_gain2)
+    if not all(len(s) == len(choice.threshold_speeds_m_s) for s in sched) or not choice.threshold_speeds_m_s:
+        raise ValueError("threshold schedule: speeds, thresholds and gains must have equal length")
+    grid = speed_grid(p.v_min_m_s, p.v_max_m_s, choice.n_grid)
+    B = B_matrix(p)
+    rows: list[list[tuple[float, ...]]] = [[], []]
+    for V in grid:
+        A = A_matrix(p, float(V))
+        for j, ratio in enumerate((choice.ratio1, choice.ratio2)):
+            L = kalman_L(A, B, ratio)
+            Phi, Gi, Gr = discretise_observer(A, B, L, choice.T_s_s)
+            rows[j].append(tuple(float(c) for c in (*Phi.ravel(), *Gi.ravel(), *Gr.ravel())))
+    thr1, thr2, g1, g2 = (tuple(float(t) for t in np.interp(grid, choice.threshold_speeds_m_s, s)) for s in sched)
+    return Calibration(
+        T_s_s=choice.T_s_s,
+        v_min_m_s=p.v_min_m_s,
+        v_max_m_s=p.v_max_m_s,
+        n_grid=choice.n_grid,
+        obs1=tuple(rows[0]),
+        obs2=tuple(rows[1]),
+        threshold1_rad=thr1,
+        threshold2_rad=thr2,
+        filter_ba=residual_filter(choice.T_s_s),
+        isolation_window_steps=choice.isolation_window_steps,
+        warmup_steps=round(choice.warmup_s / choice.T_s_s),
+        threshold_gain1=g1,
+        threshold_gain2=g2,
+        handwheel_ratio=p.r_s,
+        excitation_decay=math.exp(-choice.T_s_s / choice.excitation_tau_s),
+        excitation_cap_rad=math.radians(choice.excitation_cap_deg),
+        ratio1=choice.ratio1,
+        ratio2=choice.ratio2,
+        variant=choice.variant,
+    )
+
+
+_CACHE: dict[tuple, Calibration] = {}
+
+
+def default_calibration(variant: str | None = None) -> Calibration:
+    """The calibration of the bundled vehicle and settings (cached per process)."""
+    key = (variant,)
+    if key not in _CACHE:
+        p = load_vehicle()
+        _CACHE[key] = design(p, choice_from_settings(load_settings(), variant))
+    return _CACHE[key]

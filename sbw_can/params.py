@@ -1,0 +1,92 @@
+"""Vehicle parameters and design settings, read from the bundled TOML files."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+
+G_M_S2 = 9.80665
+
+
+@dataclass(frozen=True)
+class VehicleParams:
+    """Parameters of eq. (1)-(4), SI units (see data/corvette_c5.toml for sources)."""
+
+    m_kg: float
+    a_m: float
+    b_m: float
+    Iz_kg_m2: float
+    C_af_N_rad: float
+    C_ar_N_rad: float
+    t_p_m: float
+    t_m_m: float
+    J_w_kg_m2: float
+    b_w_N_m_s_rad: float
+    r_s: float
+    r_p: float
+    r_g: float
+    eta: float
+    k_m_N_m_A: float
+    v_min_m_s: float
+    v_max_m_s: float
+
+    @property
+    def wheelbase_m(self) -> float:
+        return self.a_m + self.b_m
+
+    @property
+    def torque_per_amp_N_m_A(self) -> float:
+        """Road-wheel torque per motor ampere, r_s r_p r_g eta k_m (eq. (1))."""
+        return self.r_s * self.r_p * self.r_g * self.eta * self.k_m_N_m_A
+
+    @property
+    def C3_N_m_rad(self) -> float:
+        """C_3 = (t_p + t_m) C_af of eq. (4)."""
+        return (self.t_p_m + self.t_m_m) * self.C_af_N_rad
+
+    @property
+    def understeer_rad_m_s2(self) -> float:
+        """Understeer gradient K = m/L (b/C_af - a/C_ar), rad per m/s^2."""
+        return self.m_kg / self.wheelbase_m * (self.b_m / self.C_af_N_rad - self.a_m / self.C_ar_N_rad)
+
+    def scaled(self, **factors: float) -> VehicleParams:
+        """A copy with named parameters multiplied by the given factors."""
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name, factor in factors.items():
+            if name not in values:
+                raise KeyError(f"no vehicle parameter {name!r}")
+            values[name] *= factor
+        return VehicleParams(**values)
+
+
+def _read_toml(path: Path | None, default: str) -> dict:
+    if path is None:
+        return tomllib.loads(resources.files("sbw_can").joinpath("data", default).read_text())
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"cannot read {path}: {exc}") from exc
+
+
+def load_vehicle(path: Path | None = None) -> VehicleParams:
+    """Load vehicle parameters; `path=None` reads the bundled Corvette C5 file."""
+    raw = _read_toml(path, "corvette_c5.toml")
+    flat: dict[str, float] = {}
+    for section in ("vehicle", "steering", "limits"):
+        flat.update(raw.get(section, {}))
+    names = {f.name for f in fields(VehicleParams)}
+    missing = names - flat.keys()
+    unknown = flat.keys() - names
+    if missing or unknown:
+        raise ValueError(f"vehicle file: missing {sorted(missing)}, unknown {sorted(unknown)}")
+    bad = [k for k, v in flat.items() if not isinstance(v, int | float) or v <= 0]
+    if bad:
+        raise ValueError(f"vehicle file: parameters must be positive numbers: {bad}")
+    return VehicleParams(**{k: float(v) for k, v in flat.items()})
+
+
+def load_settings(path: Path | None = None) -> dict:
+    """Design settings (sample time, noise ratios, isolation, thresholds)."""
+    return _read_toml(path, "calibration.toml")

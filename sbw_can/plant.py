@@ -1,0 +1,294 @@
+"""Truth plant of the simulation: deliberately not the design model of eq. (4).
+
+What differs from the observers' model, as on the real car:
+- each design parameter off by a random factor (default +-10 %);
+- Coulomb friction in the steering (default 10 N m at the road wheels);
+- saturating tyres (Fiala brush model, friction coefficient mu), with the pneumatic
+  trail collapsing as the tyre saturates;
+- a PID position controller closing the loop on the *measured* steer angle produces
+  the motor current from the driver's command, at 1 kHz, with a current limit;
+- sensor noise, sample-and-hold at each CAN message's cycle, and quantisation at
+  the bus resolution.
+
+Sudden faults are injected at an onset: steer-angle sensor bias (deg), yaw-rate sensor
+bias (deg/s), current-sensor bias (A), motor-constant drop (fraction lost).
+
+The integration runs compiled (numba) at 1 ms with RK4; the sensors are sampled at
+the monitor's T_s and held at the message cycles.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from sbw_can.params import G_M_S2, VehicleParams
+
+FAULTS = ("none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
+FAULT_UNITS = {"none": "", "steer-angle-bias": "deg", "yaw-rate-bias": "deg/s",
+               "current-sensor-bias": "A", "motor-constant-drop": "fraction of k_m lost"}
+DEFAULT_MAGNITUDE = {"none": 0.0, "steer-angle-bias": 1.0, "yaw-rate-bias": 2.8,
+                     "current-sensor-bias": 5.0, "motor-constant-drop": 0.5}
+MISMATCHED = ("m_kg", "a_m", "b_m", "Iz_kg_m2", "C_af_N_rad", "C_ar_N_rad", "t_p_m", "t_m_m",
+              "J_w_kg_m2", "b_w_N_m_s_rad", "eta", "k_m_N_m_A")
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """Noise (1 sigma), bus resolution (LSB) and message cycle (s) of each measured signal.
+
+    The resolutions and cycles are those of the bus contract, dbc/sbw.dbc.
+    """
+
+    steer_noise_deg: float = 0.01
+    steer_lsb_deg: float = 0.005
+    current_noise_A: float = 0.2
+    current_lsb_A: float = 0.01
+    yaw_noise_deg_s: float = 0.05
+    yaw_lsb_deg_s: float = 0.01
+    speed_noise_m_s: float = 0.02
+    speed_lsb_m_s: float = 0.01
+    handwheel_lsb_deg: float = 0.1
+    driver_cycle_s: float = 0.010
+    actuator_cycle_s: float = 0.005
+    yaw_cycle_s: float = 0.010
+    speed_cycle_s: float = 0.020
+
+
+@dataclass(frozen=True)
+class PlantExtras:
+    """Truth-plant properties that the design model leaves out."""
+
+    coulomb_N_m: float = 10.0
+    coulomb_eps_rad_s: float = 0.02  # smoothing of sign(delta_dot) for the integrator
+    mu: float = 1.0
+    current_limit_A: float = 60.0
+    # PID on the measured steer angle; the design's closed-loop bandwidth 40 rad/s.
+    ctrl_omega_rad_s: float = 40.0
+    ctrl_zeta: float = 0.8
+    ctrl_dt_s: float = 0.001
+
+
+# Index of each truth parameter in the array handed to the compiled integrator.
+_P_NAMES = ("m", "a", "b", "Iz", "Caf", "Car", "tp", "tm", "Jw", "bw", "Kt", "V", "mu", "Fc", "eps",
+            "Kp", "Ki", "Kd", "J_ff", "b_ff", "Kt_nom", "i_lim", "dt", "onset", "fault", "mag")
+P = {n: k for k, n in enumerate(_P_NAMES)}
+
+
+@njit(cache=True)
+def _fiala(alpha, C, Fz, mu):
+    """Lateral force of a brush-model tyre (N) and its saturation level 0..1."""
+    Fmax = mu * Fz
+    t = math.tan(alpha)
+    a_sl = 3.0 * Fmax / C
+    if abs(t) >= a_sl:
+        return math.copysign(Fmax, t), 1.0
+    s = abs(t) / a_sl
+    F = C * t * (1.0 - s + s * s / 3.0)
+    return F, s
+
+
+@njit(cache=True)
+def _deriv(p, x, i_true, out):
+    m = p[0]
+    a = p[1]
+    b = p[2]
+    Iz = p[3]
+    V = p[11]
+    L = a + b
+    alpha_f = x[2] - x[0] - a * x[1] / V
+    alpha_r = -x[0] + b * x[1] / V
+    Ff, sf = _fiala(alpha_f, p[4], m * G_M_S2 * b / L, p[12])
+    Fr, _ = _fiala(alpha_r, p[5], m * G_M_S2 * a / L, p[12])
+    # Aligning torque: pneumatic trail falls to zero as the front tyre saturates.
+    tau_a = (p[6] * (1.0 - sf) + p[7]) * Ff
+    out[0] = (Ff + Fr) / (m * V) - x[1]
+    out[1] = (a * Ff - b * Fr) / Iz
+    out[2] = x[3]
+    friction = p[13] * math.tanh(x[3] / p[14])
+    out[3] = (p[10] * i_true - p[9] * x[3] - tau_a - friction) / p[8]
+    return (Ff + Fr) / m
+
+
+@njit(cache=True)
+def _integrate(p, cmd, steer_noise, x0, n_sub, x_log, i_log, ay_log, steer_meas_log):
+    """RK4 over the 1 kHz controller grid; logs every `n_sub`-th controller step.
+
+    cmd: road-wheel command (rad) per controller step; steer_noise: noise of the
+    angle sensor as the controller reads it (rad). Faults: 1 steer bias (rad),
+    3 current-sensor bias (affects only the reported current, logged separately),
+    4 motor-constant drop (fraction).
+    """
+    dt = p[22]
+    x = x0.copy()
+    k1 = np.empty(4)
+    k2 = np.empty(4)
+    k3 = np.empty(4)
+    k4 = np.empty(4)
+    xt = np.empty(4)
+    integ = 0.0
+    n = cmd.shape[0]
+    for s in range(min(n, x_log.shape[0] * n_sub)):
+        t = s * dt
+        faulted = t >= p[23]
+        fault = int(p[24])
+        meas = x[2] + steer_noise[s]
+        if faulted and fault == 1:
+            meas += p[25]
+        c = cmd[s]
+        c_dot = (cmd[s + 1] - cmd[s - 1]) / (2.0 * dt) if 0 < s < n - 1 else 0.0
+        c_ddot = (cmd[s + 1] - 2.0 * c + cmd[s - 1]) / (dt * dt) if 0 < s < n - 1 else 0.0
+        e = c - meas
+        # Rate from the motor's own encoder (not the diagnosed angle sensor).
+        torque = p[15] * e + p[16] * integ + p[17] * (c_dot - x[3]) + p[18] * c_ddot + p[19] * c_dot
+        i_cmd = torque / p[20]
+        lim = p[21]
+        if i_cmd > lim:
+            i_cmd = lim
+        elif i_cmd < -lim:
+            i_cmd = -lim
+        else:
+            integ += e * dt  # anti-windup: integrate only when not saturated
+        kt_scale = 1.0 - p[25] if (faulted and fault == 4) else 1.0
+        i_true = i_cmd
+        ay = _deriv(p, x, i_true * kt_scale, k1)
+        for q in range(4):
+            xt[q] = x[q] + 0.5 * dt * k1[q]
+        _deriv(p, xt, i_true * kt_scale, k2)
+        for q in range(4):
+            xt[q] = x[q] + 0.5 * dt * k2[q]
+        _deriv(p, xt, i_true * kt_scale, k3)
+        for q in range(4):
+            xt[q] = x[q] + dt * k3[q]
+        _deriv(p, xt, i_true * kt_scale, k4)
+        if s % n_sub == 0:
+            j = s // n_sub
+            for q in range(4):
+                x_log[j, q] = x[q]
+            i_log[j] = i_true
+            ay_log[j] = ay
+            steer_meas_log[j] = meas
+        for q in range(4):
+            x[q] += dt / 6.0 * (k1[q] + 2.0 * k2[q] + 2.0 * k3[q] + k4[q])
+
+
+def mismatched(p: VehicleParams, rng: np.random.Generator, spread: float) -> VehicleParams:
+    """The truth vehicle: each parameter of MISMATCHED scaled by U(1-spread, 1+spread)."""
+    return p.scaled(**{n: float(rng.uniform(1.0 - spread, 1.0 + spread)) for n in MISMATCHED})
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """What the monitor receives, one row per T_s step, in SI units.
+
+    Each signal is sampled at its message's cycle, held in between, quantised at the
+    bus resolution; `t_s` is the step time. Truth values ride along for plots and tests.
+    """
+
+    t_s: np.ndarray
+    current_A: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    steer_angle_rad: np.ndarray
+    speed_m_s: np.ndarray
+    lat_accel_m_s2: np.ndarray
+    handwheel_rad: np.ndarray
+    true_state: np.ndarray  # (n, 4) beta, r, delta, delta_dot
+    true_current_A: np.ndarray
+
+
+def _sample_hold(values: np.ndarray, T_s: float, cycle_s: float) -> np.ndarray:
+    every = round(cycle_s / T_s)
+    idx = (np.arange(values.shape[0]) // every) * every
+    return values[idx]
+
+
+def _quantise(x: np.ndarray, lsb: float) -> np.ndarray:
+    return np.round(x / lsb) * lsb
+
+
+def simulate_plant(
+    truth: VehicleParams,
+    nominal: VehicleParams,
+    cmd_road_rad: np.ndarray,
+    V_m_s: float,
+    T_s: float,
+    rng: np.random.Generator,
+    fault: str = "none",
+    magnitude: float = 0.0,
+    onset_s: float = math.inf,
+    extras: PlantExtras = PlantExtras(),
+    sensors: Sensors = Sensors(),
+) -> Measurements:
+    """Integrate the truth plant under `cmd_road_rad` (road-wheel command at 1/ctrl_dt_s).
+
+    The controller is tuned on the nominal parameters (it does not know the truth).
+    """
+    if fault not in FAULTS:
+        raise ValueError(f"unknown fault {fault!r}; one of {FAULTS}")
+    dt = extras.ctrl_dt_s
+    n_sub = round(T_s / dt)
+    if abs(n_sub * dt - T_s) > 1e-12:
+        raise ValueError("T_s must be a multiple of the controller period")
+    n_ctrl = cmd_road_rad.shape[0]
+    n = n_ctrl // n_sub
+    w, z = extras.ctrl_omega_rad_s, extras.ctrl_zeta
+    J, bw = nominal.J_w_kg_m2, nominal.b_w_N_m_s_rad
+    Kp = J * w * w
+    fault_code = FAULTS.index(fault)
+    mag_si = {
+        "none": 0.0,
+        "steer-angle-bias": math.radians(magnitude),
+        "yaw-rate-bias": math.radians(magnitude),
+        "current-sensor-bias": magnitude,
+        "motor-constant-drop": magnitude,
+    }[fault]
+    values = {
+        "m": truth.m_kg, "a": truth.a_m, "b": truth.b_m, "Iz": truth.Iz_kg_m2,
+        "Caf": truth.C_af_N_rad, "Car": truth.C_ar_N_rad, "tp": truth.t_p_m, "tm": truth.t_m_m,
+        "Jw": truth.J_w_kg_m2, "bw": truth.b_w_N_m_s_rad, "Kt": truth.torque_per_amp_N_m_A,
+        "V": V_m_s, "mu": extras.mu, "Fc": extras.coulomb_N_m, "eps": extras.coulomb_eps_rad_s,
+        "Kp": Kp, "Ki": Kp * w / 5.0, "Kd": max(2.0 * z * w * J - bw, 0.0), "J_ff": J, "b_ff": bw,
+        "Kt_nom": nominal.torque_per_amp_N_m_A, "i_lim": extras.current_limit_A, "dt": dt,
+        "onset": onset_s, "fault": float(fault_code), "mag": mag_si,
+    }
+    p = np.array([values[name] for name in _P_NAMES], dtype=np.float64)
+    steer_noise_ctrl = rng.normal(0.0, math.radians(sensors.steer_noise_deg), n_ctrl)
+    x_log = np.zeros((n, 4))
+    i_log = np.zeros(n)
+    ay_log = np.zeros(n)
+    steer_log = np.zeros(n)
+    _integrate(p, np.ascontiguousarray(cmd_road_rad, dtype=np.float64), steer_noise_ctrl,
+               np.zeros(4), n_sub, x_log, i_log, ay_log, steer_log)
+
+    t = np.arange(n) * T_s
+    after = t >= onset_s
+    # The angle the controller read is the one the Actuator frame reports.
+    steer = steer_log
+    yaw = x_log[:, 1] + rng.normal(0.0, math.radians(sensors.yaw_noise_deg_s), n)
+    cur = i_log + rng.normal(0.0, sensors.current_noise_A, n)
+    spd = V_m_s + rng.normal(0.0, sensors.speed_noise_m_s, n)
+    if fault == "yaw-rate-bias":
+        yaw = yaw + np.where(after, mag_si, 0.0)
+    elif fault == "current-sensor-bias":
+        cur = cur + np.where(after, mag_si, 0.0)
+    steer_q = np.radians(_quantise(np.degrees(steer), sensors.steer_lsb_deg))
+    cur_q = _quantise(cur, sensors.current_lsb_A)
+    yaw_q = np.radians(_quantise(np.degrees(yaw), sensors.yaw_lsb_deg_s))
+    spd_q = _quantise(spd, sensors.speed_lsb_m_s)
+    return Measurements(
+        t_s=t,
+        current_A=_sample_hold(cur_q, T_s, sensors.actuator_cycle_s),
+        yaw_rate_rad_s=_sample_hold(yaw_q, T_s, sensors.yaw_cycle_s),
+        steer_angle_rad=_sample_hold(steer_q, T_s, sensors.actuator_cycle_s),
+        speed_m_s=_sample_hold(spd_q, T_s, sensors.speed_cycle_s),
+        lat_accel_m_s2=_sample_hold(ay_log, T_s, sensors.yaw_cycle_s),
+        handwheel_rad=_sample_hold(
+            np.radians(_quantise(np.degrees(cmd_road_rad[::n_sub][:n] * nominal.r_s), sensors.handwheel_lsb_deg)),
+            T_s, sensors.driver_cycle_s),
+        true_state=x_log,
+        true_current_A=i_log,
+    )
+

@@ -1,0 +1,123 @@
+"""Offline simulation (paper section 3): truth plant + driver -> firmware core."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+import firmware_model as fm
+from sbw_can import plant
+from sbw_can.design import default_calibration
+from sbw_can.maneuvers import road_wheel_command
+from sbw_can.params import VehicleParams, load_vehicle
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated run. Magnitude in the fault's unit (plant.FAULT_UNITS)."""
+
+    fault: str = "none"
+    magnitude: float | None = None  # None: the fault's default (paper values)
+    onset_s: float = 5.0
+    speed_m_s: float = 6.5
+    maneuver: str = "slalom"
+    duration_s: float = 10.0
+    seed: int = 0
+    mismatch: float = 0.10
+    lat_accel_m_s2: float = 4.0
+
+    @property
+    def magnitude_value(self) -> float:
+        return plant.DEFAULT_MAGNITUDE[self.fault] if self.magnitude is None else self.magnitude
+
+
+@dataclass(frozen=True)
+class Result:
+    scenario: Scenario
+    meas: plant.Measurements
+    trace: fm.Trace
+    cal: fm.Calibration
+
+    def summary(self) -> dict:
+        return summarise(self)
+
+
+def run_scenario(
+    sc: Scenario,
+    cal: fm.Calibration | None = None,
+    nominal: VehicleParams | None = None,
+    extras: plant.PlantExtras = plant.PlantExtras(),
+) -> Result:
+    """Simulate the plant for `sc` and run the core over its measurements."""
+    if sc.fault not in plant.FAULTS:
+        raise ValueError(f"unknown fault {sc.fault!r}; one of {plant.FAULTS}")
+    if not (sc.duration_s > 0 and sc.speed_m_s > 0 and 0 <= sc.mismatch < 1):
+        raise ValueError("duration and speed must be positive, mismatch in [0, 1)")
+    cal = cal or default_calibration()
+    nominal = nominal or load_vehicle()
+    rng = np.random.default_rng(sc.seed)
+    truth = plant.mismatched(nominal, rng, sc.mismatch)
+    cmd = road_wheel_command(sc.maneuver, nominal, sc.speed_m_s, sc.duration_s, extras.ctrl_dt_s, rng,
+                             lat_accel_m_s2=sc.lat_accel_m_s2)
+    onset = sc.onset_s if sc.fault != "none" else math.inf
+    meas = plant.simulate_plant(truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault,
+                                sc.magnitude_value, onset, extras)
+    trace = fm.run(cal, fm.State(), meas.current_A, meas.yaw_rate_rad_s, meas.steer_angle_rad, meas.speed_m_s,
+                   meas.handwheel_rad)
+    return Result(sc, meas, trace, cal)
+
+
+def threshold_at(cal: fm.Calibration, speed_m_s: float) -> tuple[float, float]:
+    """The filtered thresholds (rad) the core applies at `speed_m_s` (nearest grid row)."""
+    grid = np.asarray(cal.speed_grid_m_s())
+    k = int(np.argmin(np.abs(np.log(grid) - math.log(speed_m_s))))
+    return cal.threshold1_rad[k], cal.threshold2_rad[k]
+
+
+def _peak(x: np.ndarray) -> float:
+    return float(np.max(np.abs(x))) if x.size else 0.0
+
+
+def summarise(res: Result) -> dict:
+    """The JSON summary of `sbw-can simulate` (angles in deg, times in s)."""
+    sc, tr, t = res.scenario, res.trace, res.meas.t_s
+    onset = sc.onset_s if sc.fault != "none" else math.inf
+    active = tr.status == fm.Status.ACTIVE
+    before = active & (t < onset)
+    after = active & (t >= onset)
+    flagged = np.flatnonzero(tr.diagnosis != fm.Diagnosis.NONE)
+    det = float(t[flagged[0]]) if flagged.size else None
+    thr1, thr2 = threshold_at(res.cal, sc.speed_m_s)
+    deg = math.degrees
+    return {
+        "fault": sc.fault,
+        "magnitude": sc.magnitude_value,
+        "magnitude_unit": plant.FAULT_UNITS[sc.fault],
+        "onset_s": sc.onset_s if sc.fault != "none" else None,
+        "speed_m_s": sc.speed_m_s,
+        "maneuver": sc.maneuver,
+        "duration_s": sc.duration_s,
+        "seed": sc.seed,
+        "mismatch": sc.mismatch,
+        "variant": res.cal.variant,
+        "diagnosis": fm.Diagnosis(int(tr.diagnosis[-1])).name,
+        "detection_time_s": det,
+        "detection_delay_s": (det - sc.onset_s) if (det is not None and sc.fault != "none") else None,
+        "false_alarm": bool(det is not None and det < onset),
+        "threshold1": deg(thr1),
+        "threshold2": deg(thr2),
+        "peak_rho1_before": deg(_peak(tr.rho_f_rad[before, 0])),
+        "peak_rho2_before": deg(_peak(tr.rho_f_rad[before, 1])),
+        "peak_rho1_after": deg(_peak(tr.rho_f_rad[after, 0])),
+        "peak_rho2_after": deg(_peak(tr.rho_f_rad[after, 1])),
+        "peak_raw_rho1_before": deg(_peak(tr.rho_raw_rad[before, 0])),
+        "peak_raw_rho2_before": deg(_peak(tr.rho_raw_rad[before, 1])),
+        "peak_lat_accel_m_s2": _peak(res.meas.lat_accel_m_s2),
+        "units": "residuals and thresholds in deg (filtered unless raw), times in s",
+    }
+
+
+def scenario_dict(sc: Scenario) -> dict:
+    return asdict(sc)
