@@ -24,7 +24,8 @@ and speed V:
    latched until `reset`, because the high-pass filter returns the residuals to zero
    while the fault persists.
 
-The arithmetic is a numba-compiled kernel over preallocated float64/int64 arrays:
+The arithmetic is a numba-compiled kernel over two preallocated float64 buffers,
+the calibration's and the state's (two arguments keep the call from Python cheap):
 the same kernel serves one step at a time (`step`, the live monitor) and a whole
 log at once (`run`, replay and simulation), so both give the same bits.
 """
@@ -91,7 +92,6 @@ class Calibration:
     ratio1: float = 1e-4
     ratio2: float = 1e4
     variant: str = ""
-    meta: tuple[tuple[str, str], ...] = field(default=())
 
     def speed_grid_m_s(self) -> tuple[float, ...]:
         """Speeds of the calibration rows: logarithmic from v_min to v_max."""
@@ -100,225 +100,223 @@ class Calibration:
         return tuple(self.v_min_m_s * math.exp(q * k) for k in range(n))
 
     @cached_property
-    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The calibration as read-only arrays for the kernel, built once per object."""
+    def buffer(self) -> np.ndarray:
+        """The calibration as one read-only float64 vector for the kernel (built once)."""
+        n = self.n_grid
+        if n < 2 or not (0 < self.v_min_m_s < self.v_max_m_s):
+            raise ValueError("calibration: need n_grid >= 2 and 0 < v_min < v_max")
         obs = np.array([self.obs1, self.obs2], dtype=np.float64)
-        if obs.shape != (2, self.n_grid, N_ROW):
-            raise ValueError(f"observer tables have shape {obs.shape}, expected (2, {self.n_grid}, {N_ROW})")
-        zeros = (0.0,) * self.n_grid
-        thr = np.array(
-            [
-                self.threshold1_rad,
-                self.threshold2_rad,
-                self.threshold_gain1 or zeros,
-                self.threshold_gain2 or zeros,
-            ],
-            dtype=np.float64,
-        )
-        if thr.shape != (4, self.n_grid):
-            raise ValueError(f"threshold tables have shape {thr.shape}, expected (4, {self.n_grid})")
-        log_v0 = math.log(self.v_min_m_s)
-        inv_dlog = (self.n_grid - 1) / math.log(self.v_max_m_s / self.v_min_m_s)
-        par = np.array(
-            [
-                self.v_min_m_s,
-                self.v_max_m_s,
-                log_v0,
-                inv_dlog,
-                *self.filter_ba,
-                1.0 / self.handwheel_ratio,
-                self.excitation_decay,
-                self.excitation_cap_rad,
-            ],
-            dtype=np.float64,
-        )
-        ipar = np.array([self.n_grid, self.isolation_window_steps, self.warmup_steps], dtype=np.int64)
-        for a in (obs, thr, par, ipar):
-            a.flags.writeable = False
-        return obs, thr, par, ipar
+        if obs.shape != (2, n, N_ROW):
+            raise ValueError(f"observer tables have shape {obs.shape}, expected (2, {n}, {N_ROW})")
+        zeros = (0.0,) * n
+        tables = (self.threshold1_rad, self.threshold2_rad, self.threshold_gain1 or zeros,
+                  self.threshold_gain2 or zeros)
+        thr = np.array(tables, dtype=np.float64)
+        if thr.shape != (4, n):
+            raise ValueError(f"threshold tables have shape {thr.shape}, expected (4, {n})")
+        head = np.zeros(C_OBS)
+        head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
+        head[C_LOGV0] = math.log(self.v_min_m_s)
+        head[C_INVDLOG] = (n - 1) / math.log(self.v_max_m_s / self.v_min_m_s)
+        head[C_B0 : C_B0 + 5] = self.filter_ba
+        head[C_INV_RS] = 1.0 / self.handwheel_ratio
+        head[C_DECAY] = self.excitation_decay
+        head[C_CAP] = self.excitation_cap_rad
+        head[C_NGRID], head[C_WINDOW], head[C_WARMUP] = n, self.isolation_window_steps, self.warmup_steps
+        head[C_THR] = C_OBS + obs.size
+        buf = np.concatenate([head, obs.ravel(), thr.ravel()])
+        buf.flags.writeable = False
+        return buf
 
 
-# Layout of the preallocated state arrays.
+# Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
+(C_VMIN, C_VMAX, C_LOGV0, C_INVDLOG, C_B0, C_B1, C_B2, C_A1, C_A2, C_INV_RS, C_DECAY, C_CAP,
+ C_NGRID, C_WINDOW, C_WARMUP, C_THR) = range(16)
+C_OBS = 16
+
+# Layout of the state buffer: continuous states, then the integer logic (held as floats,
+# exact far beyond any run length).
 X1, X2 = 0, 4  # observer states
-W1, W2 = 8, 10  # filter states (transposed direct form II), two per residual
-RAW1, RAW2, FILT1, FILT2 = 12, 13, 14, 15  # last residuals, raw and filtered (rad)
-W3, EXC, THR1, THR2 = 16, 18, 19, 20  # command filter states, excitation E, thresholds in force
-N_X = 21
-Z_STATUS, Z_DIAG, Z_NEED_INIT, Z_WARM, Z_PENDING, Z_WAITED, Z_SEEN1, Z_SEEN2, Z_STEPS = range(9)
-N_Z = 9
+W1, W2, W3 = 8, 10, 12  # filter states (transposed direct form II) of rho1, rho2, command
+RAW1, RAW2, FILT1, FILT2 = 14, 15, 16, 17  # last residuals, raw and filtered (rad)
+EXC, THR1, THR2 = 18, 19, 20  # excitation E and the thresholds in force (rad)
+S_STATUS, S_DIAG, S_NEED_INIT, S_WARM, S_PENDING, S_WAITED, S_SEEN1, S_SEEN2, S_STEPS = range(21, 30)
+N_S = 30
+
+
+def _fresh() -> np.ndarray:
+    s = np.zeros(N_S, dtype=np.float64)
+    s[S_STATUS] = Status.INIT
+    s[S_NEED_INIT] = 1.0
+    return s
 
 
 @dataclass(slots=True)
 class State:
     """Preallocated mutable state of the core; `step` writes into it in place."""
 
-    x: np.ndarray = field(default_factory=lambda: np.zeros(N_X, dtype=np.float64))
-    z: np.ndarray = field(default_factory=lambda: _fresh_z())
+    s: np.ndarray = field(default_factory=_fresh)
 
     @property
     def diagnosis(self) -> Diagnosis:
-        return Diagnosis(int(self.z[Z_DIAG]))
+        return Diagnosis(int(self.s[S_DIAG]))
 
     @property
     def status(self) -> Status:
-        return Status(int(self.z[Z_STATUS]))
+        return Status(int(self.s[S_STATUS]))
 
     @property
     def rho_raw_rad(self) -> tuple[float, float]:
         """Unfiltered residuals rho1, rho2 of the last step (rad)."""
-        return float(self.x[RAW1]), float(self.x[RAW2])
+        return float(self.s[RAW1]), float(self.s[RAW2])
 
-
-def _fresh_z() -> np.ndarray:
-    z = np.zeros(N_Z, dtype=np.int64)
-    z[Z_STATUS] = Status.INIT
-    z[Z_NEED_INIT] = 1
-    return z
+    @property
+    def threshold_rad(self) -> tuple[float, float]:
+        """Thresholds applied at the last step (rad)."""
+        return float(self.s[THR1]), float(self.s[THR2])
 
 
 def reset(state: State) -> None:
     """Clear the latched diagnosis and re-initialise observers and filters."""
-    state.x[:] = 0.0
-    state.z[:] = _fresh_z()
+    state.s[:] = _fresh()
 
 
 @njit(cache=True, nogil=True)
-def _observer(obs, j, k, x, o, i, r):
-    """Advance observer j in x[o:o+4] by one step with row k (eq. (5), ZOH)."""
-    x0 = x[o]
-    x1 = x[o + 1]
-    x2 = x[o + 2]
-    x3 = x[o + 3]
+def _observer(c, o_row, s, o, i, r):
+    """Advance the observer in s[o:o+4] by one step with the row at c[o_row:] (eq. (5), ZOH)."""
+    x0 = s[o]
+    x1 = s[o + 1]
+    x2 = s[o + 2]
+    x3 = s[o + 3]
     for q in range(N_STATE):
-        p = N_STATE * q
-        x[o + q] = (
-            obs[j, k, p] * x0
-            + obs[j, k, p + 1] * x1
-            + obs[j, k, p + 2] * x2
-            + obs[j, k, p + 3] * x3
-            + obs[j, k, 16 + q] * i
-            + obs[j, k, 20 + q] * r
+        p = o_row + N_STATE * q
+        s[o + q] = (
+            c[p] * x0 + c[p + 1] * x1 + c[p + 2] * x2 + c[p + 3] * x3
+            + c[o_row + 16 + q] * i + c[o_row + 20 + q] * r
         )
 
 
 @njit(cache=True, nogil=True)
-def _biquad(par, x, w, u):
-    """One step of H(z) (transposed direct form II) on input u with states x[w], x[w+1]."""
-    y = par[4] * u + x[w]
-    x[w] = par[5] * u - par[7] * y + x[w + 1]
-    x[w + 1] = par[6] * u - par[8] * y
+def _biquad(c, s, w, u):
+    """One step of H(z) (transposed direct form II) on input u with states s[w], s[w+1]."""
+    y = c[C_B0] * u + s[w]
+    s[w] = c[C_B1] * u - c[C_A1] * y + s[w + 1]
+    s[w + 1] = c[C_B2] * u - c[C_A2] * y
     return y
 
 
 @njit(cache=True, nogil=True)
-def _kernel(obs, thr, par, ipar, x, z, i, r, d, v, hw):
-    """One fixed step of the core. Returns (rho1', rho2', diagnosis, status)."""
-    z[Z_STEPS] += 1
-    if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
-        z[Z_STATUS] = 3
-        z[Z_NEED_INIT] = 1
-        x[FILT1] = 0.0
-        x[FILT2] = 0.0
-        return 0.0, 0.0, z[Z_DIAG], z[Z_STATUS]
-    if not (v >= par[0] and v <= par[1]):
-        z[Z_STATUS] = 2
-        z[Z_NEED_INIT] = 1
-        x[FILT1] = 0.0
-        x[FILT2] = 0.0
-        return 0.0, 0.0, z[Z_DIAG], z[Z_STATUS]
-    if z[Z_NEED_INIT] != 0:
-        # Start both observers on the measured yaw rate and steer angle, with zero
-        # sideslip and steer rate; the warm-up hides their convergence transient.
-        for o in (X1, X2):
-            x[o] = 0.0
-            x[o + 1] = r
-            x[o + 2] = d
-            x[o + 3] = 0.0
-        for w in range(W1, W2 + 2):
-            x[w] = 0.0
-        # Command filter starts in its steady state for the present command (output 0),
-        # so a command held at start-up does not read as a burst of steering activity.
-        u0 = hw * par[9] if math.isfinite(hw) else 0.0
-        x[W3] = -par[4] * u0
-        x[W3 + 1] = par[6] * u0
-        x[EXC] = 0.0 if math.isfinite(hw) else par[11]
-        z[Z_NEED_INIT] = 0
-        z[Z_WARM] = ipar[2]
-        z[Z_PENDING] = 0
-
-    n_grid = ipar[0]
-    k = int((math.log(v) - par[2]) * par[3] + 0.5)
-    if k < 0:
-        k = 0
-    elif k > n_grid - 1:
-        k = n_grid - 1
-
-    rho1 = x[X1 + 2] - d
-    rho2 = x[X2 + 2] - d
-    _observer(obs, 0, k, x, X1, i, r)
-    _observer(obs, 1, k, x, X2, i, r)
-
-    y1 = _biquad(par, x, W1, rho1)
-    y2 = _biquad(par, x, W2, rho2)
-    # Excitation: decaying peak of the filtered driver command; unknown -> the cap.
-    e = par[10] * x[EXC]
-    if math.isfinite(hw):
-        u = abs(_biquad(par, x, W3, hw * par[9]))
-        if u > e:
-            e = u
-    elif par[11] > e:
-        e = par[11]
-    x[EXC] = e
-    t1 = thr[0, k] + thr[2, k] * e
-    t2 = thr[1, k] + thr[3, k] * e
-    x[THR1] = t1
-    x[THR2] = t2
-    x[RAW1] = rho1
-    x[RAW2] = rho2
-    x[FILT1] = y1
-    x[FILT2] = y2
-
-    if z[Z_WARM] > 0:
-        z[Z_WARM] -= 1
-        z[Z_STATUS] = 0
-        return y1, y2, z[Z_DIAG], z[Z_STATUS]
-    z[Z_STATUS] = 1
-    if z[Z_DIAG] != 0:
-        return y1, y2, z[Z_DIAG], z[Z_STATUS]
-
-    c1 = abs(y1) > t1
-    c2 = abs(y2) > t2
-    if z[Z_PENDING] == 0:
-        if c1 or c2:
-            z[Z_PENDING] = 1
-            z[Z_WAITED] = 0
-            z[Z_SEEN1] = 1 if c1 else 0
-            z[Z_SEEN2] = 1 if c2 else 0
-    else:
-        z[Z_WAITED] += 1
-        if c1:
-            z[Z_SEEN1] = 1
-        if c2:
-            z[Z_SEEN2] = 1
-    if z[Z_PENDING] != 0:
-        if z[Z_SEEN1] != 0 and z[Z_SEEN2] != 0:
-            z[Z_DIAG] = 1
-        elif z[Z_WAITED] >= ipar[1]:
-            z[Z_DIAG] = 3 if z[Z_SEEN1] != 0 else 2
-    return y1, y2, z[Z_DIAG], z[Z_STATUS]
+def _not_running(s, status):
+    s[S_STATUS] = status
+    s[S_NEED_INIT] = 1.0
+    s[FILT1] = 0.0
+    s[FILT2] = 0.0
+    s[RAW1] = 0.0
+    s[RAW2] = 0.0
+    return 0.0, 0.0, int(s[S_DIAG]), status
 
 
 @njit(cache=True, nogil=True)
-def _run(obs, thr, par, ipar, x, z, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status):
+def _kernel(c, s, i, r, d, v, hw):
+    """One fixed step of the core. Returns (rho1', rho2', diagnosis, status)."""
+    s[S_STEPS] += 1.0
+    if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
+        return _not_running(s, 3)
+    if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
+        return _not_running(s, 2)
+    if s[S_NEED_INIT] != 0.0:
+        # Start both observers on the measured yaw rate and steer angle, with zero
+        # sideslip and steer rate; the warm-up hides their convergence transient.
+        for o in (X1, X2):
+            s[o] = 0.0
+            s[o + 1] = r
+            s[o + 2] = d
+            s[o + 3] = 0.0
+        for w in range(W1, W2 + 2):
+            s[w] = 0.0
+        # Command filter starts in its steady state for the present command (output 0),
+        # so a command held at start-up does not read as a burst of steering activity.
+        u0 = hw * c[C_INV_RS] if math.isfinite(hw) else 0.0
+        s[W3] = -c[C_B0] * u0
+        s[W3 + 1] = c[C_B2] * u0
+        s[EXC] = 0.0 if math.isfinite(hw) else c[C_CAP]
+        s[S_NEED_INIT] = 0.0
+        s[S_WARM] = c[C_WARMUP]
+        s[S_PENDING] = 0.0
+
+    n = int(c[C_NGRID])
+    k = int((math.log(v) - c[C_LOGV0]) * c[C_INVDLOG] + 0.5)
+    if k < 0:
+        k = 0
+    elif k > n - 1:
+        k = n - 1
+
+    rho1 = s[X1 + 2] - d
+    rho2 = s[X2 + 2] - d
+    _observer(c, C_OBS + k * N_ROW, s, X1, i, r)
+    _observer(c, C_OBS + (n + k) * N_ROW, s, X2, i, r)
+    y1 = _biquad(c, s, W1, rho1)
+    y2 = _biquad(c, s, W2, rho2)
+    # Excitation: decaying peak of the filtered driver command; unknown -> the cap.
+    e = c[C_DECAY] * s[EXC]
+    if math.isfinite(hw):
+        u = abs(_biquad(c, s, W3, hw * c[C_INV_RS]))
+        if u > e:
+            e = u
+    elif c[C_CAP] > e:
+        e = c[C_CAP]
+    s[EXC] = e
+    t = int(c[C_THR]) + k
+    t1 = c[t] + c[t + 2 * n] * e
+    t2 = c[t + n] + c[t + 3 * n] * e
+    s[THR1] = t1
+    s[THR2] = t2
+    s[RAW1] = rho1
+    s[RAW2] = rho2
+    s[FILT1] = y1
+    s[FILT2] = y2
+
+    if s[S_WARM] > 0.0:
+        s[S_WARM] -= 1.0
+        s[S_STATUS] = 0.0
+        return y1, y2, int(s[S_DIAG]), 0
+    s[S_STATUS] = 1.0
+    if s[S_DIAG] != 0.0:
+        return y1, y2, int(s[S_DIAG]), 1
+
+    c1 = abs(y1) > t1
+    c2 = abs(y2) > t2
+    if s[S_PENDING] == 0.0:
+        if c1 or c2:
+            s[S_PENDING] = 1.0
+            s[S_WAITED] = 0.0
+            s[S_SEEN1] = 1.0 if c1 else 0.0
+            s[S_SEEN2] = 1.0 if c2 else 0.0
+    else:
+        s[S_WAITED] += 1.0
+        if c1:
+            s[S_SEEN1] = 1.0
+        if c2:
+            s[S_SEEN2] = 1.0
+    if s[S_PENDING] != 0.0:
+        if s[S_SEEN1] != 0.0 and s[S_SEEN2] != 0.0:
+            s[S_DIAG] = 1.0
+        elif s[S_WAITED] >= c[C_WINDOW]:
+            s[S_DIAG] = 3.0 if s[S_SEEN1] != 0.0 else 2.0
+    return y1, y2, int(s[S_DIAG]), 1
+
+
+@njit(cache=True, nogil=True)
+def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status):
     for n in range(i.shape[0]):
-        y1, y2, dg, st = _kernel(obs, thr, par, ipar, x, z, i[n], r[n], d[n], v[n], hw[n])
+        y1, y2, dg, st = _kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
         out_f[n, 0] = y1
         out_f[n, 1] = y2
-        out_raw[n, 0] = x[RAW1]
-        out_raw[n, 1] = x[RAW2]
-        out_thr[n, 0] = x[THR1]
-        out_thr[n, 1] = x[THR2]
-        out_exc[n] = x[EXC]
+        out_raw[n, 0] = s[RAW1]
+        out_raw[n, 1] = s[RAW2]
+        out_thr[n, 0] = s[THR1]
+        out_thr[n, 1] = s[THR2]
+        out_exc[n] = s[EXC]
         out_diag[n] = dg
         out_status[n] = st
 
@@ -345,10 +343,8 @@ def step(
     flags `SUSPENDED`; in both cases no diagnosis is drawn and the observers are
     re-initialised from the next valid sample.
     """
-    obs, thr, par, ipar = cal.arrays
     y1, y2, dg, st = _kernel(
-        obs, thr, par, ipar, state.x, state.z, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s,
-        handwheel_angle_rad,
+        cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad
     )
     return y1, y2, _DIAGNOSES[dg], _STATUSES[st]
 
@@ -387,6 +383,6 @@ def run(
     trace = Trace(
         np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n), np.empty(n, np.int64), np.empty(n, np.int64)
     )
-    _run(*cal.arrays, state.x, state.z, *arrs, trace.rho_f_rad, trace.rho_raw_rad, trace.threshold_rad,
+    _run(cal.buffer, state.s, *arrs, trace.rho_f_rad, trace.rho_raw_rad, trace.threshold_rad,
          trace.excitation_rad, trace.diagnosis, trace.status)
     return trace

@@ -25,14 +25,16 @@ from sbw_can.maneuvers import NO_FAULT_SET
 from sbw_can.params import load_settings, load_vehicle
 from sbw_can.simulate import Scenario, run_scenario
 
-THRESHOLD_SPEEDS_M_S = (3.0, 4.5, 6.5, 10.0, 15.0, 20.0, 30.0, 40.0)
+# Breakpoints sit inside the calibrated 3-40 m/s so that speed noise does not suspend the
+# core during the runs; the schedule is held constant beyond the end points.
+THRESHOLD_SPEEDS_M_S = (3.5, 4.5, 6.5, 10.0, 15.0, 20.0, 30.0, 39.0)
 MARGIN = 1.25  # thresholds = MARGIN x worst fault-free peak of the calibration runs
 CAL_SEEDS = range(0, 20)  # seeds that set thresholds
 VAL_SEEDS = range(1000, 1020)  # seeds that validate them (never used to set them)
 SLALOM_PERIOD_S = 2.5  # the default (paper) slalom, 0.4 Hz
 
 
-def _pool_map(fn: Callable, items: Sequence, workers: int | None = None) -> list:
+def pool_map(fn: Callable, items: Sequence, workers: int | None = None) -> list:
     """Map over a pool of forked workers; the parent first designs the calibrations and
     loads the compiled kernels, so the children inherit them instead of redoing it."""
     for choice in {item[0] for item in items}:
@@ -78,6 +80,8 @@ def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple[np.ndarray, np.ndar
     choice, sc = args
     tr = run_scenario(sc, calibration_for(choice)).trace
     act = tr.status == fm.Status.ACTIVE
+    if not act.any():
+        raise ValueError(f"no active step in {sc}: speed outside the calibrated range?")
     f = np.abs(tr.rho_f_rad[act])
     e = tr.excitation_rad[act]
     peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
@@ -100,7 +104,7 @@ def no_fault_stats(
         for m in maneuvers
         for s in seeds
     ]
-    out = _pool_map(_stats_job, jobs)
+    out = pool_map(_stats_job, jobs)
     shape = (len(speeds), len(maneuvers), len(seeds))
     peak = np.array([o[0] for o in out]).reshape(*shape, 4)
     bound = np.array([o[1] for o in out]).reshape(*shape, 2, GAIN_GRID.size)
@@ -148,17 +152,25 @@ def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:
     )
 
 
-def onset_for(seed_index: int, n_seeds: int, fault: str, base_s: float = 5.0) -> float:
-    """Onset varied over one slalom period; for the multiplicative motor fault only
-    over the parts of the period where the command (and so the current) is large."""
-    u = (seed_index + 0.5) / n_seeds
-    if fault == "motor-constant-drop":
-        # |sin| >= 0.7 on [0.247, 0.753] of each half period.
-        half = SLALOM_PERIOD_S / 2
-        k = seed_index % 2
-        frac = 0.247 + 0.506 * ((seed_index // 2 + 0.5) / math.ceil(n_seeds / 2))
-        return base_s + k * half + frac * half
-    return base_s + u * SLALOM_PERIOD_S
+def onset_for(seed_index: int, n_seeds: int, base_s: float = 5.0) -> float:
+    """Onset phase varied evenly over one period of the (paper's) slalom."""
+    return base_s + (seed_index + 0.5) / n_seeds * SLALOM_PERIOD_S
+
+
+def current_flowing_onset(sc: Scenario, choice: DesignChoice, seed_index: int, n_seeds: int,
+                          level: float = 0.7) -> float:
+    """An onset at which the motor current is at least `level` of its peak over the period.
+
+    A drop of the motor constant is a multiplicative fault: with no current it has no
+    effect to detect. The same seed's fault-free run is the run before the onset, so
+    its current says where the current flows; onsets are spread over those instants.
+    """
+    pre = run_scenario(replace(sc, fault="none"), calibration_for(choice)).meas
+    t = pre.t_s
+    win = (t >= sc.onset_s) & (t < sc.onset_s + SLALOM_PERIOD_S)
+    i = np.abs(pre.true_current_A[win])
+    times = t[win][i >= level * i.max()]
+    return float(times[int((seed_index + 0.5) / n_seeds * times.size)])
 
 
 @dataclass(frozen=True)
@@ -175,8 +187,12 @@ class FaultRun:
     peak_rho2_after_deg: float
 
 
-def _fault_job(args: tuple[DesignChoice, Scenario]) -> FaultRun:
-    choice, sc = args
+def _fault_job(args: tuple[DesignChoice, Scenario, int, int]) -> FaultRun:
+    choice, sc, j, n = args
+    if sc.fault == "motor-constant-drop":
+        sc = replace(sc, onset_s=current_flowing_onset(sc, choice, j, n))
+    else:
+        sc = replace(sc, onset_s=onset_for(j, n, sc.onset_s))
     s = run_scenario(sc, calibration_for(choice)).summary()
     return FaultRun(sc.fault, sc.magnitude_value, sc.speed_m_s, sc.seed, sc.onset_s, s["diagnosis"],
                     s["detection_delay_s"], s["false_alarm"], s["peak_rho1_after"], s["peak_rho2_after"])
@@ -191,13 +207,14 @@ def fault_runs(
     maneuver: str = "slalom",
     duration_s: float = 8.0,
 ) -> list[FaultRun]:
+    """Fault runs at each speed and seed; the onset phase varies with the seed's index."""
     jobs = [
         (choice, Scenario(fault=fault, magnitude=magnitude, speed_m_s=v, seed=s, maneuver=maneuver,
-                          duration_s=duration_s, onset_s=onset_for(j, len(seeds), fault)))
+                          duration_s=duration_s), j, len(seeds))
         for v in speeds
         for j, s in enumerate(seeds)
     ]
-    return _pool_map(_fault_job, jobs)
+    return pool_map(_fault_job, jobs)
 
 
 EXPECTED = {
