@@ -4,8 +4,8 @@ Calibration constants in, one fixed step out; no I/O and no allocation per step.
 Per step, at sample k with measured motor current i, yaw rate r, steer angle delta
 and speed V:
 
-1. select the speed-scheduled calibration row nearest to V on a logarithmic grid
-   (A(V) of eq. (4) depends on 1/V and 1/V^2);
+1. interpolate the speed-scheduled calibration between the two rows around V on a
+   logarithmic grid (A(V) of eq. (4) depends on 1/V and 1/V^2);
 2. form the residuals of the two observers of eq. (5),
    rho_j[k] = delta_hat_j[k|k-1] - delta[k]  (rad);
 3. advance each observer by its zero-order-hold discretisation,
@@ -93,6 +93,26 @@ class Calibration:
     ratio2: float = 1e4
     variant: str = ""
 
+    def __post_init__(self) -> None:
+        n = self.n_grid
+        problems = []
+        if not (self.T_s_s > 0 and n >= 2 and 0 < self.v_min_m_s < self.v_max_m_s):
+            problems.append("need T_s > 0, n_grid >= 2 and 0 < v_min < v_max")
+        for name in ("obs1", "obs2"):
+            rows = getattr(self, name)
+            if len(rows) != n or any(len(row) != N_ROW for row in rows):
+                problems.append(f"observer tables: {name} must hold {n} rows of {N_ROW}")
+        for name in ("threshold1_rad", "threshold2_rad", "threshold_gain1", "threshold_gain2"):
+            values = getattr(self, name)
+            if len(values) != n and not (name.startswith("threshold_gain") and not values):
+                problems.append(f"threshold tables: {name} must hold {n} values")
+        if len(self.filter_ba) != 5:
+            problems.append("filter_ba must hold b0, b1, b2, a1, a2")
+        if self.isolation_window_steps < 0 or self.warmup_steps < 0 or self.handwheel_ratio <= 0:
+            problems.append("isolation window and warm-up must be >= 0 steps, handwheel ratio > 0")
+        if problems:
+            raise ValueError("calibration: " + "; ".join(problems))
+
     def speed_grid_m_s(self) -> tuple[float, ...]:
         """Speeds of the calibration rows: logarithmic from v_min to v_max."""
         n = self.n_grid
@@ -103,17 +123,13 @@ class Calibration:
     def buffer(self) -> np.ndarray:
         """The calibration as one read-only float64 vector for the kernel (built once)."""
         n = self.n_grid
-        if n < 2 or not (0 < self.v_min_m_s < self.v_max_m_s):
-            raise ValueError("calibration: need n_grid >= 2 and 0 < v_min < v_max")
         obs = np.array([self.obs1, self.obs2], dtype=np.float64)
-        if obs.shape != (2, n, N_ROW):
-            raise ValueError(f"observer tables have shape {obs.shape}, expected (2, {n}, {N_ROW})")
         zeros = (0.0,) * n
         tables = (self.threshold1_rad, self.threshold2_rad, self.threshold_gain1 or zeros,
                   self.threshold_gain2 or zeros)
         thr = np.array(tables, dtype=np.float64)
-        if thr.shape != (4, n):
-            raise ValueError(f"threshold tables have shape {thr.shape}, expected (4, {n})")
+        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(thr))):
+            raise ValueError("calibration: tables hold non-finite values")
         head = np.zeros(C_OBS)
         head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
         head[C_LOGV0] = math.log(self.v_min_m_s)
@@ -182,18 +198,26 @@ def reset(state: State) -> None:
 
 
 @njit(cache=True, nogil=True)
-def _observer(c, o_row, s, o, i, r):
-    """Advance the observer in s[o:o+4] by one step with the row at c[o_row:] (eq. (5), ZOH)."""
+def _observer(c, row, w, s, o, i, r):
+    """Advance the observer in s[o:o+4] by one step (eq. (5), ZOH), with its matrices
+    interpolated linearly (weight w, in log speed) between the rows at c[row:] and
+    c[row + N_ROW:]: A(V) varies smoothly, and nearest-row selection would leave a
+    speed error of up to half a grid step in the model."""
     x0 = s[o]
     x1 = s[o + 1]
     x2 = s[o + 2]
     x3 = s[o + 3]
     for q in range(N_STATE):
-        p = o_row + N_STATE * q
-        s[o + q] = (
-            c[p] * x0 + c[p + 1] * x1 + c[p + 2] * x2 + c[p + 3] * x3
-            + c[o_row + 16 + q] * i + c[o_row + 20 + q] * r
-        )
+        acc = 0.0
+        p = row + N_STATE * q
+        for m, xm in ((0, x0), (1, x1), (2, x2), (3, x3)):
+            a = c[p + m]
+            acc += (a + w * (c[p + m + N_ROW] - a)) * xm
+        g = c[row + 16 + q]
+        acc += (g + w * (c[row + 16 + q + N_ROW] - g)) * i
+        g = c[row + 20 + q]
+        acc += (g + w * (c[row + 20 + q + N_ROW] - g)) * r
+        s[o + q] = acc
 
 
 @njit(cache=True, nogil=True)
@@ -245,16 +269,17 @@ def _kernel(c, s, i, r, d, v, hw):
         s[S_PENDING] = 0.0
 
     n = int(c[C_NGRID])
-    k = int((math.log(v) - c[C_LOGV0]) * c[C_INVDLOG] + 0.5)
-    if k < 0:
-        k = 0
-    elif k > n - 1:
-        k = n - 1
+    pos = (math.log(v) - c[C_LOGV0]) * c[C_INVDLOG]  # position on the grid, 0 .. n-1
+    k0 = int(pos)
+    if k0 > n - 2:
+        k0 = n - 2
+    w = pos - k0
+    k = k0 + 1 if w >= 0.5 else k0  # nearest row, for the thresholds
 
     rho1 = s[X1 + 2] - d
     rho2 = s[X2 + 2] - d
-    _observer(c, C_OBS + k * N_ROW, s, X1, i, r)
-    _observer(c, C_OBS + (n + k) * N_ROW, s, X2, i, r)
+    _observer(c, C_OBS + k0 * N_ROW, w, s, X1, i, r)
+    _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, i, r)
     y1 = _biquad(c, s, W1, rho1)
     y2 = _biquad(c, s, W2, rho2)
     # Excitation: decaying peak of the filtered driver command; unknown -> the cap.

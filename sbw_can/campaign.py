@@ -185,6 +185,8 @@ class FaultRun:
     false_alarm: bool
     peak_rho1_after_deg: float
     peak_rho2_after_deg: float
+    rho1_crossed: bool
+    rho2_crossed: bool
 
 
 def _fault_job(args: tuple[DesignChoice, Scenario, int, int]) -> FaultRun:
@@ -195,7 +197,8 @@ def _fault_job(args: tuple[DesignChoice, Scenario, int, int]) -> FaultRun:
         sc = replace(sc, onset_s=onset_for(j, n, sc.onset_s))
     s = run_scenario(sc, calibration_for(choice)).summary()
     return FaultRun(sc.fault, sc.magnitude_value, sc.speed_m_s, sc.seed, sc.onset_s, s["diagnosis"],
-                    s["detection_delay_s"], s["false_alarm"], s["peak_rho1_after"], s["peak_rho2_after"])
+                    s["detection_delay_s"], s["false_alarm"], s["peak_rho1_after"], s["peak_rho2_after"],
+                    s["rho1_crossed_after"], s["rho2_crossed_after"])
 
 
 def fault_runs(

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.simulate import Result, threshold_at
+from sbw_can.simulate import Result, grid_index
 
 
 def plot_result(res: Result, path: Path) -> None:
@@ -46,7 +46,8 @@ def plot_result(res: Result, path: Path) -> None:
             ax.axvline(t[flagged[0]], color="tab:green", lw=0.8, label=fm.Diagnosis(int(tr.diagnosis[-1])).name)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
-    thr1, thr2 = threshold_at(res.cal, sc.speed_m_s)
+    k = grid_index(res.cal, sc.speed_m_s)
+    thr1, thr2 = res.cal.threshold1_rad[k], res.cal.threshold2_rad[k]
     axes[2].set_xlabel(f"time (s); fixed part of the thresholds {math.degrees(thr1):.3f} / {math.degrees(thr2):.3f} deg")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -69,11 +69,10 @@ def run_scenario(
     return Result(sc, meas, trace, cal)
 
 
-def threshold_at(cal: fm.Calibration, speed_m_s: float) -> tuple[float, float]:
-    """The filtered thresholds (rad) the core applies at `speed_m_s` (nearest grid row)."""
+def grid_index(cal: fm.Calibration, speed_m_s: float) -> int:
+    """Row of the calibration grid nearest to `speed_m_s` (in log speed, as the core picks it)."""
     grid = np.asarray(cal.speed_grid_m_s())
-    k = int(np.argmin(np.abs(np.log(grid) - math.log(speed_m_s))))
-    return cal.threshold1_rad[k], cal.threshold2_rad[k]
+    return int(np.argmin(np.abs(np.log(grid) - math.log(speed_m_s))))
 
 
 def _peak(x: np.ndarray) -> float:
@@ -89,7 +88,8 @@ def summarise(res: Result) -> dict:
     after = active & (t >= onset)
     flagged = np.flatnonzero(tr.diagnosis != fm.Diagnosis.NONE)
     det = float(t[flagged[0]]) if flagged.size else None
-    thr1, thr2 = threshold_at(res.cal, sc.speed_m_s)
+    k = grid_index(res.cal, sc.speed_m_s)
+    thr1, thr2 = res.cal.threshold1_rad[k], res.cal.threshold2_rad[k]
     deg = math.degrees
     return {
         "fault": sc.fault,
@@ -108,14 +108,19 @@ def summarise(res: Result) -> dict:
         "false_alarm": bool(det is not None and det < onset),
         "threshold1": deg(thr1),
         "threshold2": deg(thr2),
+        "threshold_gain1": res.cal.threshold_gain1[k] if res.cal.threshold_gain1 else 0.0,
+        "threshold_gain2": res.cal.threshold_gain2[k] if res.cal.threshold_gain2 else 0.0,
         "peak_rho1_before": deg(_peak(tr.rho_f_rad[before, 0])),
         "peak_rho2_before": deg(_peak(tr.rho_f_rad[before, 1])),
         "peak_rho1_after": deg(_peak(tr.rho_f_rad[after, 0])),
         "peak_rho2_after": deg(_peak(tr.rho_f_rad[after, 1])),
         "peak_raw_rho1_before": deg(_peak(tr.rho_raw_rad[before, 0])),
         "peak_raw_rho2_before": deg(_peak(tr.rho_raw_rad[before, 1])),
+        "rho1_crossed_after": bool(np.any(np.abs(tr.rho_f_rad[after, 0]) > tr.threshold_rad[after, 0])),
+        "rho2_crossed_after": bool(np.any(np.abs(tr.rho_f_rad[after, 1]) > tr.threshold_rad[after, 1])),
         "peak_lat_accel_m_s2": _peak(res.meas.lat_accel_m_s2),
-        "units": "residuals and thresholds in deg (filtered unless raw), times in s",
+        "units": "residuals and thresholds in deg (filtered unless raw), times in s; "
+        "threshold = threshold + threshold_gain x E (E the filtered driver command, deg)",
     }
 
 

@@ -57,13 +57,15 @@ def main() -> None:
                 if r.diagnosis != expected:
                     other[r.diagnosis] = other.get(r.diagnosis, 0) + 1
             worst = max(delays) if delays else None
+            rho1_crossed = sum(r.rho1_crossed for r in mine)
             report["faults"].setdefault(fault, {})[str(v)] = {
                 "correct": len(good), "in_time": len(timely), "runs": len(mine),
-                "worst_delay_s": worst, "other": other,
+                "worst_delay_s": worst, "other": other, "rho1_crossed": rho1_crossed,
             }
             wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
             print(f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
-                  f" {wd:>12s}  {other or ''}")
+                  f" {wd:>12s}  {other or ''}"
+                  + (f"  (rho1 crossed in {rho1_crossed})" if fault == "yaw-rate-bias" else ""))
     jobs = [(choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=60.0, seed=s))
             for v in SPEEDS for m in NO_FAULT_SET for s in seeds]
     alarms = pool_map(_false_alarm_job, jobs)
