@@ -125,8 +125,12 @@ class Calibration:
         n = self.n_grid
         obs = np.array([self.obs1, self.obs2], dtype=np.float64)
         zeros = (0.0,) * n
-        tables = (self.threshold1_rad, self.threshold2_rad, self.threshold_gain1 or zeros,
-                  self.threshold_gain2 or zeros)
+        tables = (
+            self.threshold1_rad,
+            self.threshold2_rad,
+            self.threshold_gain1 or zeros,
+            self.threshold_gain2 or zeros,
+        )
         thr = np.array(tables, dtype=np.float64)
         if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(thr))):
             raise ValueError("calibration: tables hold non-finite values")
@@ -146,8 +150,24 @@ class Calibration:
 
 
 # Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
-(C_VMIN, C_VMAX, C_LOGV0, C_INVDLOG, C_B0, C_B1, C_B2, C_A1, C_A2, C_INV_RS, C_DECAY, C_CAP,
- C_NGRID, C_WINDOW, C_WARMUP, C_THR) = range(16)
+(
+    C_VMIN,
+    C_VMAX,
+    C_LOGV0,
+    C_INVDLOG,
+    C_B0,
+    C_B1,
+    C_B2,
+    C_A1,
+    C_A2,
+    C_INV_RS,
+    C_DECAY,
+    C_CAP,
+    C_NGRID,
+    C_WINDOW,
+    C_WARMUP,
+    C_THR,
+) = range(16)
 C_OBS = 16
 
 # Layout of the state buffer: continuous states, then the integer logic (held as floats,
@@ -406,8 +426,22 @@ def run(
     if any(a.shape != (n,) for a in arrs):
         raise ValueError("inputs must be one-dimensional and of equal length")
     trace = Trace(
-        np.zeros((n, 2)), np.zeros((n, 2)), np.zeros((n, 2)), np.zeros(n), np.empty(n, np.int64), np.empty(n, np.int64)
+        np.zeros((n, 2)),
+        np.zeros((n, 2)),
+        np.zeros((n, 2)),
+        np.zeros(n),
+        np.empty(n, np.int64),
+        np.empty(n, np.int64),
     )
-    _run(cal.buffer, state.s, *arrs, trace.rho_f_rad, trace.rho_raw_rad, trace.threshold_rad,
-         trace.excitation_rad, trace.diagnosis, trace.status)
+    _run(
+        cal.buffer,
+        state.s,
+        *arrs,
+        trace.rho_f_rad,
+        trace.rho_raw_rad,
+        trace.threshold_rad,
+        trace.excitation_rad,
+        trace.diagnosis,
+        trace.status,
+    )
     return trace

@@ -109,8 +109,14 @@ def no_fault_stats(
     peak = np.array([o[0] for o in out]).reshape(*shape, 4)
     bound = np.array([o[1] for o in out]).reshape(*shape, 2, GAIN_GRID.size)
     mean_e = np.array([o[2] for o in out]).reshape(shape)
-    return NoFaultStats(speeds, maneuvers, peak.max(axis=(1, 2)), bound.max(axis=(1, 2)),
-                        mean_e.mean(axis=(1, 2)), peak.max(axis=2))
+    return NoFaultStats(
+        speeds,
+        maneuvers,
+        peak.max(axis=(1, 2)),
+        bound.max(axis=(1, 2)),
+        mean_e.mean(axis=(1, 2)),
+        peak.max(axis=2),
+    )
 
 
 @dataclass(frozen=True)
@@ -157,8 +163,9 @@ def onset_for(seed_index: int, n_seeds: int, base_s: float = 5.0) -> float:
     return base_s + (seed_index + 0.5) / n_seeds * SLALOM_PERIOD_S
 
 
-def current_flowing_onset(sc: Scenario, choice: DesignChoice, seed_index: int, n_seeds: int,
-                          level: float = 0.7) -> float:
+def current_flowing_onset(
+    sc: Scenario, choice: DesignChoice, seed_index: int, n_seeds: int, level: float = 0.7
+) -> float:
     """An onset at which the motor current is at least `level` of its peak over the period.
 
     A drop of the motor constant is a multiplicative fault: with no current it has no
@@ -196,9 +203,20 @@ def _fault_job(args: tuple[DesignChoice, Scenario, int, int]) -> FaultRun:
     else:
         sc = replace(sc, onset_s=onset_for(j, n, sc.onset_s))
     s = run_scenario(sc, calibration_for(choice)).summary()
-    return FaultRun(sc.fault, sc.magnitude_value, sc.speed_m_s, sc.seed, sc.onset_s, s["diagnosis"],
-                    s["detection_delay_s"], s["false_alarm"], s["peak_rho1_after"], s["peak_rho2_after"],
-                    s["rho1_crossed_after"], s["rho2_crossed_after"])
+    return FaultRun(
+        sc.fault,
+        sc.magnitude_value,
+        sc.speed_m_s,
+        sc.seed,
+        sc.onset_s,
+        s["diagnosis"],
+        s["detection_delay_s"],
+        s["false_alarm"],
+        s["peak_rho1_after"],
+        s["peak_rho2_after"],
+        s["rho1_crossed_after"],
+        s["rho2_crossed_after"],
+    )
 
 
 def fault_runs(
@@ -212,8 +230,19 @@ def fault_runs(
 ) -> list[FaultRun]:
     """Fault runs at each speed and seed; the onset phase varies with the seed's index."""
     jobs = [
-        (choice, Scenario(fault=fault, magnitude=magnitude, speed_m_s=v, seed=s, maneuver=maneuver,
-                          duration_s=duration_s), j, len(seeds))
+        (
+            choice,
+            Scenario(
+                fault=fault,
+                magnitude=magnitude,
+                speed_m_s=v,
+                seed=s,
+                maneuver=maneuver,
+                duration_s=duration_s,
+            ),
+            j,
+            len(seeds),
+        )
         for v in speeds
         for j, s in enumerate(seeds)
     ]
@@ -234,7 +263,10 @@ def success(runs: Iterable[FaultRun], deadline_s: float = math.inf) -> tuple[int
     ok = sum(
         1
         for r in runs
-        if r.diagnosis == EXPECTED[r.fault] and not r.false_alarm and r.delay_s is not None and r.delay_s <= deadline_s
+        if r.diagnosis == EXPECTED[r.fault]
+        and not r.false_alarm
+        and r.delay_s is not None
+        and r.delay_s <= deadline_s
     )
     return ok, len(runs)
 
@@ -244,20 +276,42 @@ def smallest_detectable(
     fault: str,
     speed_m_s: float,
     seeds: Sequence[int] = tuple(range(1000, 1010)),
-    lo: float = 0.0,
     hi: float | None = None,
-    iterations: int = 8,
+    iterations: int = 6,
 ) -> float:
-    """Bisect the smallest magnitude isolated correctly in every seed (fault's unit)."""
-    hi = hi or {"steer-angle-bias": 4.0, "yaw-rate-bias": 12.0, "current-sensor-bias": 20.0,
-                "motor-constant-drop": 1.0}[fault]
-    if success(fault_runs(choice, fault, [speed_m_s], seeds, hi))[0] < len(seeds):
+    """Smallest magnitude isolated correctly in every seed (fault's unit), inf if none.
+
+    Not a plain bisection: isolation is not monotonic in the magnitude (a large current
+    fault leaks into rho2 and reads as a steer-angle fault), so magnitudes are scanned
+    upwards in steps of 25 % to the first that works, then bisected below it.
+    """
+    hi = (
+        hi
+        or {
+            "steer-angle-bias": 4.0,
+            "yaw-rate-bias": 12.0,
+            "current-sensor-bias": 20.0,
+            "motor-constant-drop": 0.9,
+        }[fault]
+    )
+
+    def works(m: float) -> bool:
+        ok, n = success(fault_runs(choice, fault, [speed_m_s], seeds, m))
+        return ok == n
+
+    scan = [hi * 1.25**-k for k in range(20, -1, -1)]
+    below = 0.0
+    for m in scan:
+        if works(m):
+            lo, up = below, m
+            break
+        below = m
+    else:
         return math.inf
     for _ in range(iterations):
-        mid = 0.5 * (lo + hi)
-        ok, n = success(fault_runs(choice, fault, [speed_m_s], seeds, mid))
-        lo, hi = (lo, mid) if ok == n else (mid, hi)
-    return hi
+        mid = 0.5 * (lo + up)
+        lo, up = (lo, mid) if works(mid) else (mid, up)
+    return up
 
 
 def shipped_choice(variant: str | None = None) -> DesignChoice:

@@ -39,8 +39,12 @@ def _finite(text: str) -> float:
 def _add_simulate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="offline simulation: truth plant + driver -> diagnostic core")
     p.add_argument("--fault", choices=plant.FAULTS, default="none")
-    p.add_argument("--magnitude", type=_finite, default=None,
-                   help="deg, deg/s, A, or fraction of k_m lost; default the paper's 1 deg, 2.8 deg/s, 5 A, 0.5")
+    p.add_argument(
+        "--magnitude",
+        type=_finite,
+        default=None,
+        help="deg, deg/s, A, or fraction of k_m lost; default the paper's 1 deg, 2.8 deg/s, 5 A, 0.5",
+    )
     p.add_argument("--onset", type=_finite, default=5.0, help="fault onset, s (default 5, as the paper)")
     p.add_argument("--speed", type=_positive(float), default=6.5, help="vehicle speed, m/s (default 6.5)")
     p.add_argument("--maneuver", choices=MANEUVERS, default="slalom", help="default: the paper's slalom")
@@ -56,8 +60,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from sbw_can.design import default_calibration
     from sbw_can.simulate import Scenario, run_scenario
 
-    sc = Scenario(fault=args.fault, magnitude=args.magnitude, onset_s=args.onset, speed_m_s=args.speed,
-                  maneuver=args.maneuver, duration_s=args.duration, seed=args.seed, mismatch=args.mismatch)
+    sc = Scenario(
+        fault=args.fault,
+        magnitude=args.magnitude,
+        onset_s=args.onset,
+        speed_m_s=args.speed,
+        maneuver=args.maneuver,
+        duration_s=args.duration,
+        seed=args.seed,
+        mismatch=args.mismatch,
+    )
     res = run_scenario(sc, default_calibration(args.variant))
     summary = res.summary()
     if args.plot:
@@ -78,8 +90,9 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speed", type=_positive(float), default=6.5)
     p.add_argument("--variant", default=None)
     p.add_argument("--sweep", action="store_true", help="sweep observer 2's noise ratio (takes minutes)")
-    p.add_argument("--ratios", type=_positive(float), nargs="+",
-                   default=[1e4, 1e5, 1e6, 3e6, 1e7, 3e7, 1e8, 3e8])
+    p.add_argument(
+        "--ratios", type=_positive(float), nargs="+", default=[1e4, 1e5, 1e6, 3e6, 1e7, 3e7, 1e8, 3e8]
+    )
     p.add_argument("--speeds", type=_positive(float), nargs="+", default=[6.5, 15.0, 30.0])
     p.add_argument("--seeds", type=_positive(int), default=10)
     p.add_argument("--plot", type=Path, default=None, metavar="FILE.png")
@@ -104,7 +117,10 @@ def _cmd_design(args: argparse.Namespace) -> int:
         return 0
     A, B = design.A_matrix(p, args.speed), design.B_matrix(p)
     np.set_printoptions(precision=4, suppress=False, linewidth=120)
-    print(f"variant {choice.variant}: ratios {choice.ratio1:g} / {choice.ratio2:g} A^2/(rad/s)^2, T_s {choice.T_s_s} s")
+    print(
+        f"variant {choice.variant}: ratios {choice.ratio1:g} / {choice.ratio2:g} A^2/(rad/s)^2,"
+        f" T_s {choice.T_s_s} s"
+    )
     print(f"A({args.speed} m/s), eq. (4):\n{A}\nB: {B.ravel()}")
     print(f"open-loop eigenvalues (1/s): {np.sort_complex(np.linalg.eigvals(A))}")
     for j, ratio in enumerate((choice.ratio1, choice.ratio2), start=1):
@@ -116,7 +132,9 @@ def _cmd_design(args: argparse.Namespace) -> int:
 
 
 def _add_thresholds(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("thresholds", help="recompute thresholds from fault-free runs (takes a minute or more)")
+    p = sub.add_parser(
+        "thresholds", help="recompute thresholds from fault-free runs (takes a minute or more)"
+    )
     p.add_argument("--variant", default=None)
     p.add_argument("--seeds", type=_positive(int), default=20)
     p.add_argument("--duration", type=_positive(float), default=60.0)
@@ -127,7 +145,9 @@ def _cmd_thresholds(args: argparse.Namespace) -> int:
     from sbw_can.params import load_settings
     from sbw_can.thresholds import bundled_settings_path, format_table, recompute, write_section
 
-    choice, stats, fixed, adaptive = recompute(args.variant, seeds=range(args.seeds), duration_s=args.duration)
+    choice, stats, fixed, adaptive = recompute(
+        args.variant, seeds=range(args.seeds), duration_s=args.duration
+    )
     print(f"variant {choice.variant}, {args.seeds} seeds x {args.duration:g} s per speed and manoeuvre")
     print(format_table(stats, fixed, adaptive))
     if args.write:

@@ -158,7 +158,9 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
             L = kalman_L(A, B, ratio)
             Phi, Gi, Gr = discretise_observer(A, B, L, choice.T_s_s)
             rows[j].append(tuple(float(c) for c in (*Phi.ravel(), *Gi.ravel(), *Gr.ravel())))
-    thr1, thr2, g1, g2 = (tuple(float(t) for t in np.interp(grid, choice.threshold_speeds_m_s, s)) for s in sched)
+    thr1, thr2, g1, g2 = (
+        tuple(float(t) for t in np.interp(grid, choice.threshold_speeds_m_s, s)) for s in sched
+    )
     return Calibration(
         T_s_s=choice.T_s_s,
         v_min_m_s=p.v_min_m_s,

@@ -28,12 +28,34 @@ from numba import njit
 from sbw_can.params import G_M_S2, VehicleParams
 
 FAULTS = ("none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
-FAULT_UNITS = {"none": "", "steer-angle-bias": "deg", "yaw-rate-bias": "deg/s",
-               "current-sensor-bias": "A", "motor-constant-drop": "fraction of k_m lost"}
-DEFAULT_MAGNITUDE = {"none": 0.0, "steer-angle-bias": 1.0, "yaw-rate-bias": 2.8,
-                     "current-sensor-bias": 5.0, "motor-constant-drop": 0.5}
-MISMATCHED = ("m_kg", "a_m", "b_m", "Iz_kg_m2", "C_af_N_rad", "C_ar_N_rad", "t_p_m", "t_m_m",
-              "J_w_kg_m2", "b_w_N_m_s_rad", "eta", "k_m_N_m_A")
+FAULT_UNITS = {
+    "none": "",
+    "steer-angle-bias": "deg",
+    "yaw-rate-bias": "deg/s",
+    "current-sensor-bias": "A",
+    "motor-constant-drop": "fraction of k_m lost",
+}
+DEFAULT_MAGNITUDE = {
+    "none": 0.0,
+    "steer-angle-bias": 1.0,
+    "yaw-rate-bias": 2.8,
+    "current-sensor-bias": 5.0,
+    "motor-constant-drop": 0.5,
+}
+MISMATCHED = (
+    "m_kg",
+    "a_m",
+    "b_m",
+    "Iz_kg_m2",
+    "C_af_N_rad",
+    "C_ar_N_rad",
+    "t_p_m",
+    "t_m_m",
+    "J_w_kg_m2",
+    "b_w_N_m_s_rad",
+    "eta",
+    "k_m_N_m_A",
+)
 
 
 @dataclass(frozen=True)
@@ -72,9 +94,37 @@ class PlantExtras:
     ctrl_dt_s: float = 0.001
 
 
+DEFAULT_EXTRAS = PlantExtras()
+
 # Index of each truth parameter in the array handed to the compiled integrator.
-_P_NAMES = ("m", "a", "b", "Iz", "Caf", "Car", "tp", "tm", "Jw", "bw", "Kt", "V", "mu", "Fc", "eps",
-            "Kp", "Ki", "Kd", "J_ff", "b_ff", "Kt_nom", "i_lim", "dt", "onset", "fault", "mag")
+_P_NAMES = (
+    "m",
+    "a",
+    "b",
+    "Iz",
+    "Caf",
+    "Car",
+    "tp",
+    "tm",
+    "Jw",
+    "bw",
+    "Kt",
+    "V",
+    "mu",
+    "Fc",
+    "eps",
+    "Kp",
+    "Ki",
+    "Kd",
+    "J_ff",
+    "b_ff",
+    "Kt_nom",
+    "i_lim",
+    "dt",
+    "onset",
+    "fault",
+    "mag",
+)
 P = {n: k for k, n in enumerate(_P_NAMES)}
 
 
@@ -219,13 +269,15 @@ def simulate_plant(
     fault: str = "none",
     magnitude: float = 0.0,
     onset_s: float = math.inf,
-    extras: PlantExtras = PlantExtras(),
-    sensors: Sensors = Sensors(),
+    extras: PlantExtras | None = None,
+    sensors: Sensors | None = None,
 ) -> Measurements:
     """Integrate the truth plant under `cmd_road_rad` (road-wheel command at 1/ctrl_dt_s).
 
     The controller is tuned on the nominal parameters (it does not know the truth).
     """
+    extras = extras or DEFAULT_EXTRAS
+    sensors = sensors or Sensors()
     if fault not in FAULTS:
         raise ValueError(f"unknown fault {fault!r}; one of {FAULTS}")
     dt = extras.ctrl_dt_s
@@ -246,13 +298,32 @@ def simulate_plant(
         "motor-constant-drop": magnitude,
     }[fault]
     values = {
-        "m": truth.m_kg, "a": truth.a_m, "b": truth.b_m, "Iz": truth.Iz_kg_m2,
-        "Caf": truth.C_af_N_rad, "Car": truth.C_ar_N_rad, "tp": truth.t_p_m, "tm": truth.t_m_m,
-        "Jw": truth.J_w_kg_m2, "bw": truth.b_w_N_m_s_rad, "Kt": truth.torque_per_amp_N_m_A,
-        "V": V_m_s, "mu": extras.mu, "Fc": extras.coulomb_N_m, "eps": extras.coulomb_eps_rad_s,
-        "Kp": Kp, "Ki": Kp * w / 5.0, "Kd": max(2.0 * z * w * J - bw, 0.0), "J_ff": J, "b_ff": bw,
-        "Kt_nom": nominal.torque_per_amp_N_m_A, "i_lim": extras.current_limit_A, "dt": dt,
-        "onset": onset_s, "fault": float(fault_code), "mag": mag_si,
+        "m": truth.m_kg,
+        "a": truth.a_m,
+        "b": truth.b_m,
+        "Iz": truth.Iz_kg_m2,
+        "Caf": truth.C_af_N_rad,
+        "Car": truth.C_ar_N_rad,
+        "tp": truth.t_p_m,
+        "tm": truth.t_m_m,
+        "Jw": truth.J_w_kg_m2,
+        "bw": truth.b_w_N_m_s_rad,
+        "Kt": truth.torque_per_amp_N_m_A,
+        "V": V_m_s,
+        "mu": extras.mu,
+        "Fc": extras.coulomb_N_m,
+        "eps": extras.coulomb_eps_rad_s,
+        "Kp": Kp,
+        "Ki": Kp * w / 5.0,
+        "Kd": max(2.0 * z * w * J - bw, 0.0),
+        "J_ff": J,
+        "b_ff": bw,
+        "Kt_nom": nominal.torque_per_amp_N_m_A,
+        "i_lim": extras.current_limit_A,
+        "dt": dt,
+        "onset": onset_s,
+        "fault": float(fault_code),
+        "mag": mag_si,
     }
     p = np.array([values[name] for name in _P_NAMES], dtype=np.float64)
     steer_noise_ctrl = rng.normal(0.0, math.radians(sensors.steer_noise_deg), n_ctrl)
@@ -260,8 +331,17 @@ def simulate_plant(
     i_log = np.zeros(n)
     ay_log = np.zeros(n)
     steer_log = np.zeros(n)
-    _integrate(p, np.ascontiguousarray(cmd_road_rad, dtype=np.float64), steer_noise_ctrl,
-               np.zeros(4), n_sub, x_log, i_log, ay_log, steer_log)
+    _integrate(
+        p,
+        np.ascontiguousarray(cmd_road_rad, dtype=np.float64),
+        steer_noise_ctrl,
+        np.zeros(4),
+        n_sub,
+        x_log,
+        i_log,
+        ay_log,
+        steer_log,
+    )
 
     t = np.arange(n) * T_s
     after = t >= onset_s
@@ -286,9 +366,12 @@ def simulate_plant(
         speed_m_s=_sample_hold(spd_q, T_s, sensors.speed_cycle_s),
         lat_accel_m_s2=_sample_hold(ay_log, T_s, sensors.yaw_cycle_s),
         handwheel_rad=_sample_hold(
-            np.radians(_quantise(np.degrees(cmd_road_rad[::n_sub][:n] * nominal.r_s), sensors.handwheel_lsb_deg)),
-            T_s, sensors.driver_cycle_s),
+            np.radians(
+                _quantise(np.degrees(cmd_road_rad[::n_sub][:n] * nominal.r_s), sensors.handwheel_lsb_deg)
+            ),
+            T_s,
+            sensors.driver_cycle_s,
+        ),
         true_state=x_log,
         true_current_A=i_log,
     )
-

@@ -28,7 +28,9 @@ def plot_result(res: Result, path: Path) -> None:
     names = ("rho1 (trusts current)", "rho2 (trusts yaw rate)")
     for j, colour in enumerate(("tab:blue", "tab:orange")):
         axes[0].plot(t, deg(tr.rho_raw_rad[:, j]), color=colour, lw=0.9, label=names[j])
-        axes[j + 1].plot(t[active], deg(tr.rho_f_rad[active, j]), color=colour, lw=0.9, label=f"filtered {names[j]}")
+        axes[j + 1].plot(
+            t[active], deg(tr.rho_f_rad[active, j]), color=colour, lw=0.9, label=f"filtered {names[j]}"
+        )
         thr = deg(tr.threshold_rad[:, j])
         axes[j + 1].plot(t[active], thr[active], "k:", lw=1.0, label="threshold")
         axes[j + 1].plot(t[active], -thr[active], "k:", lw=1.0)
@@ -43,12 +45,16 @@ def plot_result(res: Result, path: Path) -> None:
         if sc.fault != "none":
             ax.axvline(sc.onset_s, color="tab:red", lw=0.8, ls="--", label="onset")
         if flagged.size:
-            ax.axvline(t[flagged[0]], color="tab:green", lw=0.8, label=fm.Diagnosis(int(tr.diagnosis[-1])).name)
+            ax.axvline(
+                t[flagged[0]], color="tab:green", lw=0.8, label=fm.Diagnosis(int(tr.diagnosis[-1])).name
+            )
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)
     k = grid_index(res.cal, sc.speed_m_s)
     thr1, thr2 = res.cal.threshold1_rad[k], res.cal.threshold2_rad[k]
-    axes[2].set_xlabel(f"time (s); fixed part of the thresholds {math.degrees(thr1):.3f} / {math.degrees(thr2):.3f} deg")
+    axes[2].set_xlabel(
+        f"time (s); fixed part of the thresholds {math.degrees(thr1):.3f} / {math.degrees(thr2):.3f} deg"
+    )
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -48,7 +48,7 @@ def run_scenario(
     sc: Scenario,
     cal: fm.Calibration | None = None,
     nominal: VehicleParams | None = None,
-    extras: plant.PlantExtras = plant.PlantExtras(),
+    extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
 ) -> Result:
     """Simulate the plant for `sc` and run the core over its measurements."""
     if sc.fault not in plant.FAULTS:
@@ -59,13 +59,28 @@ def run_scenario(
     nominal = nominal or load_vehicle()
     rng = np.random.default_rng(sc.seed)
     truth = plant.mismatched(nominal, rng, sc.mismatch)
-    cmd = road_wheel_command(sc.maneuver, nominal, sc.speed_m_s, sc.duration_s, extras.ctrl_dt_s, rng,
-                             lat_accel_m_s2=sc.lat_accel_m_s2)
+    cmd = road_wheel_command(
+        sc.maneuver,
+        nominal,
+        sc.speed_m_s,
+        sc.duration_s,
+        extras.ctrl_dt_s,
+        rng,
+        lat_accel_m_s2=sc.lat_accel_m_s2,
+    )
     onset = sc.onset_s if sc.fault != "none" else math.inf
-    meas = plant.simulate_plant(truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault,
-                                sc.magnitude_value, onset, extras)
-    trace = fm.run(cal, fm.State(), meas.current_A, meas.yaw_rate_rad_s, meas.steer_angle_rad, meas.speed_m_s,
-                   meas.handwheel_rad)
+    meas = plant.simulate_plant(
+        truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault, sc.magnitude_value, onset, extras
+    )
+    trace = fm.run(
+        cal,
+        fm.State(),
+        meas.current_A,
+        meas.yaw_rate_rad_s,
+        meas.steer_angle_rad,
+        meas.speed_m_s,
+        meas.handwheel_rad,
+    )
     return Result(sc, meas, trace, cal)
 
 

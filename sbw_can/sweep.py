@@ -13,7 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from sbw_can.campaign import EXPECTED, DesignChoice, fault_runs, fit_thresholds, no_fault_stats, with_thresholds
+from sbw_can.campaign import (
+    EXPECTED,
+    DesignChoice,
+    fault_runs,
+    fit_thresholds,
+    no_fault_stats,
+    with_thresholds,
+)
 
 
 @dataclass(frozen=True)
@@ -48,8 +55,18 @@ def sweep(
                 mine = [r for r in runs if r.speed_m_s == v]
                 good = [r for r in mine if r.diagnosis == EXPECTED[fault] and not r.false_alarm]
                 delays = [r.delay_s for r in good if r.delay_s is not None]
-                rows.append(SweepRow(ratio, v, fault, len(good), len(mine), max(delays) if delays else None,
-                                     math.degrees(thr.thr0[s, 0]), math.degrees(thr.thr0[s, 1])))
+                rows.append(
+                    SweepRow(
+                        ratio,
+                        v,
+                        fault,
+                        len(good),
+                        len(mine),
+                        max(delays) if delays else None,
+                        math.degrees(thr.thr0[s, 0]),
+                        math.degrees(thr.thr0[s, 1]),
+                    )
+                )
     return rows
 
 

@@ -15,7 +15,6 @@ from pathlib import Path
 
 from sbw_can.campaign import (
     CAL_SEEDS,
-    MARGIN,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
     Thresholds,
@@ -56,7 +55,8 @@ def format_table(stats: NoFaultStats, fixed: Thresholds, adaptive: Thresholds) -
         a = adaptive
         lines.append(
             f"{v:6.1f} | {r1:10.3f} {r2:10.3f} | {f1:9.3f} {f2:9.3f} | {r1 / f1:4.1f} {r2 / f2:5.1f} |"
-            f" {deg(a.thr0[s, 0]):8.3f} + {a.gain[s, 0]:.3f}E {deg(a.thr0[s, 1]):8.3f} + {a.gain[s, 1]:.3f}E |"
+            f" {deg(a.thr0[s, 0]):8.3f} + {a.gain[s, 0]:.3f}E"
+            f" {deg(a.thr0[s, 1]):8.3f} + {a.gain[s, 1]:.3f}E |"
             f" {deg(stats.mean_excitation[s]):6.2f}"
         )
     return "\n".join(lines)
@@ -84,7 +84,9 @@ def bundled_settings_path() -> Path:
 def write_section(path: Path, variant: str, thr: Thresholds) -> None:
     """Replace the marked [thresholds.<variant>] block of calibration.toml."""
     text = path.read_text()
-    pattern = re.compile(rf"# BEGIN thresholds\.{re.escape(variant)}\n.*?# END thresholds\.{re.escape(variant)}", re.S)
+    pattern = re.compile(
+        rf"# BEGIN thresholds\.{re.escape(variant)}\n.*?# END thresholds\.{re.escape(variant)}", re.S
+    )
     if not pattern.search(text):
         raise ValueError(f"{path}: no marked block for thresholds.{variant}")
     path.write_text(pattern.sub(lambda _: render_section(variant, thr), text))

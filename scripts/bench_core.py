@@ -39,8 +39,15 @@ def baseline_factory(cal: fm.Calibration):
     b0, b1, b2, a1, a2 = cal.filter_ba
     thr = np.array([cal.threshold1_rad, cal.threshold2_rad])
     gain = np.array([cal.threshold_gain1, cal.threshold_gain2])
-    st = {"x": [np.zeros(4), np.zeros(4)], "w": np.zeros((3, 2)), "e": 0.0, "diag": 0, "pend": 0,
-          "seen": np.zeros(2, bool), "waited": 0}
+    st = {
+        "x": [np.zeros(4), np.zeros(4)],
+        "w": np.zeros((3, 2)),
+        "e": 0.0,
+        "diag": 0,
+        "pend": 0,
+        "seen": np.zeros(2, bool),
+        "waited": 0,
+    }
 
     def step(i: float, r: float, d: float, v: float, hw: float):
         k = min(max(int((math.log(v) - grid_log0) * inv + 0.5), 0), cal.n_grid - 1)
@@ -77,7 +84,9 @@ def startup_cost_s() -> tuple[float, float]:
         "t2=time.perf_counter(); fm.step(cal, s, 0.0, 0.0, 0.0, 10.0, 0.0); t3=time.perf_counter();"
         "print(t1-t, t3-t2)"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True
+    ).stdout.split()
     return float(out[0]), float(out[1])
 
 
@@ -125,12 +134,24 @@ def main() -> None:
     print(f"baseline (allocating numpy, same arithmetic): {baseline_us:.3f} us/step over {m} steps")
     print(f"batch run() over the same inputs: {run_us:.3f} us/step")
     print(f"allocated blocks that stay allocated, per step: {blocks_per_step:.6f}")
-    print(f"start-up: import firmware_model {import_s:.2f} s, first step from the compile cache {first_call_s:.3f} s; "
-          f"pays for itself after {first_call_s / max(saved_us, 1e-9) * 1e6:.0f} steps "
-          f"({first_call_s / max(saved_us, 1e-9) * 1e6 * cal.T_s_s:.1f} s of bus time)")
-    print(json.dumps({"step_us": round(step_us, 3), "baseline_step_us": round(baseline_us, 3),
-                      "alloc_blocks_per_step": blocks_per_step, "run_us": round(run_us, 4),
-                      "import_s": round(import_s, 3), "first_call_s": round(first_call_s, 4)}))
+    print(
+        f"start-up: import firmware_model {import_s:.2f} s, "
+        f"first step from the compile cache {first_call_s:.3f} s; "
+        f"pays for itself after {first_call_s / max(saved_us, 1e-9) * 1e6:.0f} steps "
+        f"({first_call_s / max(saved_us, 1e-9) * 1e6 * cal.T_s_s:.1f} s of bus time)"
+    )
+    print(
+        json.dumps(
+            {
+                "step_us": round(step_us, 3),
+                "baseline_step_us": round(baseline_us, 3),
+                "alloc_blocks_per_step": blocks_per_step,
+                "run_us": round(run_us, 4),
+                "import_s": round(import_s, 3),
+                "first_call_s": round(first_call_s, 4),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

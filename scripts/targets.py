@@ -21,8 +21,12 @@ from sbw_can.campaign import EXPECTED, VAL_SEEDS, calibration_for, fault_runs, p
 from sbw_can.maneuvers import NO_FAULT_SET
 from sbw_can.simulate import Scenario, run_scenario
 
-DEADLINE_S = {"steer-angle-bias": 0.020, "yaw-rate-bias": 0.050, "current-sensor-bias": 0.060,
-              "motor-constant-drop": 0.060}
+DEADLINE_S = {
+    "steer-angle-bias": 0.020,
+    "yaw-rate-bias": 0.050,
+    "current-sensor-bias": 0.060,
+    "motor-constant-drop": 0.060,
+}
 SPEEDS = (6.5, 15.0, 30.0)
 
 
@@ -42,9 +46,13 @@ def main() -> None:
     seeds = tuple(VAL_SEEDS)[: args.seeds]
     t0 = time.perf_counter()
     report: dict = {"variant": choice.variant, "seeds": len(seeds), "faults": {}, "no_fault": {}}
-    print(f"variant {choice.variant}: ratio2 {choice.ratio2:g}, window {choice.isolation_window_steps} steps, "
-          f"{len(seeds)} validation seeds")
-    print(f"{'fault':>22s} {'speed':>6s} {'correct':>9s} {'in time':>9s} {'worst delay':>12s}  other diagnoses")
+    print(
+        f"variant {choice.variant}: ratio2 {choice.ratio2:g}, window {choice.isolation_window_steps} steps, "
+        f"{len(seeds)} validation seeds"
+    )
+    print(
+        f"{'fault':>22s} {'speed':>6s} {'correct':>9s} {'in time':>9s} {'worst delay':>12s}  other diagnoses"
+    )
     for fault, expected in EXPECTED.items():
         runs = fault_runs(choice, fault, SPEEDS, seeds)
         for v in SPEEDS:
@@ -59,26 +67,37 @@ def main() -> None:
             worst = max(delays) if delays else None
             rho1_crossed = sum(r.rho1_crossed for r in mine)
             report["faults"].setdefault(fault, {})[str(v)] = {
-                "correct": len(good), "in_time": len(timely), "runs": len(mine),
-                "worst_delay_s": worst, "other": other, "rho1_crossed": rho1_crossed,
+                "correct": len(good),
+                "in_time": len(timely),
+                "runs": len(mine),
+                "worst_delay_s": worst,
+                "other": other,
+                "rho1_crossed": rho1_crossed,
             }
             wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
-            print(f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
-                  f" {wd:>12s}  {other or ''}"
-                  + (f"  (rho1 crossed in {rho1_crossed})" if fault == "yaw-rate-bias" else ""))
-    jobs = [(choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=60.0, seed=s))
-            for v in SPEEDS for m in NO_FAULT_SET for s in seeds]
+            print(
+                f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
+                f" {wd:>12s}  {other or ''}"
+                + (f"  (rho1 crossed in {rho1_crossed})" if fault == "yaw-rate-bias" else "")
+            )
+    jobs = [
+        (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=60.0, seed=s))
+        for v in SPEEDS
+        for m in NO_FAULT_SET
+        for s in seeds
+    ]
     alarms = pool_map(_false_alarm_job, jobs)
     k = 0
     for v in SPEEDS:
         for m in NO_FAULT_SET:
-            n = sum(alarms[k:k + len(seeds)])
+            n = sum(alarms[k : k + len(seeds)])
             k += len(seeds)
             report["no_fault"].setdefault(str(v), {})[m] = {"false_alarms": int(n), "runs": len(seeds)}
     print("no fault, 60 s each (false alarms / runs):")
     for v in SPEEDS:
-        cells = "  ".join(f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}"
-                          for m in NO_FAULT_SET)
+        cells = "  ".join(
+            f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}" for m in NO_FAULT_SET
+        )
         print(f"  {v:5.1f} m/s: {cells}")
     report["seconds"] = round(time.perf_counter() - t0, 1)
     print(f"took {report['seconds']} s")

@@ -22,10 +22,17 @@ def probe_calibration(window=2, warmup=0, thr=0.01, n=2):
     row1[16 + 2] = 1.0  # Gamma_i -> delta_hat
     row2[20 + 2] = 1.0  # Gamma_r -> delta_hat
     return fm.Calibration(
-        T_s_s=0.005, v_min_m_s=3.0, v_max_m_s=40.0, n_grid=n,
-        obs1=(tuple(row1),) * n, obs2=(tuple(row2),) * n,
-        threshold1_rad=(thr,) * n, threshold2_rad=(thr,) * n,
-        filter_ba=(1.0, 0.0, 0.0, 0.0, 0.0), isolation_window_steps=window, warmup_steps=warmup,
+        T_s_s=0.005,
+        v_min_m_s=3.0,
+        v_max_m_s=40.0,
+        n_grid=n,
+        obs1=(tuple(row1),) * n,
+        obs2=(tuple(row2),) * n,
+        threshold1_rad=(thr,) * n,
+        threshold2_rad=(thr,) * n,
+        filter_ba=(1.0, 0.0, 0.0, 0.0, 0.0),
+        isolation_window_steps=window,
+        warmup_steps=warmup,
     )
 
 
@@ -47,8 +54,13 @@ def drive(cal, seq, state=None):
 def test_only_rho1_is_motor_after_the_window():
     out, _ = drive(probe_calibration(window=2), [(0.0, 0.0), (0.1, 0.0), (0.1, 0.0), (0.1, 0.0), (0.0, 0.0)])
     # rho1 crosses at step 2 (input of step 1), decision after 2 more steps
-    assert [d for d, _ in out] == [Diagnosis.NONE, Diagnosis.NONE, Diagnosis.NONE, Diagnosis.NONE,
-                                   Diagnosis.MOTOR_OR_CURRENT_SENSOR]
+    assert [d for d, _ in out] == [
+        Diagnosis.NONE,
+        Diagnosis.NONE,
+        Diagnosis.NONE,
+        Diagnosis.NONE,
+        Diagnosis.MOTOR_OR_CURRENT_SENSOR,
+    ]
 
 
 def test_only_rho2_is_yaw_rate_sensor():
@@ -122,9 +134,18 @@ def test_unknown_handwheel_assumes_the_cap(cal):
 
 def test_no_allocation_growth_over_100k_steps(cal):
     rng = np.random.default_rng(1)
-    rows = [tuple(x) for x in np.column_stack([rng.normal(0, 5, 1000), rng.normal(0, 0.1, 1000),
-                                                rng.normal(0, 0.05, 1000), rng.uniform(5, 35, 1000),
-                                                rng.normal(0, 0.5, 1000)]).tolist()]
+    rows = [
+        tuple(x)
+        for x in np.column_stack(
+            [
+                rng.normal(0, 5, 1000),
+                rng.normal(0, 0.1, 1000),
+                rng.normal(0, 0.05, 1000),
+                rng.uniform(5, 35, 1000),
+                rng.normal(0, 0.5, 1000),
+            ]
+        ).tolist()
+    ]
     state = fm.State()
     step = fm.step
     for r in rows:
@@ -145,7 +166,9 @@ def test_deterministic_bit_for_bit_and_batch_equals_steps(cal):
     b = fm.run(cal, fm.State(), *cols)
     assert a.rho_f_rad.tobytes() == b.rho_f_rad.tobytes()
     state = fm.State()
-    stepped = np.array([fm.step(cal, state, *row)[:2] for row in zip(*(c.tolist() for c in cols), strict=True)])
+    stepped = np.array(
+        [fm.step(cal, state, *row)[:2] for row in zip(*(c.tolist() for c in cols), strict=True)]
+    )
     assert stepped.tobytes() == a.rho_f_rad.tobytes()
     assert state.diagnosis == Diagnosis(int(a.diagnosis[-1])) == Diagnosis.STEER_ANGLE_SENSOR
 
@@ -183,7 +206,8 @@ sys.meta_path.insert(0, Block())
 import firmware_model as fm
 row = tuple([0.0] * 24)
 cal = fm.Calibration(T_s_s=0.005, v_min_m_s=3.0, v_max_m_s=40.0, n_grid=2, obs1=(row, row), obs2=(row, row),
-                     threshold1_rad=(0.1, 0.1), threshold2_rad=(0.1, 0.1), filter_ba=(1.0, 0.0, 0.0, 0.0, 0.0),
+                     threshold1_rad=(0.1, 0.1), threshold2_rad=(0.1, 0.1),
+                     filter_ba=(1.0, 0.0, 0.0, 0.0, 0.0),
                      isolation_window_steps=2, warmup_steps=0)
 s = fm.State()
 print(fm.step(cal, s, 1.0, 0.1, 0.01, 10.0, 0.0)[3].name)

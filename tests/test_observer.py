@@ -72,11 +72,12 @@ def test_zoh_is_exact(vehicle, cal):
     A, B = A_matrix(vehicle, 6.5), B_matrix(vehicle)
     L = kalman_L(A, B, 3e7)
     T = cal.T_s_s
-    Phi, Gi, Gr = discretise_observer(A, B, L, T)
+    Phi, Gi, _ = discretise_observer(A, B, L, T)
     F = A + L @ C
     lam = np.sort_complex(np.linalg.eigvals(F))
-    np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(Phi)), np.sort_complex(np.exp(lam * T)),
-                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(
+        np.sort_complex(np.linalg.eigvals(Phi)), np.sort_complex(np.exp(lam * T)), rtol=1e-9, atol=1e-12
+    )
     # continuous response to a unit current step after 20 samples: x = F^-1 (e^{F t} - I) B
     t = 20 * T
     x_exact = np.linalg.solve(F, (scipy.linalg.expm(F * t) - np.eye(4)) @ B)

@@ -1,7 +1,5 @@
 """Section 3 of the paper in simulation: the truth plant, the observers, the targets."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -26,9 +24,18 @@ def test_observers_of_an_exact_model_leave_no_residual(cal):
     reproduces the steer angle exactly. Observer 2 also takes the yaw rate as held over the
     step, which it is not; with its high gain that leaves a slow error of a few tenths of
     the signal's step-to-step change, which the filter removes."""
-    quiet = plant.Sensors(steer_noise_deg=0, current_noise_A=0, yaw_noise_deg_s=0, speed_noise_m_s=0,
-                          steer_lsb_deg=1e-9, current_lsb_A=1e-9, yaw_lsb_deg_s=1e-9, speed_lsb_m_s=1e-9,
-                          yaw_cycle_s=0.005, speed_cycle_s=0.005)
+    quiet = plant.Sensors(
+        steer_noise_deg=0,
+        current_noise_A=0,
+        yaw_noise_deg_s=0,
+        speed_noise_m_s=0,
+        steer_lsb_deg=1e-9,
+        current_lsb_A=1e-9,
+        yaw_lsb_deg_s=1e-9,
+        speed_lsb_m_s=1e-9,
+        yaw_cycle_s=0.005,
+        speed_cycle_s=0.005,
+    )
     extras = plant.PlantExtras(coulomb_N_m=0.0, mu=1e4, ctrl_dt_s=cal.T_s_s)
     import sbw_can.simulate as sim
 
@@ -57,7 +64,9 @@ def test_filter_removes_the_driver_command_from_the_residuals(cal):
 def _runs(cal, fault, speed, seeds=SEEDS):
     out = []
     for j, seed in enumerate(seeds):
-        sc = Scenario(fault=fault, speed_m_s=speed, seed=seed, duration_s=8.0, onset_s=onset_for(j, len(seeds)))
+        sc = Scenario(
+            fault=fault, speed_m_s=speed, seed=seed, duration_s=8.0, onset_s=onset_for(j, len(seeds))
+        )
         out.append(run_scenario(sc, cal).summary())
     return out
 
@@ -90,7 +99,9 @@ def test_motor_side_faults_isolated_within_60ms_at_15m_s(cal, fault):
 def test_no_diagnosis_without_fault(cal, maneuver):
     for speed in (6.5, 30.0):
         for seed in SEEDS[:3]:
-            s = run_scenario(Scenario(maneuver=maneuver, speed_m_s=speed, seed=seed, duration_s=60.0), cal).summary()
+            s = run_scenario(
+                Scenario(maneuver=maneuver, speed_m_s=speed, seed=seed, duration_s=60.0), cal
+            ).summary()
             assert s["diagnosis"] == "NONE", (maneuver, speed, seed)
 
 
@@ -102,6 +113,8 @@ def test_paper_ratio_misses_the_yaw_rate_fault(paper_cal):
 
 def test_multiplicative_fault_is_invisible_without_current(cal):
     """A motor-constant drop scales the torque: on a straight road (no current) nothing changes."""
-    s = run_scenario(Scenario(fault="motor-constant-drop", maneuver="straight", speed_m_s=15.0), cal).summary()
+    s = run_scenario(
+        Scenario(fault="motor-constant-drop", maneuver="straight", speed_m_s=15.0), cal
+    ).summary()
     assert s["diagnosis"] == "NONE"
     assert s["peak_rho1_after"] < s["threshold1"]
