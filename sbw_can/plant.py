@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from numba import njit
@@ -60,24 +61,50 @@ MISMATCHED = (
 
 @dataclass(frozen=True)
 class Sensors:
-    """Noise (1 sigma), bus resolution (LSB) and message cycle (s) of each measured signal.
+    """Noise (1 sigma) of each measured signal, and its bus resolution (LSB) and message
+    cycle (s). `default_sensors()` takes the resolutions and cycles from the bus contract,
+    dbc/sbw.dbc; the noise levels are the plant's:
 
-    The resolutions and cycles are those of the bus contract, dbc/sbw.dbc.
+    - steer angle 0.01 deg: a 14-bit absolute encoder on the pinion, through the ratio;
+    - current 0.2 A: shunt amplifier noise of a 60 A drive;
+    - yaw rate 0.05 deg/s: automotive MEMS rate sensors are specified near
+      0.005-0.01 deg/s/sqrt(Hz); over the ESC cluster's ~40 Hz bandwidth that is
+      0.03-0.06 deg/s rms;
+    - speed 0.02 m/s: wheel-speed based, at steady speed.
     """
 
+    steer_lsb_deg: float
+    current_lsb_A: float
+    yaw_lsb_deg_s: float
+    speed_lsb_m_s: float
+    handwheel_lsb_deg: float
+    actuator_cycle_s: float
+    yaw_cycle_s: float
+    speed_cycle_s: float
+    driver_cycle_s: float
     steer_noise_deg: float = 0.01
-    steer_lsb_deg: float = 0.005
     current_noise_A: float = 0.2
-    current_lsb_A: float = 0.01
     yaw_noise_deg_s: float = 0.05
-    yaw_lsb_deg_s: float = 0.01
     speed_noise_m_s: float = 0.02
-    speed_lsb_m_s: float = 0.01
-    handwheel_lsb_deg: float = 0.1
-    driver_cycle_s: float = 0.010
-    actuator_cycle_s: float = 0.005
-    yaw_cycle_s: float = 0.010
-    speed_cycle_s: float = 0.020
+
+
+@lru_cache(maxsize=1)
+def default_sensors() -> Sensors:
+    """Sensors with the resolutions and cycle times of the bundled DBC."""
+    from sbw_can.contract import load_contract
+
+    c = load_contract()
+    return Sensors(
+        steer_lsb_deg=c.lsb("SBW_Actuator", "SteerAngle"),
+        current_lsb_A=c.lsb("SBW_Actuator", "MotorCurrent"),
+        yaw_lsb_deg_s=c.lsb("ESC_Yaw", "YawRate"),
+        speed_lsb_m_s=c.lsb("ESC_Speed", "VehicleSpeed"),
+        handwheel_lsb_deg=c.lsb("SBW_DriverCmd", "HandwheelAngle"),
+        actuator_cycle_s=c.cycle_s("SBW_Actuator"),
+        yaw_cycle_s=c.cycle_s("ESC_Yaw"),
+        speed_cycle_s=c.cycle_s("ESC_Speed"),
+        driver_cycle_s=c.cycle_s("SBW_DriverCmd"),
+    )
 
 
 @dataclass(frozen=True)
@@ -277,7 +304,7 @@ def simulate_plant(
     The controller is tuned on the nominal parameters (it does not know the truth).
     """
     extras = extras or DEFAULT_EXTRAS
-    sensors = sensors or Sensors()
+    sensors = sensors or default_sensors()
     if fault not in FAULTS:
         raise ValueError(f"unknown fault {fault!r}; one of {FAULTS}")
     dt = extras.ctrl_dt_s

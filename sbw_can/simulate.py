@@ -49,6 +49,7 @@ def run_scenario(
     cal: fm.Calibration | None = None,
     nominal: VehicleParams | None = None,
     extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
+    sensors: plant.Sensors | None = None,
 ) -> Result:
     """Simulate the plant for `sc` and run the core over its measurements."""
     if sc.fault not in plant.FAULTS:
@@ -70,7 +71,7 @@ def run_scenario(
     )
     onset = sc.onset_s if sc.fault != "none" else math.inf
     meas = plant.simulate_plant(
-        truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault, sc.magnitude_value, onset, extras
+        truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
     )
     trace = fm.run(
         cal,

@@ -1,5 +1,7 @@
 """Section 3 of the paper in simulation: the truth plant, the observers, the targets."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -24,7 +26,8 @@ def test_observers_of_an_exact_model_leave_no_residual(cal):
     reproduces the steer angle exactly. Observer 2 also takes the yaw rate as held over the
     step, which it is not; with its high gain that leaves a slow error of a few tenths of
     the signal's step-to-step change, which the filter removes."""
-    quiet = plant.Sensors(
+    quiet = replace(
+        plant.default_sensors(),
         steer_noise_deg=0,
         current_noise_A=0,
         yaw_noise_deg_s=0,
@@ -37,14 +40,7 @@ def test_observers_of_an_exact_model_leave_no_residual(cal):
         speed_cycle_s=0.005,
     )
     extras = plant.PlantExtras(coulomb_N_m=0.0, mu=1e4, ctrl_dt_s=cal.T_s_s)
-    import sbw_can.simulate as sim
-
-    original = plant.simulate_plant
-    try:
-        sim.plant.simulate_plant = lambda *a, **k: original(*a, **{**k, "sensors": quiet})
-        res = run_scenario(Scenario(duration_s=10.0, mismatch=0.0), cal, extras=extras)
-    finally:
-        sim.plant.simulate_plant = original
+    res = run_scenario(Scenario(duration_s=10.0, mismatch=0.0), cal, extras=extras, sensors=quiet)
     act = res.trace.status == fm.Status.ACTIVE
     raw = np.degrees(np.abs(res.trace.rho_raw_rad[act])).max(axis=0)
     filt = np.degrees(np.abs(res.trace.rho_f_rad[act])).max(axis=0)
