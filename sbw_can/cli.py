@@ -36,8 +36,7 @@ def _finite(text: str) -> float:
     return value
 
 
-def _add_simulate(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("simulate", help="offline simulation: truth plant + driver -> diagnostic core")
+def _add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> None:
     p.add_argument("--fault", choices=plant.FAULTS, default="none")
     p.add_argument(
         "--magnitude",
@@ -45,22 +44,18 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="deg, deg/s, A, or fraction of k_m lost; default the paper's 1 deg, 2.8 deg/s, 5 A, 0.5",
     )
-    p.add_argument("--onset", type=_finite, default=5.0, help="fault onset, s (default 5, as the paper)")
+    p.add_argument("--onset", type=_finite, default=onset, help=f"fault onset, s (default {onset:g})")
     p.add_argument("--speed", type=_positive(float), default=6.5, help="vehicle speed, m/s (default 6.5)")
     p.add_argument("--maneuver", choices=MANEUVERS, default="slalom", help="default: the paper's slalom")
-    p.add_argument("--duration", type=_positive(float), default=10.0, help="s")
+    p.add_argument("--duration", type=_positive(float), default=duration, help=f"s (default {duration:g})")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mismatch", type=float, default=0.10, help="truth-plant parameter spread (default 0.10)")
-    p.add_argument("--variant", default=None, help="calibration variant of calibration.toml (paper, shipped)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png")
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    from sbw_can.design import default_calibration
-    from sbw_can.simulate import Scenario, run_scenario
+def _scenario(args: argparse.Namespace):
+    from sbw_can.simulate import Scenario
 
-    sc = Scenario(
+    return Scenario(
         fault=args.fault,
         magnitude=args.magnitude,
         onset_s=args.onset,
@@ -70,7 +65,80 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         seed=args.seed,
         mismatch=args.mismatch,
     )
-    res = run_scenario(sc, default_calibration(args.variant))
+
+
+def _add_variant(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--variant", default=None, help="calibration variant of calibration.toml (shipped, paper, ...)"
+    )
+
+
+def _add_bus(p: argparse.ArgumentParser) -> None:
+    import can.cli
+
+    can.cli.add_bus_arguments(p)
+    p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
+    p.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
+
+
+def _open_bus(args: argparse.Namespace):
+    """The bus the python-can way: -i/-c/-b, else python-can's config files and CAN_* environment."""
+    import can
+    import can.cli
+
+    if getattr(args, "interface", None) is None:
+        try:
+            configured = "interface" in can.util.load_config()
+        except can.CanError:
+            configured = False
+        if not configured:
+            raise ValueError(
+                "no CAN interface: give -i/--interface (e.g. -i socketcan -c vcan0) "
+                "or set one in a python-can config file or CAN_INTERFACE"
+            )
+    try:
+        return can.cli.create_bus_from_namespace(args)
+    except argparse.ArgumentError as exc:
+        raise ValueError(f"{exc} ({exc.__cause__})") from exc
+
+
+def _stop_on_signals():
+    import signal
+    import threading
+
+    stop = threading.Event()
+
+    def handler(signum, frame):
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def _logging(args: argparse.Namespace) -> None:
+    import logging
+
+    logging.basicConfig(
+        level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def _add_simulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="offline simulation: truth plant + driver -> diagnostic core")
+    _add_scenario(p, onset=5.0, duration=10.0)
+    _add_variant(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--plot", type=Path, default=None, metavar="FILE.png")
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from sbw_can.design import default_calibration
+    from sbw_can.simulate import run_scenario
+
+    res = run_scenario(_scenario(args), default_calibration(args.variant))
     summary = res.summary()
     if args.plot:
         from sbw_can.plot import plot_result
@@ -158,16 +226,176 @@ def _cmd_thresholds(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_emulate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "emulate", help="vehicle-ECU emulator: the truth plant's frames on a bus or into a log"
+    )
+    _add_scenario(p, onset=5.0, duration=10.0)
+    _add_bus(p)
+    p.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        metavar="FILE.log",
+        help="write a candump log on the simulated clock instead of using a bus",
+    )
+    p.add_argument("--info", action="store_true", help="print the bus load computed from the DBC and exit")
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from sbw_can import emulator
+    from sbw_can.contract import load_contract
+    from sbw_can.design import default_calibration
+    from sbw_can.simulate import measurements
+
+    contract = load_contract(args.dbc)
+    if args.info:
+        print(emulator.info(contract))
+        return 0
+    cal = default_calibration()
+    meas = measurements(_scenario(args), cal.T_s_s)
+    if args.output:
+        try:
+            n = emulator.write_log(meas, contract, cal.T_s_s, args.output, channel=args.channel or "vcan0")
+        except OSError as exc:
+            raise ValueError(f"cannot write {args.output}: {exc}") from exc
+        print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)
+        return 0
+    _logging(args)
+    stop = _stop_on_signals()
+    bus = _open_bus(args)
+    try:
+        n = emulator.send_live(bus, emulator.frames_from(meas, contract, cal.T_s_s), stop)
+    finally:
+        bus.shutdown()
+    print(f"sent {n} frames", file=sys.stderr)
+    return 0
+
+
+def _add_monitor(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "monitor", help="the diagnostic monitor daemon: sensor frames in, DIAG_FaultStatus out"
+    )
+    _add_bus(p)
+    _add_variant(p)
+
+
+def _cmd_monitor(args: argparse.Namespace) -> int:
+    import logging
+
+    from sbw_can.contract import load_contract
+    from sbw_can.design import default_calibration
+    from sbw_can.engine import MonitorEngine
+    from sbw_can.monitor import SystemdNotifier, run_monitor
+
+    _logging(args)
+    log = logging.getLogger("sbw_can.monitor")
+    contract = load_contract(args.dbc)
+    engine = MonitorEngine(default_calibration(args.variant), contract)
+    stop = _stop_on_signals()
+    bus = _open_bus(args)
+    notifier = SystemdNotifier()
+    seen = 0
+
+    def report(frame) -> None:
+        nonlocal seen
+        for tr in engine.transitions[seen:]:
+            log.info("t=%.4f step %d %s %s -> %s %s", tr.t_s, tr.step, tr.what, tr.old, tr.new, tr.cause)
+        seen = len(engine.transitions)
+
+    log.info("monitoring %s, variant %s", bus.channel_info, engine.cal.variant)
+    try:
+        run_monitor(bus, engine, stop, notifier, report)
+    finally:
+        bus.shutdown()
+        notifier.close()
+    log.info("stopped after %d steps; receiver %s", engine.stats.steps, dict(engine.rx.counts))
+    return 0
+
+
+def _add_supervise(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("supervise", help="supervisor: DIAG_FaultStatus in, redundancy mode SUP_State out")
+    _add_bus(p)
+
+
+def _cmd_supervise(args: argparse.Namespace) -> int:
+    import logging
+
+    from sbw_can.contract import load_contract
+    from sbw_can.supervisor import Supervisor
+
+    _logging(args)
+    contract = load_contract(args.dbc)
+    supervisor = Supervisor(contract)
+    stop = _stop_on_signals()
+    bus = _open_bus(args)
+    try:
+        supervisor.run(bus, stop)
+    finally:
+        bus.shutdown()
+    logging.getLogger("sbw_can.supervisor").info("stopped in mode %s", supervisor.logic.mode.name)
+    return 0
+
+
+def _add_demo(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("demo", help="emulator, monitor and supervisor on one virtual bus, a fault injected")
+    _add_scenario(p, onset=3.0, duration=4.5)
+    p.set_defaults(fault="steer-angle-bias")
+    _add_variant(p)
+    p.add_argument("--dbc", type=Path, default=None)
+    p.add_argument("--json", action="store_true", help="print one JSON summary (no live transcript)")
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from sbw_can.contract import load_contract
+    from sbw_can.demo import run_demo
+    from sbw_can.design import default_calibration
+
+    result = run_demo(
+        _scenario(args), default_calibration(args.variant), load_contract(args.dbc), echo=not args.json
+    )
+    summary = result.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for key in (
+            "final_mode",
+            "expected_mode",
+            "diagnosis",
+            "detection_delay_s",
+            "switch_delay_s",
+            "frames",
+            "e2e_errors",
+        ):
+            print(f"{key:>18s}: {summary[key]}")
+    return 0 if result.ok else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sbw-can", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    _add_simulate(sub)
-    _add_design(sub)
-    _add_thresholds(sub)
+    for add in (
+        _add_demo,
+        _add_simulate,
+        _add_emulate,
+        _add_monitor,
+        _add_supervise,
+        _add_design,
+        _add_thresholds,
+    ):
+        add(sub)
     return parser
 
 
-COMMANDS = {"simulate": _cmd_simulate, "design": _cmd_design, "thresholds": _cmd_thresholds}
+COMMANDS = {
+    "demo": _cmd_demo,
+    "simulate": _cmd_simulate,
+    "emulate": _cmd_emulate,
+    "monitor": _cmd_monitor,
+    "supervise": _cmd_supervise,
+    "design": _cmd_design,
+    "thresholds": _cmd_thresholds,
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

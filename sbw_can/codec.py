@@ -75,14 +75,24 @@ class Receiver:
         self._state = {n: _RxState() for n in names}
         self.counts: Counter[str] = Counter()  # "OK", "WRONG_CRC", ..., "unknown_id", "wrong_dlc", ...
 
-    def check(self, ts: float, arbitration_id: int, data: bytes, is_extended: bool = False,
-              is_remote: bool = False, is_error: bool = False, is_fd: bool = False) -> Received:
+    def check(
+        self,
+        ts: float,
+        arbitration_id: int,
+        data: bytes,
+        is_extended: bool = False,
+        is_remote: bool = False,
+        is_error: bool = False,
+        is_fd: bool = False,
+    ) -> Received:
         if is_error or is_remote or is_fd:
             self.counts["error_frame" if is_error else "remote_frame" if is_remote else "fd_frame"] += 1
             return Received(None, None)
         name = None if is_extended else self._ids.get(arbitration_id)
         if name is None:
-            self.counts["unknown_id"] += 1
+            # Other messages of the contract are traffic for other nodes, not an error.
+            known = not is_extended and arbitration_id in self.contract.by_id
+            self.counts["other_contract_id" if known else "unknown_id"] += 1
             return Received(None, None)
         msg = self.contract.message(name)
         st = self._state[name]

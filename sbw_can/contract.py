@@ -114,8 +114,15 @@ def bus_load(contract: Contract, names: tuple[str, ...]) -> list[tuple[str, floa
     for name in names:
         msg = contract.message(name)
         rate = 1.0 / contract.cycle_s(name)
-        rows.append((name, rate, msg.length, rate * frame_bits(msg.length, False) / contract.bitrate,
-                     rate * frame_bits(msg.length, True) / contract.bitrate))
+        rows.append(
+            (
+                name,
+                rate,
+                msg.length,
+                rate * frame_bits(msg.length, False) / contract.bitrate,
+                rate * frame_bits(msg.length, True) / contract.bitrate,
+            )
+        )
     return rows
 
 

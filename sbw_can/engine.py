@@ -89,8 +89,16 @@ class MonitorEngine:
         """The status frame at which a diagnosis was first latched."""
         return self._first_diag
 
-    def feed(self, ts: float, arbitration_id: int, data: bytes, is_extended: bool = False,
-             is_remote: bool = False, is_error: bool = False, is_fd: bool = False) -> list[StatusFrame]:
+    def feed(
+        self,
+        ts: float,
+        arbitration_id: int,
+        data: bytes,
+        is_extended: bool = False,
+        is_remote: bool = False,
+        is_error: bool = False,
+        is_fd: bool = False,
+    ) -> list[StatusFrame]:
         """Take one received frame; returns the status frames of the steps it completes."""
         out: list[StatusFrame] = []
         self.stats.frames += 1
@@ -105,8 +113,16 @@ class MonitorEngine:
             ts = self._last_ts
         elif ts - self.next_step_t > MAX_GAP_S:
             self.stats.time_jumps += 1
-            self.transitions.append(Transition(ts, self.stats.steps, "timebase", f"{self._last_ts:.6f}", f"{ts:.6f}",
-                                               "timestamp jump, step grid re-anchored"))
+            self.transitions.append(
+                Transition(
+                    ts,
+                    self.stats.steps,
+                    "timebase",
+                    f"{self._last_ts:.6f}",
+                    f"{ts:.6f}",
+                    "timestamp jump, step grid re-anchored",
+                )
+            )
             self._anchor(ts)
         else:
             out = self.advance_to(ts)
@@ -140,26 +156,43 @@ class MonitorEngine:
             d = math.radians(rx.value("SBW_Actuator", "SteerAngle"))
             r = math.radians(rx.value("ESC_Yaw", "YawRate"))
             v = rx.value("ESC_Speed", "VehicleSpeed")
-        hw = math.radians(rx.value("SBW_DriverCmd", "HandwheelAngle")) \
-            if rx.fresh("SBW_DriverCmd", t) is E2EStatus.OK else math.nan
+        hw = (
+            math.radians(rx.value("SBW_DriverCmd", "HandwheelAngle"))
+            if rx.fresh("SBW_DriverCmd", t) is E2EStatus.OK
+            else math.nan
+        )
         y1, y2, diag, status = fm.step(self.cal, self.state, i, r, d, v, hw)
         rho1, rho2 = math.degrees(y1), math.degrees(y2)
-        arb, data = self.tx.encode("DIAG_FaultStatus", {
-            "Residual1": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual1", rho1),
-            "Residual2": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual2", rho2),
-            "Diagnosis": int(diag),
-            "MonitorState": int(status),
-        })
+        arb, data = self.tx.encode(
+            "DIAG_FaultStatus",
+            {
+                "Residual1": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual1", rho1),
+                "Residual2": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual2", rho2),
+                "Diagnosis": int(diag),
+                "MonitorState": int(status),
+            },
+        )
         n = self.stats.steps
         frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status)
         if status is not self._status:
             cause = ", ".join(f"{n} {s.value}" for n, s in bad) if status is fm.Status.INPUT_INVALID else ""
-            self.transitions.append(Transition(t, n, "status", self._status.name if self._status else "-",
-                                               status.name, cause))
+            self.transitions.append(
+                Transition(
+                    t, n, "status", self._status.name if self._status is not None else "-", status.name, cause
+                )
+            )
             self._status = status
         if diag is not self._diag:
-            self.transitions.append(Transition(t, n, "diagnosis", self._diag.name, diag.name,
-                                               f"rho1' {rho1:+.3f} deg, rho2' {rho2:+.3f} deg"))
+            self.transitions.append(
+                Transition(
+                    t,
+                    n,
+                    "diagnosis",
+                    self._diag.name,
+                    diag.name,
+                    f"rho1' {rho1:+.3f} deg, rho2' {rho2:+.3f} deg",
+                )
+            )
             self._diag = diag
             if self._first_diag is None and diag is not fm.Diagnosis.NONE:
                 self._first_diag = frame

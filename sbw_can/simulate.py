@@ -44,19 +44,19 @@ class Result:
         return summarise(self)
 
 
-def run_scenario(
+def measurements(
     sc: Scenario,
-    cal: fm.Calibration | None = None,
+    T_s: float,
     nominal: VehicleParams | None = None,
     extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
     sensors: plant.Sensors | None = None,
-) -> Result:
-    """Simulate the plant for `sc` and run the core over its measurements."""
+) -> plant.Measurements:
+    """What the monitor receives in scenario `sc`: the truth plant under the driver,
+    sampled every T_s (the emulator broadcasts exactly these values)."""
     if sc.fault not in plant.FAULTS:
         raise ValueError(f"unknown fault {sc.fault!r}; one of {plant.FAULTS}")
     if not (sc.duration_s > 0 and sc.speed_m_s > 0 and 0 <= sc.mismatch < 1):
         raise ValueError("duration and speed must be positive, mismatch in [0, 1)")
-    cal = cal or default_calibration()
     nominal = nominal or load_vehicle()
     rng = np.random.default_rng(sc.seed)
     truth = plant.mismatched(nominal, rng, sc.mismatch)
@@ -70,9 +70,21 @@ def run_scenario(
         lat_accel_m_s2=sc.lat_accel_m_s2,
     )
     onset = sc.onset_s if sc.fault != "none" else math.inf
-    meas = plant.simulate_plant(
-        truth, nominal, cmd, sc.speed_m_s, cal.T_s_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
+    return plant.simulate_plant(
+        truth, nominal, cmd, sc.speed_m_s, T_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
     )
+
+
+def run_scenario(
+    sc: Scenario,
+    cal: fm.Calibration | None = None,
+    nominal: VehicleParams | None = None,
+    extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
+    sensors: plant.Sensors | None = None,
+) -> Result:
+    """Simulate the plant for `sc` and run the core over its measurements."""
+    cal = cal or default_calibration()
+    meas = measurements(sc, cal.T_s_s, nominal, extras, sensors)
     trace = fm.run(
         cal,
         fm.State(),

@@ -1,0 +1,144 @@
+"""`sbw-can demo`: emulator, monitor and supervisor on one python-can virtual bus.
+
+Three threads, each with its own bus handle on the same virtual channel, exactly as the
+three programs meet on a real bus; a fault is injected in the emulator and the
+supervisor's transitions are printed as they happen.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+import uuid
+from dataclasses import dataclass, field
+
+import can
+
+import firmware_model as fm
+from sbw_can.contract import Contract
+from sbw_can.emulator import Frame, frames_from, send_live
+from sbw_can.engine import MonitorEngine, StatusFrame
+from sbw_can.monitor import run_monitor
+from sbw_can.simulate import Scenario, measurements
+from sbw_can.supervisor import MODE_FOR, Mode, Supervisor
+
+EXPECTED_MODE = {
+    "none": Mode.NORMAL,
+    "steer-angle-bias": MODE_FOR[fm.Diagnosis.STEER_ANGLE_SENSOR],
+    "yaw-rate-bias": MODE_FOR[fm.Diagnosis.YAW_RATE_SENSOR],
+    "current-sensor-bias": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
+    "motor-constant-drop": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
+}
+
+
+@dataclass
+class DemoResult:
+    scenario: Scenario
+    final_mode: Mode
+    diagnosis: fm.Diagnosis
+    detection_delay_s: float | None
+    switch_delay_s: float | None
+    frames: int
+    e2e_errors: int
+    transitions: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return self.final_mode is EXPECTED_MODE[self.scenario.fault]
+
+    def summary(self) -> dict:
+        sc = self.scenario
+        return {
+            "fault": sc.fault,
+            "magnitude": sc.magnitude_value,
+            "onset_s": sc.onset_s if sc.fault != "none" else None,
+            "expected_mode": EXPECTED_MODE[sc.fault].name,
+            "final_mode": self.final_mode.name,
+            "diagnosis": self.diagnosis.name,
+            "detection_delay_s": self.detection_delay_s,
+            "switch_delay_s": self.switch_delay_s,
+            "frames": self.frames,
+            "e2e_errors": self.e2e_errors,
+            "ok": self.ok,
+            "transitions": self.transitions,
+        }
+
+
+def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool = True) -> DemoResult:
+    channel = f"sbw-demo-{uuid.uuid4().hex[:8]}"
+    buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
+    emu_bus, mon_bus, sup_bus = buses
+    stop = threading.Event()
+    engine = MonitorEngine(cal, contract)
+    supervisor = Supervisor(contract)
+    meas = measurements(sc, cal.T_s_s)
+    onset_wall: list[float] = []
+    counts = {"frames": 0}
+    lock = threading.Lock()
+    lines: list[str] = []
+
+    def say(text: str) -> None:
+        with lock:
+            lines.append(text)
+            if echo:
+                print(text, flush=True)
+
+    def on_sent(f: Frame, sent_at: float) -> None:
+        counts["frames"] += 1
+        if not onset_wall and sc.fault != "none" and f.t_s >= sc.onset_s:
+            onset_wall.append(sent_at)
+            say(f"[emulator]   t={f.t_s:7.3f} s  fault injected: {sc.fault} {sc.magnitude_value:g}")
+
+    seen = [0]
+
+    def on_status(frame: StatusFrame) -> None:
+        counts["frames"] += 1
+        for tr in engine.transitions[seen[0] :]:
+            if tr.what == "diagnosis":
+                say(f"[monitor]    step {tr.step} diagnosis {tr.old} -> {tr.new} ({tr.cause})")
+        seen[0] = len(engine.transitions)
+
+    class Echo(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            say(f"[supervisor] {record.getMessage()}")
+
+    sup_log = logging.getLogger("sbw_can.supervisor")
+    handler = Echo()
+    sup_log.addHandler(handler)
+    sup_log.setLevel(logging.INFO)
+    sup_log.propagate = False
+    threads = [
+        threading.Thread(target=run_monitor, args=(mon_bus, engine, stop, None, on_status), daemon=True),
+        threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
+    ]
+    try:
+        for t in threads:
+            t.start()
+        send_live(emu_bus, frames_from(meas, contract, cal.T_s_s), stop, on_sent)
+        time.sleep(0.1)  # let the last status frames reach the supervisor
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=2.0)
+        for b in buses:
+            b.shutdown()
+        sup_log.removeHandler(handler)
+    first = engine.first_diagnosis
+    onset = onset_wall[0] if onset_wall else None
+    # Bus time: step times of the monitor are frame timestamps (wall clock on a live bus).
+    det = (first.t_s - onset) if (first is not None and onset is not None) else None
+    change = next((c for c in supervisor.logic.changes if c.new is not Mode.NORMAL), None)
+    switch = (change.t_s - onset) if (change is not None and onset is not None) else None
+    counts["frames"] += supervisor.sent
+    return DemoResult(
+        scenario=sc,
+        final_mode=supervisor.logic.mode,
+        diagnosis=engine.state.diagnosis,
+        detection_delay_s=None if det is None or not math.isfinite(det) else round(det, 4),
+        switch_delay_s=None if switch is None else round(switch, 4),
+        frames=counts["frames"],
+        e2e_errors=engine.rx.e2e_errors + supervisor.rx.e2e_errors,
+        transitions=lines,
+    )

@@ -1,0 +1,83 @@
+"""E2E Profile 1 codec: protection on send, statuses on receive."""
+
+import pytest
+from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
+
+from sbw_can.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.contract import load_contract
+
+
+@pytest.fixture
+def contract():
+    return load_contract()
+
+
+def test_frames_pass_profile1_check_and_carry_the_counter(contract):
+    tx = Transmitter(contract)
+    for n in range(40):
+        arb, data = tx.encode("SBW_Actuator", {"SteerAngle": 1.25, "MotorCurrent": -3.5})
+        assert arb == 0xA0 and len(data) == 8
+        assert e2e_p01_check(bytearray(data), arb, data_id_mode=E2E_P01_DATAID_BOTH)
+        assert data[1] & 0x0F == n % 15  # alive counter 0..14
+        # the Data ID protects against masquerading: another ID does not check
+        assert not e2e_p01_check(bytearray(data), 0xA1, data_id_mode=E2E_P01_DATAID_BOTH)
+    decoded = contract.message("SBW_Actuator").decode(data)
+    assert decoded["SteerAngle"] == pytest.approx(1.25) and decoded["MotorCurrent"] == pytest.approx(-3.5)
+
+
+def test_every_bit_flip_is_caught(contract):
+    _, data = Transmitter(contract).encode("ESC_Yaw", {"YawRate": 12.3, "LatAccel": 2.0})
+    for byte in range(8):
+        for bit in range(8):
+            bad = bytearray(data)
+            bad[byte] ^= 1 << bit
+            assert not e2e_p01_check(bad, 0xC0, data_id_mode=E2E_P01_DATAID_BOTH), (byte, bit)
+
+
+def frames(contract, name, n, **signals):
+    tx = Transmitter(contract)
+    return [tx.encode(name, signals)[1] for _ in range(n)]
+
+
+def test_receiver_statuses(contract):
+    rx = Receiver(contract, ("SBW_Actuator",))
+    f = frames(contract, "SBW_Actuator", 8, SteerAngle=2.0, MotorCurrent=1.0)
+    assert rx.check(0.000, 0xA0, f[0]).status is E2EStatus.OK
+    assert rx.check(0.005, 0xA0, f[1]).status is E2EStatus.OK
+    assert rx.check(0.006, 0xA0, f[1]).status is E2EStatus.REPEATED
+    assert rx.fresh("SBW_Actuator", 0.007) is E2EStatus.OK  # a repeat does not invalidate
+    assert rx.check(0.010, 0xA0, f[3]).status is E2EStatus.OK  # one frame lost: tolerated
+    assert rx.check(0.015, 0xA0, f[7]).status is E2EStatus.WRONG_SEQUENCE
+    assert rx.fresh("SBW_Actuator", 0.016) is E2EStatus.WRONG_SEQUENCE
+    bad = bytearray(frames(contract, "SBW_Actuator", 1, SteerAngle=2.0, MotorCurrent=1.0)[0])
+    bad[3] ^= 0x10
+    assert rx.check(0.020, 0xA0, bytes(bad)).status is E2EStatus.WRONG_CRC
+    assert rx.check(0.025, 0xA0, f[0][:7]).status is E2EStatus.WRONG_DLC
+    assert rx.fresh("SBW_Actuator", 0.026) is E2EStatus.WRONG_DLC
+    # the wrong sequence re-synchronised the receiver on counter 7, so counter 8 is in sequence
+    counter8 = frames(contract, "SBW_Actuator", 9, SteerAngle=2.0, MotorCurrent=1.0)[8]
+    assert rx.check(0.030, 0xA0, counter8).status is E2EStatus.OK
+    assert rx.fresh("SBW_Actuator", 0.031) is E2EStatus.OK
+    assert rx.value("SBW_Actuator", "SteerAngle") == pytest.approx(2.0)
+    # 10 cycle times (50 ms) without a good frame: NO_NEW_DATA
+    assert rx.fresh("SBW_Actuator", 0.030 + 0.050) is E2EStatus.OK
+    assert rx.fresh("SBW_Actuator", 0.030 + 0.0501) is E2EStatus.NO_NEW_DATA
+    counts = rx.counts
+    assert (
+        counts["OK"],
+        counts["REPEATED"],
+        counts["WRONG_SEQUENCE"],
+        counts["WRONG_CRC"],
+        counts["WRONG_DLC"],
+    ) == (4, 1, 1, 1, 1)
+
+
+def test_foreign_frames_are_counted_never_raised(contract):
+    rx = Receiver(contract, ("SBW_Actuator",))
+    assert rx.check(0.0, 0x7FF, b"\x00" * 8).name is None
+    assert rx.check(0.0, 0xA0, b"\x00" * 8, is_extended=True).name is None
+    assert rx.check(0.0, 0x90, b"\x00" * 8).name is None  # DIAG_FaultStatus: not for this receiver
+    assert rx.check(0.0, 0xA0, b"", is_remote=True).status is None
+    assert rx.check(0.0, 0, b"", is_error=True).status is None
+    assert rx.counts["unknown_id"] == 2 and rx.counts["other_contract_id"] == 1
+    assert rx.fresh("SBW_Actuator", 0.0) is E2EStatus.NO_NEW_DATA

@@ -1,0 +1,76 @@
+"""The bus contract: dbc/sbw.dbc as cantools reads it."""
+
+from pathlib import Path
+
+import cantools
+import pytest
+
+import firmware_model as fm
+from sbw_can.contract import REQUIRED, bus_load, frame_bits, load_contract
+from sbw_can.emulator import EMULATED, emulator_load
+from sbw_can.supervisor import Mode
+
+DBC = Path(__file__).parent.parent / "dbc" / "sbw.dbc"
+
+
+def test_cantools_loads_every_name_of_the_contract():
+    db = cantools.database.load_file(str(DBC), strict=True)
+    for name, signals in REQUIRED.items():
+        msg = db.get_message_by_name(name)
+        assert msg.length == 8 and not msg.is_extended_frame
+        assert {*signals, "CRC", "Counter"} <= {s.name for s in msg.signals}
+        assert msg.cycle_time
+    cycles = {m.name: m.cycle_time for m in db.messages}
+    assert cycles == {
+        "SBW_DriverCmd": 10,
+        "SBW_Actuator": 5,
+        "ESC_Yaw": 10,
+        "ESC_Speed": 20,
+        "DIAG_FaultStatus": 5,
+        "SUP_State": 10,
+    }
+    senders = {m.name: m.senders for m in db.messages}
+    assert senders["DIAG_FaultStatus"] == ["DIAG_MON"] and senders["SUP_State"] == ["SUPERVISOR"]
+
+
+def test_bundled_copy_is_the_contract():
+    assert load_contract().path.resolve() == DBC.resolve()
+
+
+def test_value_tables_equal_the_enums():
+    c = load_contract()
+    assert c.choices("DIAG_FaultStatus", "Diagnosis") == {d.value: d.name for d in fm.Diagnosis}
+    assert c.choices("DIAG_FaultStatus", "MonitorState") == {s.value: s.name for s in fm.Status}
+    assert c.choices("SUP_State", "Mode") == {m.value: m.name for m in Mode}
+
+
+def test_resolutions_do_not_limit_the_diagnosis():
+    c = load_contract()
+    assert c.lsb("SBW_Actuator", "SteerAngle") <= 0.005
+    assert c.lsb("ESC_Yaw", "YawRate") <= 0.01  # against a 2.8 deg/s fault
+    assert c.lsb("SBW_Actuator", "MotorCurrent") <= 0.01
+    assert c.lsb("DIAG_FaultStatus", "Residual1") <= 0.001
+
+
+def test_frame_bits_from_first_principles():
+    # SOF 1, ID 11, RTR/IDE/r0 3, DLC 4, data 64, CRC 15, delimiters/ACK/EOF 1+2+7, IFS 3 = 111
+    assert frame_bits(8, worst_case=False) == 111
+    assert frame_bits(8, worst_case=True) == 111 + (34 + 64 - 1) // 4 == 135
+
+
+def test_emulator_bus_load_under_40_percent():
+    c = load_contract()
+    rows = bus_load(c, EMULATED)
+    assert sum(r[1] for r in rows) == pytest.approx(450.0)  # frames/s: 200 + 100 + 100 + 50
+    assert emulator_load(c) == pytest.approx(450 * 135 / 500_000)
+    assert emulator_load(c) <= 0.40
+
+
+def test_broken_dbc_is_refused_with_reasons(tmp_path):
+    text = DBC.read_text().replace("BO_ 208 ESC_Speed", "BO_ 208 ESC_Velocity")
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(text)
+    with pytest.raises(ValueError, match="ESC_Speed missing"):
+        load_contract(bad)
+    with pytest.raises(ValueError, match="cannot load DBC"):
+        load_contract(tmp_path / "absent.dbc")

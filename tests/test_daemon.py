@@ -1,0 +1,79 @@
+"""The monitor as a daemon: signals, systemd notification, bus options."""
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from sbw_can.monitor import SystemdNotifier
+
+
+def start_monitor(tmp_path, env_extra=None):
+    env = {**os.environ, **(env_extra or {})}
+    return subprocess.Popen(
+        [sys.executable, "-m", "sbw_can.cli", "monitor", "-i", "virtual", "-c", "daemon-test"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_stops_monitor_within_1s_exit_0(tmp_path, sig):
+    sock_path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(30.0)
+    proc = start_monitor(tmp_path, {"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "200000"})
+    try:
+        assert sock.recv(64) == b"READY=1"
+        t0 = time.monotonic()
+        kicks = 0
+        while time.monotonic() - t0 < 0.5:
+            if sock.recv(64) == b"WATCHDOG=1":
+                kicks += 1
+        assert kicks >= 4  # every 100 ms, half of WATCHDOG_USEC
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=5)
+        assert time.monotonic() - t0 < 1.0
+        assert rc == 0, proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+
+
+def test_no_interface_is_a_clear_error(tmp_path):
+    env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
+    env["HOME"] = str(tmp_path)  # no python-can config file either
+    out = subprocess.run(
+        [sys.executable, "-m", "sbw_can.cli", "monitor"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=60,
+    )
+    assert out.returncode == 2 and "no CAN interface" in out.stderr
+
+
+def test_notifier_is_silent_without_systemd():
+    n = SystemdNotifier(environ={})
+    n.notify("READY=1")
+    n.kick()
+    assert n.watchdog_interval_s is None
+
+
+def test_notifier_abstract_socket_and_watchdog_pid():
+    n = SystemdNotifier(
+        environ={"NOTIFY_SOCKET": "@sbw-test", "WATCHDOG_USEC": "1000000", "WATCHDOG_PID": "1"}
+    )
+    assert n.watchdog_interval_s is None  # the watchdog is for another process
+    n.close()

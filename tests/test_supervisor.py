@@ -1,0 +1,138 @@
+"""Supervisor state machine and its cycle on a virtual bus."""
+
+import itertools
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+import firmware_model as fm
+from sbw_can.codec import Transmitter
+from sbw_can.contract import load_contract
+from sbw_can.supervisor import Mode, Supervisor, SupervisorLogic
+
+D, S = fm.Diagnosis, fm.Status
+
+
+def logic():
+    return SupervisorLogic(silence_s=0.050, start_s=0.0)
+
+
+def feed(lg, t0, t1, diag=D.NONE, state=S.ACTIVE, dt=0.005):
+    """Status frames every dt from t0 while before t1; returns the time for the next one."""
+    n = 0
+    while t0 + n * dt < t1:
+        lg.on_status(t0 + n * dt, int(diag), int(state))
+        n += 1
+    return t0 + n * dt
+
+
+@pytest.mark.parametrize(
+    ("diag", "mode"),
+    [
+        (D.STEER_ANGLE_SENSOR, Mode.REDUNDANT_STEER_ANGLE_SENSOR),
+        (D.YAW_RATE_SENSOR, Mode.REDUNDANT_YAW_RATE_SENSOR),
+        (D.MOTOR_OR_CURRENT_SENSOR, Mode.BACKUP_MOTOR_CHANNEL),
+    ],
+)
+def test_diagnosis_selects_its_redundancy(diag, mode):
+    lg = logic()
+    t = feed(lg, 0.1, 1.0)
+    assert lg.mode is Mode.NORMAL
+    feed(lg, t, t + 0.5, diag)  # the latched diagnosis repeats every step: one transition
+    assert lg.mode is mode and len(lg.changes) == 1 and lg.changes[0].t_s == pytest.approx(t)
+
+
+def test_second_different_fault_while_degraded_is_safe_stop():
+    lg = logic()
+    t = feed(lg, 0.1, 0.5, D.YAW_RATE_SENSOR)
+    feed(lg, t, t + 0.1, D.STEER_ANGLE_SENSOR)
+    assert lg.mode is Mode.SAFE_STOP and "second fault" in lg.changes[-1].cause
+    feed(lg, t + 0.1, t + 0.2, D.NONE)
+    assert lg.mode is Mode.SAFE_STOP  # final
+
+
+def test_silent_monitor_is_safe_stop_after_50ms():
+    lg = logic()
+    last = feed(lg, 0.1, 0.5) - 0.005
+    lg.tick(last + 0.049)
+    assert lg.mode is Mode.NORMAL
+    lg.tick(last + 0.051)
+    assert lg.mode is Mode.SAFE_STOP and "silent" in lg.changes[-1].cause
+
+
+def test_persistent_invalid_inputs_are_safe_stop_after_500ms():
+    lg = logic()
+    t = feed(lg, 0.1, 0.5)
+    t = feed(lg, t, t + 0.3, state=S.INPUT_INVALID)
+    t = feed(lg, t, t + 0.1, state=S.INIT)  # a recovery resets the clock
+    assert lg.mode is Mode.NORMAL
+    feed(lg, t, t + 0.55, state=S.INPUT_INVALID)
+    assert lg.mode is Mode.SAFE_STOP and "invalid" in lg.changes[-1].cause
+
+
+def test_suspended_is_not_a_fault_and_startup_has_grace():
+    lg = logic()
+    lg.tick(0.9)
+    assert lg.mode is Mode.NORMAL
+    feed(lg, 0.95, 3.0, state=S.SUSPENDED)
+    assert lg.mode is Mode.NORMAL
+    lg2 = logic()
+    lg2.tick(1.01)
+    assert lg2.mode is Mode.SAFE_STOP and "within" in lg2.changes[-1].cause
+
+
+def test_undefined_values_are_safe_stop():
+    lg = logic()
+    lg.on_status(0.1, 9, 1)
+    assert lg.mode is Mode.SAFE_STOP
+
+
+def test_frames_failing_e2e_count_as_silence():
+    contract = load_contract()
+    sup = Supervisor(contract, start_s=0.0)
+    tx = Transmitter(contract)
+    arb, good = tx.encode(
+        "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1}
+    )
+    sup.on_message(can.Message(timestamp=0.1, arbitration_id=arb, data=good, is_extended_id=False))
+    t = 0.1
+    for _ in range(20):
+        t += 0.005
+        _, data = tx.encode(
+            "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 2, "MonitorState": 1}
+        )
+        bad = bytearray(data)
+        bad[0] ^= 0xFF  # a wrong CRC: its YAW_RATE_SENSOR must not be believed
+        sup.on_message(can.Message(timestamp=t, arbitration_id=arb, data=bytes(bad), is_extended_id=False))
+    assert sup.rx.counts["WRONG_CRC"] == 20
+    assert sup.logic.mode is Mode.SAFE_STOP and "silent or failing E2E" in sup.logic.changes[0].cause
+
+
+def test_sup_state_every_10ms_on_a_virtual_bus():
+    contract = load_contract()
+    channel = f"sup-{uuid.uuid4().hex[:6]}"
+    sup_bus = can.Bus(interface="virtual", channel=channel)
+    listener = can.Bus(interface="virtual", channel=channel)
+    stop = threading.Event()
+    sup = Supervisor(contract)
+    th = threading.Thread(target=sup.run, args=(sup_bus, stop))
+    th.start()
+    stamps = []
+    t_end = time.monotonic() + 1.0
+    while time.monotonic() < t_end:
+        msg = listener.recv(timeout=0.05)
+        if msg is not None and msg.arbitration_id == 0x80:
+            stamps.append(msg.timestamp)
+    stop.set()
+    th.join()
+    sup_bus.shutdown()
+    listener.shutdown()
+    periods = [b - a for a, b in itertools.pairwise(stamps)]
+    assert len(stamps) >= 90
+    assert sum(periods) / len(periods) == pytest.approx(0.010, rel=0.02)
+    # no monitor on this bus: after the 1 s grace the supervisor is in SAFE_STOP and says so
+    modes = [contract.message("SUP_State").decode(m)["Mode"] for m in [sup.state_frame().data]]
+    assert str(modes[0]) == "SAFE_STOP"
