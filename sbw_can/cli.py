@@ -256,7 +256,8 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     meas = measurements(_scenario(args), cal.T_s_s)
     if args.output:
         try:
-            n = emulator.write_log(meas, contract, cal.T_s_s, args.output, channel=args.channel or "vcan0")
+            channel = getattr(args, "channel", None) or "vcan0"
+            n = emulator.write_log(meas, contract, cal.T_s_s, args.output, channel=channel)
         except OSError as exc:
             raise ValueError(f"cannot write {args.output}: {exc}") from exc
         print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)

@@ -77,3 +77,68 @@ def test_notifier_abstract_socket_and_watchdog_pid():
     )
     assert n.watchdog_interval_s is None  # the watchdog is for another process
     n.close()
+
+
+def test_python_can_environment_configures_the_bus(tmp_path):
+    """No -i/-c: python-can's own configuration (here CAN_INTERFACE/CAN_CHANNEL) is used."""
+    sock_path = tmp_path / "n.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(30.0)
+    env = {
+        **os.environ,
+        "CAN_INTERFACE": "virtual",
+        "CAN_CHANNEL": "env-test",
+        "NOTIFY_SOCKET": str(sock_path),
+    }
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sbw_can.cli", "monitor"],
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+    )
+    try:
+        assert sock.recv(64) == b"READY=1"
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0
+        assert "env-test" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        sock.close()
+
+
+def test_emulate_output_writes_a_log_without_a_bus(tmp_path):
+    log = tmp_path / "a.log"
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "sbw_can.cli",
+            "emulate",
+            "--fault",
+            "steer-angle-bias",
+            "--onset",
+            "1",
+            "--duration",
+            "2",
+            "--seed",
+            "3",
+            "--output",
+            str(log),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    lines = log.read_text().splitlines()
+    assert len(lines) == 2 / 0.005 * 2.25 and lines[0].startswith("(0.000000) vcan0 0A0#")
+    bad = subprocess.run(
+        [sys.executable, "-m", "sbw_can.cli", "emulate", "--output", str(tmp_path / "no" / "x.log")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "cannot write" in bad.stderr
