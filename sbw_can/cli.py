@@ -372,6 +372,76 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 0 if result.ok else 1
 
 
+def _add_replay(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay", help="diagnose a recorded bus log (candump -l, .gz; .asc/.blf/.trc via python-can)"
+    )
+    p.add_argument("input", type=Path, metavar="INPUT")
+    p.add_argument(
+        "--output", type=Path, default=None, metavar="OUT.log", help="write the DIAG_FaultStatus frames"
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON summary")
+    p.add_argument(
+        "--plot", type=Path, default=None, metavar="FILE.png", help="residuals and thresholds over time"
+    )
+    p.add_argument(
+        "--channel", default=None, help="bus of a multi-bus log to replay (default: the first seen)"
+    )
+    p.add_argument("--dbc", type=Path, default=None)
+    _add_variant(p)
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sbw_can.contract import load_contract
+    from sbw_can.design import default_calibration
+    from sbw_can.replay import ReplayError, replay, summary
+
+    keep: list | None = [] if args.plot else None
+    try:
+        engine, report = replay(
+            args.input,
+            default_calibration(args.variant),
+            load_contract(args.dbc),
+            args.output,
+            args.channel,
+            progress=not args.json,
+            keep=keep,
+        )
+    except ReplayError as exc:
+        raise ValueError(str(exc)) from exc
+    s = summary(engine, report)
+    if args.plot:
+        from sbw_can.plot import plot_status_frames
+
+        plot_status_frames(keep, args.plot, f"replay of {args.input.name}")
+        s["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(s))
+    else:
+        for key in (
+            "frames",
+            "steps",
+            "diagnosis",
+            "detection_time_s",
+            "e2e_errors",
+            "timeouts",
+            "malformed_lines",
+            "other_bus_frames",
+            "truncated",
+            "seconds",
+            "frames_per_s",
+        ):
+            print(f"{key:>18s}: {s[key]}")
+        for tr in s["transitions"]:
+            print(
+                f"{'':>18s}  t={tr['time']:.4f} step {tr['step']} {tr['what']} "
+                f"{tr['from']} -> {tr['to']} {tr['cause']}"
+            )
+        for ex in s["malformed_examples"]:
+            print(f"{'malformed':>18s}  line {ex['line']}: {ex['text']}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sbw-can", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -379,6 +449,7 @@ def build_parser() -> argparse.ArgumentParser:
         _add_demo,
         _add_simulate,
         _add_emulate,
+        _add_replay,
         _add_monitor,
         _add_supervise,
         _add_design,
@@ -394,6 +465,7 @@ COMMANDS = {
     "emulate": _cmd_emulate,
     "monitor": _cmd_monitor,
     "supervise": _cmd_supervise,
+    "replay": _cmd_replay,
     "design": _cmd_design,
     "thresholds": _cmd_thresholds,
 }

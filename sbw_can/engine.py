@@ -39,6 +39,8 @@ class StatusFrame:
     rho2_deg: float
     diagnosis: fm.Diagnosis
     status: fm.Status
+    threshold1_deg: float
+    threshold2_deg: float
 
 
 @dataclass
@@ -173,7 +175,8 @@ class MonitorEngine:
             },
         )
         n = self.stats.steps
-        frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status)
+        thr1, thr2 = self.state.threshold_rad
+        frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status, math.degrees(thr1), math.degrees(thr2))
         if status is not self._status:
             cause = ", ".join(f"{n} {s.value}" for n, s in bad) if status is fm.Status.INPUT_INVALID else ""
             self.transitions.append(

@@ -58,3 +58,32 @@ def plot_result(res: Result, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_status_frames(frames: list, path: Path, title: str) -> None:
+    """Filtered residuals and thresholds of a replay (from the monitor's status frames)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.array([f.t_s for f in frames])
+    fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for j, (ax, colour) in enumerate(zip(axes, ("tab:blue", "tab:orange"), strict=True)):
+        rho = np.array([f.rho1_deg if j == 0 else f.rho2_deg for f in frames])
+        thr = np.array([f.threshold1_deg if j == 0 else f.threshold2_deg for f in frames])
+        active = np.array([f.status is fm.Status.ACTIVE for f in frames])
+        ax.plot(t, np.where(active, rho, np.nan), color=colour, lw=0.9, label=f"filtered rho{j + 1}")
+        ax.plot(t, np.where(active, thr, np.nan), "k:", lw=1.0, label="threshold")
+        ax.plot(t, np.where(active, -thr, np.nan), "k:", lw=1.0)
+        flagged = [f for f in frames if f.diagnosis is not fm.Diagnosis.NONE]
+        if flagged:
+            ax.axvline(flagged[0].t_s, color="tab:green", lw=0.8, label=flagged[0].diagnosis.name)
+        ax.set_ylabel("deg")
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper right", fontsize=7)
+    axes[0].set_title(title)
+    axes[1].set_xlabel("time (s, log timebase)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,193 @@
+"""candump replay: same engine as the live monitor, deterministic, bad input survives."""
+
+import gzip
+import json
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import can
+import pytest
+
+from sbw_can.contract import load_contract
+from sbw_can.design import default_calibration
+from sbw_can.emulator import candump_line, frames_from, send_live, write_log
+from sbw_can.engine import MonitorEngine
+from sbw_can.monitor import run_monitor
+from sbw_can.replay import ReplayError, replay, summary
+from sbw_can.simulate import Scenario, measurements, run_scenario
+
+
+@pytest.fixture(scope="module")
+def contract():
+    return load_contract()
+
+
+@pytest.fixture(scope="module")
+def fault_log(tmp_path_factory, cal, contract):
+    path = tmp_path_factory.mktemp("logs") / "a.log"
+    sc = Scenario(fault="steer-angle-bias", onset_s=2.5, duration_s=4.0, seed=3)
+    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, path)
+    return sc, path
+
+
+def test_replay_equals_simulate_and_is_repeatable(cal, contract, fault_log, tmp_path):
+    sc, path = fault_log
+    eng, rep = replay(path, cal, contract, tmp_path / "d1.log")
+    s = summary(eng, rep)
+    sim = run_scenario(sc, cal).summary()
+    assert s["diagnosis"] == sim["diagnosis"] == "STEER_ANGLE_SENSOR"
+    assert abs(s["detection_time_s"] - sim["detection_time_s"]) <= cal.T_s_s
+    assert s["steps"] == 4.0 / cal.T_s_s and s["frames"] == 4.0 / cal.T_s_s * 2.25
+    replay(path, cal, contract, tmp_path / "d2.log")
+    assert (tmp_path / "d1.log").read_bytes() == (tmp_path / "d2.log").read_bytes()
+    lines = (tmp_path / "d1.log").read_text().splitlines()
+    assert len(lines) == s["steps"] and lines[0].startswith("(0.002500) vcan0 090#")
+
+
+def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path):
+    """Emulator and monitor live on a virtual bus, everything recorded; the replay of the
+    recording emits the live monitor's DIAG_FaultStatus frames, byte for byte."""
+    channel = f"rec-{uuid.uuid4().hex[:6]}"
+    emu, mon, rec = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    stop = threading.Event()
+    recorded: list[can.Message] = []
+
+    def record():
+        while not stop.is_set():
+            m = rec.recv(timeout=0.05)
+            if m is not None:
+                recorded.append(m)
+
+    engine = MonitorEngine(cal, contract)
+    threads = [
+        threading.Thread(target=run_monitor, args=(mon, engine, stop)),
+        threading.Thread(target=record),
+    ]
+    for t in threads:
+        t.start()
+    sc = Scenario(fault="yaw-rate-bias", onset_s=1.5, duration_s=2.0, seed=5)
+    send_live(emu, frames_from(measurements(sc, cal.T_s_s), contract, cal.T_s_s))
+    time.sleep(0.2)
+    stop.set()
+    for t in threads:
+        t.join()
+    for b in (emu, mon, rec):
+        b.shutdown()
+    live = [bytes(m.data) for m in recorded if m.arbitration_id == 0x90]
+    assert engine.state.diagnosis.name == "YAW_RATE_SENSOR"
+    path = tmp_path / "session.log"
+    with open(path, "w") as f:
+        for m in recorded:
+            f.write(candump_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)))
+    kept: list = []
+    eng2, _ = replay(path, cal, contract, keep=kept)
+    replayed = [st.data for st in kept]
+    # The recorder stops with the monitor: the last few live frames may not be on record,
+    # and the replay steps on through the record's last timestamps. Compare what both have.
+    n = min(len(live), len(replayed))
+    assert n >= 2.0 / cal.T_s_s - 2
+    assert live[:n] == replayed[:n]
+    assert eng2.first_diagnosis.step == engine.first_diagnosis.step
+
+
+def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, tmp_path):
+    _, path = fault_log
+    lines = path.read_text().splitlines(keepends=True)
+    lines.insert(10, "garbage that is no frame\n")
+    lines.insert(20, "(12.5) vcan0 0A0#123\n")  # odd number of hex digits
+    lines.insert(30, "(0.1) can1 0A0#0011223344556677\n")  # another bus
+    lines.insert(40, "(0.0001) vcan0 0A0#0011223344556677\n")  # backwards in time, bad CRC too
+    lines.append("(9999.0) vcan0 123#00\n")  # a jump
+    bad = tmp_path / "bad.log"
+    bad.write_text("".join(lines))
+    eng, rep = replay(bad, cal, contract)
+    s = summary(eng, rep)
+    assert s["malformed_lines"] == 2
+    assert [e["line"] for e in s["malformed_examples"]] == [11, 21]
+    assert s["other_bus_frames"] == 1 and s["time_backwards"] == 1 and s["time_jumps"] == 1
+    assert s["diagnosis"] == "STEER_ANGLE_SENSOR"  # the good frames still diagnose
+
+
+def test_gzip_and_truncated_gzip(cal, contract, fault_log, tmp_path):
+    _, path = fault_log
+    gz = tmp_path / "a.log.gz"
+    gz.write_bytes(gzip.compress(path.read_bytes()))
+    full = summary(*replay(gz, cal, contract))
+    assert full["frames"] == 4.0 / cal.T_s_s * 2.25 and not full["truncated"]
+    cut = tmp_path / "cut.log.gz"
+    cut.write_bytes(gz.read_bytes()[: len(gz.read_bytes()) // 2])
+    part = summary(*replay(cut, cal, contract))
+    assert part["truncated"] and 0 < part["frames"] < full["frames"]
+
+
+def test_other_formats_through_logreader(cal, contract, fault_log, tmp_path):
+    _, path = fault_log
+    asc = tmp_path / "a.asc"
+    with can.ASCWriter(str(asc)) as w:
+        for m in can.LogReader(str(path)):
+            w.on_message_received(m)
+    s = summary(*replay(asc, cal, contract))
+    assert s["diagnosis"] == "STEER_ANGLE_SENSOR"
+
+
+@pytest.mark.parametrize("content", [None, b"\x00\x01binary nonsense\n" * 50])
+def test_unreadable_input_exits_nonzero_with_message(tmp_path, content):
+    path = tmp_path / "x.log"
+    if content is not None:
+        path.write_bytes(content)
+    out = subprocess.run(
+        [sys.executable, "-m", "sbw_can.cli", "replay", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert "cannot open" in out.stderr or "not a candump log" in out.stderr
+    with pytest.raises(ReplayError):
+        replay(path, default_calibration(), load_contract())
+
+
+def test_cli_acceptance(tmp_path):
+    a, d1, d2 = tmp_path / "a.log", tmp_path / "d.log", tmp_path / "d2.log"
+
+    def run(*args):
+        return subprocess.run(
+            [sys.executable, "-m", "sbw_can.cli", *args],
+            capture_output=True,
+            text=True,
+            timeout=300,
+            check=True,
+        )
+
+    run(
+        "emulate",
+        "--fault",
+        "steer-angle-bias",
+        "--onset",
+        "5",
+        "--duration",
+        "10",
+        "--seed",
+        "3",
+        "--output",
+        str(a),
+    )
+    s = json.loads(run("replay", str(a), "--output", str(d1), "--json").stdout)
+    run("replay", str(a), "--output", str(d2), "--json")
+    assert s["diagnosis"] == "STEER_ANGLE_SENSOR" and 0 <= s["detection_time_s"] - 5.0 <= 0.020
+    assert {
+        "frames",
+        "steps",
+        "diagnosis",
+        "detection_time_s",
+        "transitions",
+        "e2e_errors",
+        "timeouts",
+        "malformed_lines",
+        "seconds",
+        "frames_per_s",
+    } <= s.keys()
+    assert d1.read_bytes() == d2.read_bytes()
