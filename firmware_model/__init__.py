@@ -1,9 +1,20 @@
 """Firmware model of the steer-by-wire diagnostic core: calibration in, one fixed step.
 
 Nothing here imports can, cantools, sockets or scipy: `sbw_can` imports this
-package, never the reverse.
+package, never the reverse. The enums load without numba; the core (and numba) loads
+on first use of a name from it, so a program that only reads diagnoses starts fast.
 """
 
-from firmware_model.core import Calibration, Diagnosis, State, Status, Trace, reset, run, step
+from firmware_model.enums import Diagnosis, Status
 
 __all__ = ["Calibration", "Diagnosis", "State", "Status", "Trace", "reset", "run", "step"]
+_CORE = {"Calibration", "State", "Trace", "reset", "run", "step", "core"}
+
+
+def __getattr__(name: str):
+    if name in _CORE:
+        import importlib
+
+        core = importlib.import_module("firmware_model.core")
+        return core if name == "core" else getattr(core, name)
+    raise AttributeError(f"module 'firmware_model' has no attribute {name!r}")

@@ -34,32 +34,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from enum import IntEnum
 from functools import cached_property
 
 import numpy as np
 from numba import njit
 
+from firmware_model.enums import Diagnosis, Status
+
 N_STATE = 4  # x = [beta, r, delta, delta_dot] of eq. (4)
 N_ROW = N_STATE * N_STATE + 2 * N_STATE  # Phi (row major), Gamma_i, Gamma_r
-
-
-class Diagnosis(IntEnum):
-    """Isolated fault, as the DBC's `Diagnosis` value table."""
-
-    NONE = 0
-    STEER_ANGLE_SENSOR = 1
-    YAW_RATE_SENSOR = 2
-    MOTOR_OR_CURRENT_SENSOR = 3
-
-
-class Status(IntEnum):
-    """Core status, as the DBC's `MonitorState` value table."""
-
-    INIT = 0  # observers and filters settling after start or re-initialisation
-    ACTIVE = 1
-    SUSPENDED = 2  # speed outside the calibrated range: no diagnosis
-    INPUT_INVALID = 3  # a non-finite input: no diagnosis, re-initialise on recovery
 
 
 @dataclass(frozen=True)

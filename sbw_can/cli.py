@@ -9,8 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from sbw_can import plant
-from sbw_can.maneuvers import MANEUVERS
+from sbw_can.scenario import FAULTS, MANEUVERS
 
 
 def _positive(kind: type) -> callable:
@@ -37,7 +36,7 @@ def _finite(text: str) -> float:
 
 
 def _add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> None:
-    p.add_argument("--fault", choices=plant.FAULTS, default="none")
+    p.add_argument("--fault", choices=FAULTS, default="none")
     p.add_argument(
         "--magnitude",
         type=_finite,
@@ -53,7 +52,7 @@ def _add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> 
 
 
 def _scenario(args: argparse.Namespace):
-    from sbw_can.simulate import Scenario
+    from sbw_can.scenario import Scenario
 
     return Scenario(
         fault=args.fault,
@@ -135,7 +134,7 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from sbw_can.design import default_calibration
+    from sbw_can.calibration import default_calibration
     from sbw_can.simulate import run_scenario
 
     res = run_scenario(_scenario(args), default_calibration(args.variant))
@@ -244,8 +243,8 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from sbw_can import emulator
+    from sbw_can.calibration import default_calibration
     from sbw_can.contract import load_contract
-    from sbw_can.design import default_calibration
     from sbw_can.simulate import measurements
 
     contract = load_contract(args.dbc)
@@ -253,7 +252,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         print(emulator.info(contract))
         return 0
     cal = default_calibration()
-    meas = measurements(_scenario(args), cal.T_s_s)
+    meas = measurements(_scenario(args), cal.T_s_s, cache=True)
     if args.output:
         try:
             channel = getattr(args, "channel", None) or "vcan0"
@@ -284,8 +283,8 @@ def _add_monitor(sub: argparse._SubParsersAction) -> None:
 def _cmd_monitor(args: argparse.Namespace) -> int:
     import logging
 
+    from sbw_can.calibration import default_calibration
     from sbw_can.contract import load_contract
-    from sbw_can.design import default_calibration
     from sbw_can.engine import MonitorEngine
     from sbw_can.monitor import SystemdNotifier, run_monitor
 
@@ -317,6 +316,13 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 def _add_supervise(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("supervise", help="supervisor: DIAG_FaultStatus in, redundancy mode SUP_State out")
     _add_bus(p)
+    p.add_argument(
+        "--startup-grace",
+        type=_positive(float),
+        default=1.0,
+        metavar="S",
+        help="time the monitor has to send its first valid status before SAFE_STOP (default 1 s)",
+    )
 
 
 def _cmd_supervise(args: argparse.Namespace) -> int:
@@ -327,7 +333,7 @@ def _cmd_supervise(args: argparse.Namespace) -> int:
 
     _logging(args)
     contract = load_contract(args.dbc)
-    supervisor = Supervisor(contract)
+    supervisor = Supervisor(contract, grace_s=args.startup_grace)
     stop = _stop_on_signals()
     bus = _open_bus(args)
     try:
@@ -348,9 +354,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
+    from sbw_can.calibration import default_calibration
     from sbw_can.contract import load_contract
     from sbw_can.demo import run_demo
-    from sbw_can.design import default_calibration
 
     result = run_demo(
         _scenario(args), default_calibration(args.variant), load_contract(args.dbc), echo=not args.json
@@ -392,8 +398,8 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    from sbw_can.calibration import default_calibration
     from sbw_can.contract import load_contract
-    from sbw_can.design import default_calibration
     from sbw_can.replay import ReplayError, replay, summary
 
     keep: list | None = [] if args.plot else None

@@ -21,7 +21,7 @@ import can
 
 from sbw_can.codec import Transmitter
 from sbw_can.contract import Contract, bus_load, clamp_to_signal
-from sbw_can.plant import Measurements
+from sbw_can.scenario import Measurements
 
 EMULATED = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")
 

@@ -12,8 +12,9 @@ import math
 import numpy as np
 import scipy.signal
 
-from sbw_can.design import A_matrix
+from sbw_can.model import A_matrix
 from sbw_can.params import VehicleParams
+from sbw_can.scenario import MANEUVERS, NO_FAULT_SET  # noqa: F401 (re-exported)
 
 MAX_ROAD_WHEEL_RAD = math.radians(30.0)  # near full lock of a road car
 
@@ -52,10 +53,6 @@ def _program(name: str, t: np.ndarray) -> tuple[np.ndarray, float]:
     if name == "straight":
         return np.zeros_like(t), 0.0
     raise ValueError(f"unknown manoeuvre {name!r}; one of {MANEUVERS}")
-
-
-MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius", "straight")
-NO_FAULT_SET = ("slalom", "slalom-1hz", "lane-change", "constant-radius")
 
 
 def road_wheel_command(

@@ -27,22 +27,8 @@ import numpy as np
 from numba import njit
 
 from sbw_can.params import G_M_S2, VehicleParams
+from sbw_can.scenario import DEFAULT_MAGNITUDE, FAULT_UNITS, FAULTS, Measurements  # noqa: F401 (re-exported)
 
-FAULTS = ("none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
-FAULT_UNITS = {
-    "none": "",
-    "steer-angle-bias": "deg",
-    "yaw-rate-bias": "deg/s",
-    "current-sensor-bias": "A",
-    "motor-constant-drop": "fraction of k_m lost",
-}
-DEFAULT_MAGNITUDE = {
-    "none": 0.0,
-    "steer-angle-bias": 1.0,
-    "yaw-rate-bias": 2.8,
-    "current-sensor-bias": 5.0,
-    "motor-constant-drop": 0.5,
-}
 MISMATCHED = (
     "m_kg",
     "a_m",
@@ -255,25 +241,6 @@ def _integrate(p, cmd, steer_noise, x0, n_sub, x_log, i_log, ay_log, steer_meas_
 def mismatched(p: VehicleParams, rng: np.random.Generator, spread: float) -> VehicleParams:
     """The truth vehicle: each parameter of MISMATCHED scaled by U(1-spread, 1+spread)."""
     return p.scaled(**{n: float(rng.uniform(1.0 - spread, 1.0 + spread)) for n in MISMATCHED})
-
-
-@dataclass(frozen=True)
-class Measurements:
-    """What the monitor receives, one row per T_s step, in SI units.
-
-    Each signal is sampled at its message's cycle, held in between, quantised at the
-    bus resolution; `t_s` is the step time. Truth values ride along for plots and tests.
-    """
-
-    t_s: np.ndarray
-    current_A: np.ndarray
-    yaw_rate_rad_s: np.ndarray
-    steer_angle_rad: np.ndarray
-    speed_m_s: np.ndarray
-    lat_accel_m_s2: np.ndarray
-    handwheel_rad: np.ndarray
-    true_state: np.ndarray  # (n, 4) beta, r, delta, delta_dot
-    true_current_A: np.ndarray
 
 
 def _sample_hold(values: np.ndarray, T_s: float, cycle_s: float) -> np.ndarray:

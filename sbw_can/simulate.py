@@ -2,41 +2,27 @@
 
 from __future__ import annotations
 
+import hashlib
 import math
-from dataclasses import asdict, dataclass
+import os
+from dataclasses import asdict, dataclass, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 import firmware_model as fm
-from sbw_can import plant
-from sbw_can.design import default_calibration
-from sbw_can.maneuvers import road_wheel_command
+from sbw_can.calibration import cache_dir, default_calibration, source_hash
 from sbw_can.params import VehicleParams, load_vehicle
+from sbw_can.scenario import FAULT_UNITS, FAULTS, Measurements, Scenario
 
-
-@dataclass(frozen=True)
-class Scenario:
-    """One simulated run. Magnitude in the fault's unit (plant.FAULT_UNITS)."""
-
-    fault: str = "none"
-    magnitude: float | None = None  # None: the fault's default (paper values)
-    onset_s: float = 5.0
-    speed_m_s: float = 6.5
-    maneuver: str = "slalom"
-    duration_s: float = 10.0
-    seed: int = 0
-    mismatch: float = 0.10
-    lat_accel_m_s2: float = 4.0
-
-    @property
-    def magnitude_value(self) -> float:
-        return plant.DEFAULT_MAGNITUDE[self.fault] if self.magnitude is None else self.magnitude
+if TYPE_CHECKING:
+    from sbw_can import plant
 
 
 @dataclass(frozen=True)
 class Result:
     scenario: Scenario
-    meas: plant.Measurements
+    meas: Measurements
     trace: fm.Trace
     cal: fm.Calibration
 
@@ -48,15 +34,40 @@ def measurements(
     sc: Scenario,
     T_s: float,
     nominal: VehicleParams | None = None,
-    extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
+    extras: plant.PlantExtras | None = None,
     sensors: plant.Sensors | None = None,
-) -> plant.Measurements:
+    cache: bool = False,
+) -> Measurements:
     """What the monitor receives in scenario `sc`: the truth plant under the driver,
-    sampled every T_s (the emulator broadcasts exactly these values)."""
-    if sc.fault not in plant.FAULTS:
-        raise ValueError(f"unknown fault {sc.fault!r}; one of {plant.FAULTS}")
+    sampled every T_s (the emulator broadcasts exactly these values).
+
+    `cache=True` (the emulator) keeps the result on disk under a hash of the scenario and
+    the code and data that produce it, so a second start needs neither numba nor scipy.
+    """
+    if sc.fault not in FAULTS:
+        raise ValueError(f"unknown fault {sc.fault!r}; one of {FAULTS}")
     if not (sc.duration_s > 0 and sc.speed_m_s > 0 and 0 <= sc.mismatch < 1):
         raise ValueError("duration and speed must be positive, mismatch in [0, 1)")
+    path = None
+    if cache and nominal is None and extras is None and sensors is None:
+        code = source_hash(
+            "sbw_can.plant",
+            "sbw_can.maneuvers",
+            "sbw_can.simulate",
+            "sbw_can.model",
+            data=("corvette_c5.toml", "sbw.dbc"),
+        )
+        which = hashlib.sha256(repr((sc, T_s)).encode()).hexdigest()[:16]
+        path = cache_dir() / f"measurements-{code}-{which}.npz"
+        try:
+            with np.load(path) as z:
+                return Measurements(**{f.name: z[f.name] for f in fields(Measurements)})
+        except (OSError, KeyError, ValueError):
+            pass
+    from sbw_can import plant
+    from sbw_can.maneuvers import road_wheel_command
+
+    extras = extras or plant.DEFAULT_EXTRAS
     nominal = nominal or load_vehicle()
     rng = np.random.default_rng(sc.seed)
     truth = plant.mismatched(nominal, rng, sc.mismatch)
@@ -70,16 +81,25 @@ def measurements(
         lat_accel_m_s2=sc.lat_accel_m_s2,
     )
     onset = sc.onset_s if sc.fault != "none" else math.inf
-    return plant.simulate_plant(
+    meas = plant.simulate_plant(
         truth, nominal, cmd, sc.speed_m_s, T_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
     )
+    if path is not None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
+            np.savez(tmp, **{f.name: getattr(meas, f.name) for f in fields(Measurements)})
+            tmp.replace(path)
+        except OSError:
+            pass
+    return meas
 
 
 def run_scenario(
     sc: Scenario,
     cal: fm.Calibration | None = None,
     nominal: VehicleParams | None = None,
-    extras: plant.PlantExtras = plant.DEFAULT_EXTRAS,
+    extras: plant.PlantExtras | None = None,
     sensors: plant.Sensors | None = None,
 ) -> Result:
     """Simulate the plant for `sc` and run the core over its measurements."""
@@ -122,7 +142,7 @@ def summarise(res: Result) -> dict:
     return {
         "fault": sc.fault,
         "magnitude": sc.magnitude_value,
-        "magnitude_unit": plant.FAULT_UNITS[sc.fault],
+        "magnitude_unit": FAULT_UNITS[sc.fault],
         "onset_s": sc.onset_s if sc.fault != "none" else None,
         "speed_m_s": sc.speed_m_s,
         "maneuver": sc.maneuver,

@@ -12,7 +12,8 @@ State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
 
 A silent monitor, or one whose frames fail E2E, is itself a fault: the steering is no
 longer diagnosed. Before the first good frame the monitor gets a start-up grace
-(1 s). SUSPENDED (speed outside the model's range) and INIT are not faults.
+(1 s by default, `--startup-grace`). SUSPENDED (speed outside the model's range)
+and INIT are not faults.
 """
 
 from __future__ import annotations

@@ -24,8 +24,8 @@ from pathlib import Path
 import can
 
 import firmware_model as fm
+from sbw_can.calibration import default_calibration
 from sbw_can.contract import load_contract
-from sbw_can.design import default_calibration
 from sbw_can.emulator import write_log
 from sbw_can.simulate import Scenario, measurements
 

@@ -1,6 +1,6 @@
 import pytest
 
-from sbw_can.design import default_calibration
+from sbw_can.calibration import default_calibration
 from sbw_can.params import load_vehicle
 
 

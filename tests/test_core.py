@@ -178,7 +178,17 @@ def test_firmware_model_source_imports_only_stdlib_numpy_numba():
     import ast
     from pathlib import Path
 
-    allowed = {"__future__", "math", "dataclasses", "enum", "functools", "numpy", "numba", "firmware_model"}
+    allowed = {
+        "__future__",
+        "math",
+        "dataclasses",
+        "enum",
+        "functools",
+        "importlib",
+        "numpy",
+        "numba",
+        "firmware_model",
+    }
     for path in Path(fm.__file__).parent.glob("*.py"):
         tree = ast.parse(path.read_text())
         for node in ast.walk(tree):

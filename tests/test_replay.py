@@ -11,8 +11,8 @@ import uuid
 import can
 import pytest
 
+from sbw_can.calibration import default_calibration
 from sbw_can.contract import load_contract
-from sbw_can.design import default_calibration
 from sbw_can.emulator import candump_line, frames_from, send_live, write_log
 from sbw_can.engine import MonitorEngine
 from sbw_can.monitor import run_monitor

@@ -1,0 +1,68 @@
+"""Scenarios and measurements: the plain data of a run, with nothing heavy to import.
+
+The emulator, the command line and the campaigns share these names; the truth plant
+(numba) and the driver model (scipy) that produce `Measurements` load only when a
+scenario is actually simulated.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+FAULTS = ("none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
+FAULT_UNITS = {
+    "none": "",
+    "steer-angle-bias": "deg",
+    "yaw-rate-bias": "deg/s",
+    "current-sensor-bias": "A",
+    "motor-constant-drop": "fraction of k_m lost",
+}
+DEFAULT_MAGNITUDE = {
+    "none": 0.0,
+    "steer-angle-bias": 1.0,
+    "yaw-rate-bias": 2.8,
+    "current-sensor-bias": 5.0,
+    "motor-constant-drop": 0.5,
+}
+MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius", "straight")
+NO_FAULT_SET = ("slalom", "slalom-1hz", "lane-change", "constant-radius")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One simulated run. Magnitude in the fault's unit (FAULT_UNITS)."""
+
+    fault: str = "none"
+    magnitude: float | None = None  # None: the fault's default (paper values)
+    onset_s: float = 5.0
+    speed_m_s: float = 6.5
+    maneuver: str = "slalom"
+    duration_s: float = 10.0
+    seed: int = 0
+    mismatch: float = 0.10
+    lat_accel_m_s2: float = 4.0
+
+    @property
+    def magnitude_value(self) -> float:
+        return DEFAULT_MAGNITUDE[self.fault] if self.magnitude is None else self.magnitude
+
+
+@dataclass(frozen=True)
+class Measurements:
+    """What the monitor receives, one row per T_s step, in SI units.
+
+    Each signal is sampled at its message's cycle, held in between, quantised at the
+    bus resolution; `t_s` is the step time. Truth values ride along for plots and tests.
+    """
+
+    t_s: np.ndarray
+    current_A: np.ndarray
+    yaw_rate_rad_s: np.ndarray
+    steer_angle_rad: np.ndarray
+    speed_m_s: np.ndarray
+    lat_accel_m_s2: np.ndarray
+    handwheel_rad: np.ndarray
+    true_state: np.ndarray  # (n, 4) beta, r, delta, delta_dot
+    true_current_A: np.ndarray
