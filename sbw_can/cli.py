@@ -243,20 +243,20 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from sbw_can import emulator
-    from sbw_can.calibration import default_calibration
     from sbw_can.contract import load_contract
+    from sbw_can.params import load_settings
     from sbw_can.simulate import measurements
 
     contract = load_contract(args.dbc)
     if args.info:
         print(emulator.info(contract))
         return 0
-    cal = default_calibration()
-    meas = measurements(_scenario(args), cal.T_s_s, cache=True)
+    T_s = float(load_settings()["core"]["T_s_s"])
+    meas = measurements(_scenario(args), T_s, cache=True)
     if args.output:
         try:
             channel = getattr(args, "channel", None) or "vcan0"
-            n = emulator.write_log(meas, contract, cal.T_s_s, args.output, channel=channel)
+            n = emulator.write_log(meas, contract, T_s, args.output, channel=channel)
         except OSError as exc:
             raise ValueError(f"cannot write {args.output}: {exc}") from exc
         print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)
@@ -265,7 +265,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     bus = _open_bus(args)
     try:
-        n = emulator.send_live(bus, emulator.frames_from(meas, contract, cal.T_s_s), stop)
+        n = emulator.send_live(bus, emulator.frames_from(meas, contract, T_s), stop)
     finally:
         bus.shutdown()
     print(f"sent {n} frames", file=sys.stderr)

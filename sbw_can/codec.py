@@ -19,7 +19,10 @@ from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
 from sbw_can.contract import Contract
 
 COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
-MAX_DELTA_COUNTER = 2  # one lost frame is tolerated (AUTOSAR "OK, some lost")
+# No lost frame is tolerated: the thresholds were calibrated on complete data, and a
+# lost sensor frame holds a value one cycle too long (seen on a loaded vcan0, where it
+# led to a false diagnosis). A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
+MAX_DELTA_COUNTER = 1
 
 
 class E2EStatus(Enum):

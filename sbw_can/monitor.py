@@ -59,6 +59,27 @@ class SystemdNotifier:
             self._sock.close()
 
 
+RCVBUF_BYTES = 4 << 20
+
+
+def _enlarge_receive_buffer(bus: can.BusABC) -> None:
+    """A SocketCAN socket keeps ~200 frames by default: a monitor starved of CPU for a
+    fraction of a second would lose frames. Ask the kernel for more (capped by
+    net.core.rmem_max unless privileged)."""
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RCVBUF_BYTES)
+        if hasattr(socket, "SO_RCVBUFFORCE"):
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUFFORCE, RCVBUF_BYTES)
+            except OSError:
+                pass  # needs CAP_NET_ADMIN; SO_RCVBUF's value stands
+    except OSError as exc:
+        log.warning("receive buffer not enlarged: %s", exc)
+
+
 def run_monitor(
     bus: can.BusABC,
     engine: MonitorEngine,
@@ -68,6 +89,7 @@ def run_monitor(
 ) -> None:
     """Receive, step, send DIAG_FaultStatus, until `stop` is set. Never raises on input."""
     T = engine.cal.T_s_s
+    _enlarge_receive_buffer(bus)
     if notifier is not None:
         notifier.notify("READY=1")
     while not stop.is_set():

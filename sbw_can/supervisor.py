@@ -133,13 +133,16 @@ class SupervisorLogic:
 class Supervisor:
     """The supervisor on a bus: checks DIAG_FaultStatus, sends SUP_State every cycle."""
 
-    def __init__(self, contract: Contract, start_s: float | None = None) -> None:
+    def __init__(
+        self, contract: Contract, start_s: float | None = None, grace_s: float = STARTUP_GRACE_S
+    ) -> None:
         self.contract = contract
         self.rx = Receiver(contract, ("DIAG_FaultStatus",))
         self.tx = Transmitter(contract)
         self.logic = SupervisorLogic(
             silence_s=contract.timeout_s("DIAG_FaultStatus"),
             start_s=time.time() if start_s is None else start_s,
+            grace_s=grace_s,
         )
         self.sent = 0
 

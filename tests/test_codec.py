@@ -46,8 +46,10 @@ def test_receiver_statuses(contract):
     assert rx.check(0.005, 0xA0, f[1]).status is E2EStatus.OK
     assert rx.check(0.006, 0xA0, f[1]).status is E2EStatus.REPEATED
     assert rx.fresh("SBW_Actuator", 0.007) is E2EStatus.OK  # a repeat does not invalidate
-    assert rx.check(0.010, 0xA0, f[3]).status is E2EStatus.OK  # one frame lost: tolerated
-    assert rx.check(0.015, 0xA0, f[7]).status is E2EStatus.WRONG_SEQUENCE
+    assert rx.check(0.010, 0xA0, f[2]).status is E2EStatus.OK
+    assert rx.check(0.015, 0xA0, f[4]).status is E2EStatus.WRONG_SEQUENCE  # one frame lost is a gap too
+    assert rx.check(0.016, 0xA0, f[5]).status is E2EStatus.OK  # re-synchronised on 4
+    assert rx.check(0.017, 0xA0, f[7]).status is E2EStatus.WRONG_SEQUENCE
     assert rx.fresh("SBW_Actuator", 0.016) is E2EStatus.WRONG_SEQUENCE
     bad = bytearray(frames(contract, "SBW_Actuator", 1, SteerAngle=2.0, MotorCurrent=1.0)[0])
     bad[3] ^= 0x10
@@ -69,7 +71,7 @@ def test_receiver_statuses(contract):
         counts["WRONG_SEQUENCE"],
         counts["WRONG_CRC"],
         counts["WRONG_DLC"],
-    ) == (4, 1, 1, 1, 1)
+    ) == (5, 1, 2, 1, 1)
 
 
 def test_foreign_frames_are_counted_never_raised(contract):

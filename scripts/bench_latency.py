@@ -1,0 +1,137 @@
+"""Latency of the monitor on SocketCAN: frame in -> DIAG_FaultStatus out, and its CPU share.
+
+Starts `sbw-can monitor -i socketcan -c vcan0` as a process, plays the emulator's frames
+onto vcan0 from this process for --seconds, records every frame with kernel timestamps,
+and reports, per status frame:
+  processing latency: the status frame's timestamp minus that of the last input frame
+                      before it (the frame that let the step run: receive, step, send);
+  data age:           minus the SBW_Actuator frame whose values the step used.
+CPU share: the monitor's user+system time over the wall time of the run (/proc).
+
+Inside ../shared/tools/vcan-vm the guest is emulated in software (~16x slower than the
+host), so these are not hardware figures; they are printed as such.
+Last line: {"p50_ms": ..., "p99_ms": ..., "p999_ms": ..., "cpu_share": ..., ...}
+
+Usage: python scripts/bench_latency.py [--seconds 20] [--channel vcan0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import can
+
+from sbw_can.contract import load_contract
+from sbw_can.emulator import frames_from, send_live
+from sbw_can.params import load_settings
+from sbw_can.simulate import Scenario, measurements
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def percentile(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, int(q * len(s)))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=20.0)
+    ap.add_argument("--channel", default="vcan0")
+    args = ap.parse_args()
+    contract = load_contract()
+    T_s = float(load_settings()["core"]["T_s_s"])
+    meas = measurements(Scenario(duration_s=args.seconds, seed=21), T_s, cache=True)
+    name = f"sbw-lat-{os.getpid()}"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind("\0" + name)  # abstract namespace: the VM's 9p file systems take no sockets
+    sock.settimeout(600)
+    mon = subprocess.Popen(
+        [sys.executable, "-m", "sbw_can.cli", "monitor", "-i", "socketcan", "-c", args.channel],
+        env={**os.environ, "NOTIFY_SOCKET": "@" + name},
+        stderr=subprocess.DEVNULL,
+    )
+    while sock.recv(64) != b"READY=1":
+        pass
+    tx = can.Bus(interface="socketcan", channel=args.channel)
+    rx = can.Bus(interface="socketcan", channel=args.channel)
+    seen: list[tuple[float, int]] = []
+    stop = threading.Event()
+
+    def record() -> None:
+        while not stop.is_set():
+            m = rx.recv(timeout=0.1)
+            if m is not None:
+                seen.append((m.timestamp, m.arbitration_id))
+
+    th = threading.Thread(target=record)
+    th.start()
+    cpu0, wall0 = cpu_seconds(mon.pid), time.monotonic()
+    send_live(tx, frames_from(meas, contract, T_s))
+    cpu1, wall1 = cpu_seconds(mon.pid), time.monotonic()
+    time.sleep(0.3)
+    stop.set()
+    th.join()
+    mon.terminate()
+    mon.wait(timeout=10)
+    tx.shutdown()
+    rx.shutdown()
+
+    inputs = sorted(t for t, i in seen if i in (0xA0, 0xB0, 0xC0, 0xD0))
+    actuator = sorted(t for t, i in seen if i == 0xA0)
+    diag = sorted(t for t, i in seen if i == 0x90)
+    t_last_input = inputs[-1]
+    proc, age = [], []
+    for t in diag:
+        if t > t_last_input:
+            break  # after the traffic the monitor steps on the silence timer: not frame-driven
+        k = bisect.bisect_left(inputs, t) - 1
+        a = bisect.bisect_left(actuator, t) - 2  # the step holds the actuator frame before its trigger
+        if k >= 0 and a >= 0:
+            proc.append(1000 * (t - inputs[k]))
+            age.append(1000 * (t - actuator[a]))
+    share = (cpu1 - cpu0) / (wall1 - wall0)
+    vm = (
+        "software-emulated VM: not hardware figures"
+        if not Path("/dev/kvm").exists() or os.environ.get("VCANVM")
+        else "this machine"
+    )
+    print(f"{len(diag)} status frames, {len(inputs)} input frames over {wall1 - wall0:.1f} s ({vm})")
+    print(
+        f"processing latency (last input frame -> status frame): p50 {percentile(proc, 0.5):.3f} ms, "
+        f"p99 {percentile(proc, 0.99):.3f} ms, p99.9 {percentile(proc, 0.999):.3f} ms"
+    )
+    print(
+        f"data age (actuator frame used -> status frame): p50 {percentile(age, 0.5):.3f} ms, "
+        f"p99 {percentile(age, 0.99):.3f} ms"
+    )
+    print(f"monitor CPU share: {100 * share:.1f} % of one core")
+    print(
+        json.dumps(
+            {
+                "p50_ms": round(percentile(proc, 0.5), 3),
+                "p99_ms": round(percentile(proc, 0.99), 3),
+                "p999_ms": round(percentile(proc, 0.999), 3),
+                "data_age_p50_ms": round(percentile(age, 0.5), 3),
+                "cpu_share": round(share, 4),
+                "status_frames": len(diag),
+                "note": vm,
+            }
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,308 @@
+"""The product's processes on a real kernel CAN bus (SocketCAN vcan0), with can-utils.
+
+Run natively where vcan0 exists (`sudo bash scripts/setup-vcan.sh`), or in CI inside
+`../shared/tools/vcan-vm`. Every program is started as a user starts it:
+`sbw-can emulate|monitor|supervise -i socketcan -c vcan0`, `candump`, `cansend`,
+`cangen`, `canplayer`.
+
+Under the VM's software emulation Python runs ~16x slower and a process takes 10-30 s
+to start, so the tests wait for readiness (systemd's READY=1 from the monitor) rather
+than sleeping, and share one recorded session where they can.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+
+from tests.vcan_scenarios import CANPLAYER, FLOOD, SESSION, emulate_args
+
+IFACE = os.environ.get("SBW_VCAN", "vcan0")
+TOOLS = ("candump", "cansend", "cangen", "canplayer")
+
+
+def _vcan_reason() -> str | None:
+    if not hasattr(socket, "AF_CAN"):
+        return "this Python has no socket.AF_CAN"
+    if not Path(f"/sys/class/net/{IFACE}").exists():
+        return f"no {IFACE} interface (sudo bash scripts/setup-vcan.sh, or run in ../shared/tools/vcan-vm)"
+    try:
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
+        s.bind((IFACE,))
+        s.close()
+    except OSError as exc:
+        return f"cannot open a CAN_RAW socket on {IFACE}: {exc}"
+    missing = [t for t in TOOLS if shutil.which(t) is None]
+    if missing:
+        return f"can-utils missing ({', '.join(missing)}): apt-get install -y can-utils"
+    return None
+
+
+REASON = _vcan_reason()
+if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
+    # CI runs these inside the VM and must not pass by skipping them.
+    raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
+pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+SBW = [sys.executable, "-m", "sbw_can.cli"]
+BUS = ["-i", "socketcan", "-c", IFACE]
+
+
+def start(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
+    return subprocess.Popen(
+        args,
+        stdout=open(log.with_suffix(".out"), "w"),
+        stderr=open(log, "w"),
+        env={**os.environ, **(env or {})},
+    )
+
+
+class Notify:
+    """A NOTIFY_SOCKET the monitor reports READY=1 to: in the abstract namespace, since the
+    VM's file systems (9p) take no socket files."""
+
+    def __init__(self, _unused: Path | None = None) -> None:
+        self.path = f"@sbw-test-{uuid.uuid4().hex}"
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind("\0" + self.path[1:])
+
+    def wait(self, what: bytes, timeout: float) -> None:
+        self.sock.settimeout(timeout)
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.sock.recv(256) == what:
+                return
+        raise TimeoutError(what)
+
+
+def read_candump(path: Path) -> list[tuple[float, int, bytes]]:
+    out = []
+    for line in path.read_text().splitlines():
+        parts = line.split()
+        if len(parts) < 3 or "#" not in parts[2]:
+            continue
+        ident, data = parts[2].split("#", 1)
+        out.append((float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
+    return out
+
+
+def good(frames, arbitration_id, contract):
+    """Frames of one id that pass E2E (random traffic may use the id too), decoded."""
+    from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
+
+    msg = contract.by_id[arbitration_id]
+    return [
+        (t, d, msg.decode(d, decode_choices=False))
+        for t, i, d in frames
+        if i == arbitration_id
+        and len(d) == 8
+        and e2e_p01_check(bytearray(d), i, data_id_mode=E2E_P01_DATAID_BOTH)
+    ]
+
+
+def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> tuple[int, float]:
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    try:
+        rc = proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        rc = proc.wait()
+    return rc, time.monotonic() - t0
+
+
+@pytest.fixture(scope="module")
+def contract():
+    from sbw_can.contract import load_contract
+
+    return load_contract()
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
+    yaw-rate fault; SIGTERM ends the monitor before the emulator stops."""
+    d = tmp_path_factory.mktemp("session")
+    rec = d / "candump.log"
+    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
+    notify = Notify(d / "notify.sock")
+    mon = start([*SBW, "monitor", *BUS], d / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
+    notify.wait(b"READY=1", timeout=300)
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(SESSION)], d / "emulator.err")
+    # The monitor runs until well after the fault; its SIGTERM is part of the record.
+    t_emu = time.monotonic()
+    while time.monotonic() - t_emu < 400 and not _saw_emulator_frames(rec):
+        time.sleep(0.2)
+    time.sleep(SESSION["stop_monitor_at_s"])
+    mon_rc, mon_stop_s = stop(mon)
+    time.sleep(1.0)  # the supervisor notices the silence
+    emu.wait(timeout=SESSION["duration"] + 120)
+    sup_rc, _ = stop(sup)
+    time.sleep(0.3)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=10)
+    return {
+        "dir": d,
+        "record": rec,
+        "frames": read_candump(rec),
+        "monitor_rc": mon_rc,
+        "monitor_stop_s": mon_stop_s,
+        "supervisor_rc": sup_rc,
+        "monitor_err": (d / "monitor.err").read_text(),
+        "supervisor_err": (d / "supervisor.err").read_text(),
+    }
+
+
+def _saw_emulator_frames(rec: Path) -> bool:
+    try:
+        return " 0A0#" in rec.read_text()
+    except OSError:
+        return False
+
+
+def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract):
+    frames = session["frames"]
+    modes = [(t, sig["Mode"]) for t, _, sig in good(frames, 0x80, contract)]
+    seq = [m for i, (_, m) in enumerate(modes) if i == 0 or modes[i - 1][1] != m]
+    assert seq[:2] == [0, 2], seq  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
+    t0 = next(t for t, i, _ in frames if i == 0xA0)  # bus time of the emulator's first frame
+    onset = t0 + SESSION["onset"]
+    t_switch = next(t for t, m in modes if m == 2)
+    print(
+        f"onset -> REDUNDANT_YAW_RATE_SENSOR on the bus: {1000 * (t_switch - onset):.1f} ms"
+        " (VM, not hardware)"
+    )
+    assert 0.0 < t_switch - onset < 0.100  # 50 ms of diagnosis + the 10 ms SUP_State cycle, with VM slack
+
+
+def test_no_status_frame_missed(session, contract):
+    """Every step's DIAG_FaultStatus is on the bus: counters contiguous, count = steps."""
+    diag = good(session["frames"], 0x90, contract)
+    counters = [sig["Counter"] for _, _, sig in diag]
+    assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
+    steps = int(session["monitor_err"].rsplit("stopped after ", 1)[1].split(" steps")[0])
+    assert len(diag) == steps
+    assert steps * 0.005 >= 30.0  # a 30 s session at least
+
+
+def test_emulator_periods_hold_on_the_kernel_bus(session, contract):
+    frames = session["frames"]
+    for name in ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed"):
+        msg = contract.message(name)
+        ts = [t for t, i, _ in frames if i == msg.frame_id]
+        periods = [b - a for a, b in itertools.pairwise(ts)]
+        mean = sum(periods) / len(periods)
+        sd = math.sqrt(sum((p - mean) ** 2 for p in periods) / len(periods))
+        print(
+            f"{name}: mean period {1000 * mean:.3f} ms (DBC {msg.cycle_time} ms), jitter {1000 * sd:.3f} ms"
+        )
+        assert mean == pytest.approx(msg.cycle_time / 1000, rel=0.02)
+
+
+def test_replay_of_the_recording_gives_the_live_decisions(session, contract, tmp_path):
+    """`sbw-can replay` of candump's record: the same DIAG_FaultStatus frames, step by step."""
+    out = tmp_path / "replayed.log"
+    r = subprocess.run(
+        [*SBW, "replay", str(session["record"]), "--output", str(out), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    live = [d for _, i, d in session["frames"] if i == 0x90]
+    replayed = [d for _, _, d in read_candump(out)]
+    n = min(len(live), len(replayed))
+    assert n > 0.9 * len(live)
+    assert live[:n] == replayed[:n]
+
+
+def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract):
+    assert session["monitor_rc"] == 0
+    assert session["monitor_stop_s"] < 1.0
+    last_diag = max(t for t, i, _ in session["frames"] if i == 0x90)
+    modes = [(t, sig["Mode"]) for t, _, sig in good(session["frames"], 0x80, contract)]
+    t_stop = next(t for t, m in modes if m == 4)
+    assert 0.0 < t_stop - last_diag < 0.100  # 50 ms silence limit + one 10 ms SUP_State cycle + slack
+    assert "silent or failing E2E" in session["supervisor_err"]
+
+
+def test_canplayer_log_is_diagnosed_live_like_replay(tmp_path, contract):
+    log = tmp_path / "emu.log"
+    subprocess.run([*SBW, "emulate", *emulate_args(CANPLAYER), "--output", str(log)], check=True, timeout=600)
+    rec = tmp_path / "live.log"
+    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
+    notify = Notify(tmp_path / "n.sock")
+    mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    notify.wait(b"READY=1", timeout=300)
+    subprocess.run(
+        ["canplayer", "-I", str(log), f"{IFACE}={IFACE}"], check=True, timeout=CANPLAYER["duration"] + 60
+    )
+    time.sleep(0.5)
+    rc, _ = stop(mon)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=10)
+    assert rc == 0
+    live = good(read_candump(rec), 0x90, contract)
+    live_diag = [(k, sig["Diagnosis"]) for k, (_, _, sig) in enumerate(live) if sig["Diagnosis"] != 0]
+    r = subprocess.run([*SBW, "replay", str(log), "--json"], capture_output=True, text=True, timeout=600)
+    import json
+
+    rep = json.loads(r.stdout)
+    assert rep["diagnosis"] == "YAW_RATE_SENSOR"
+    assert live_diag and live_diag[0][1] == 2
+    assert (
+        abs(live_diag[0][0] - rep["detection_step"]) <= 1
+    )  # canplayer's timing jitter may move a frame a step
+
+
+def test_bad_frames_and_flood_are_flagged_never_fatal(tmp_path, contract):
+    """cansend: a bad CRC, a repeated counter, a wrong DLC; cangen floods random frames.
+    (Random frames on our ids pass Profile 1 about once in 2000; over this flood that
+    leaves a ~0.3 % chance of a value being accepted, the protocol's residual risk.)"""
+    from sbw_can.codec import Transmitter
+
+    rec = tmp_path / "flood.log"
+    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
+    notify = Notify(tmp_path / "n.sock")
+    mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    notify.wait(b"READY=1", timeout=300)
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
+    while not _saw_emulator_frames(rec):
+        time.sleep(0.2)
+    time.sleep(2.0)
+    _, valid = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
+    bad_crc = bytes([valid[0] ^ 0x5A]) + valid[1:]
+    for frame in (f"0A0#{bad_crc.hex()}", f"0A0#{valid.hex()}", f"0A0#{valid.hex()}", "0A0#0011"):
+        subprocess.run(["cansend", IFACE, frame], check=True)
+        time.sleep(0.05)
+    t_flood = time.time()
+    subprocess.run(["cangen", IFACE, "-g", "1", "-n", str(FLOOD["flood_frames"])], check=True, timeout=120)
+    t_flood_end = time.time()
+    time.sleep(1.0)
+    assert mon.poll() is None  # still running
+    rc, _ = stop(mon)
+    emu.wait(timeout=FLOOD["duration"] + 120)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=10)
+    err = (tmp_path / "monitor.err").read_text()
+    assert rc == 0, err
+    counts = err.rsplit("receiver ", 1)[1]
+    for status in ("WRONG_CRC", "REPEATED", "WRONG_DLC", "unknown_id"):
+        assert f"'{status}'" in counts, counts
+    diag = good(read_candump(rec), 0x90, contract)
+    assert all(sig["Diagnosis"] == 0 for _, _, sig in diag)
+    during = [t for t, _, _ in diag if t_flood <= t <= t_flood_end]
+    expected = (t_flood_end - t_flood) / 0.005
+    print(f"status frames during the flood: {len(during)} of {expected:.0f} steps")
+    assert len(during) >= 0.95 * expected  # kept emitting on time

@@ -1,0 +1,40 @@
+"""Scenarios of the SocketCAN tests, shared with the cache warm-up that .ci/run does on
+the host before booting the VM (so the emulator starts from cached measurements)."""
+
+SESSION = {"fault": "yaw-rate-bias", "onset": 8.0, "duration": 36.0, "seed": 11, "stop_monitor_at_s": 33.0}
+CANPLAYER = {"fault": "yaw-rate-bias", "onset": 3.0, "duration": 5.0, "seed": 12}
+FLOOD = {"fault": "none", "onset": 5.0, "duration": 14.0, "seed": 13, "flood_frames": 3000}
+
+
+def emulate_args(sc: dict) -> list[str]:
+    return [
+        "--fault",
+        sc["fault"],
+        "--onset",
+        str(sc["onset"]),
+        "--duration",
+        str(sc["duration"]),
+        "--seed",
+        str(sc["seed"]),
+    ]
+
+
+def warm() -> None:
+    """Fill the caches the VM's processes read: calibration, measurements, numba kernels."""
+    import firmware_model as fm
+    from sbw_can.calibration import default_calibration
+    from sbw_can.cli import _scenario, build_parser
+    from sbw_can.params import load_settings
+    from sbw_can.simulate import measurements, run_scenario
+
+    cal = default_calibration()
+    T_s = float(load_settings()["core"]["T_s_s"])
+    for sc in (SESSION, CANPLAYER, FLOOD):
+        args = build_parser().parse_args(["emulate", *emulate_args(sc)])
+        measurements(_scenario(args), T_s, cache=True)
+    fm.step(cal, fm.State(), 0.0, 0.0, 0.0, 10.0, 0.0)
+    run_scenario(_scenario(build_parser().parse_args(["simulate", "--duration", "1"])), cal)
+
+
+if __name__ == "__main__":
+    warm()
