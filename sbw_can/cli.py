@@ -80,8 +80,11 @@ def _add_bus(p: argparse.ArgumentParser) -> None:
     p.add_argument("-v", "--verbose", action="store_true", help="log at debug level")
 
 
-def _open_bus(args: argparse.Namespace):
-    """The bus the python-can way: -i/-c/-b, else python-can's config files and CAN_* environment."""
+def _open_bus(args: argparse.Namespace, receive: tuple[int, ...] | None = None):
+    """The bus the python-can way: -i/-c/-b, else python-can's config files and CAN_* environment.
+
+    `receive`: the identifiers the program reads, set as the bus's filters, so that on
+    SocketCAN the kernel drops the rest before they cost a system call."""
     import can
     import can.cli
 
@@ -95,8 +98,13 @@ def _open_bus(args: argparse.Namespace):
                 "no CAN interface: give -i/--interface (e.g. -i socketcan -c vcan0) "
                 "or set one in a python-can config file or CAN_INTERFACE"
             )
+    extra = (
+        {}
+        if receive is None
+        else {"can_filters": [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in receive]}
+    )
     try:
-        return can.cli.create_bus_from_namespace(args)
+        return can.cli.create_bus_from_namespace(args, **extra)
     except argparse.ArgumentError as exc:
         raise ValueError(f"{exc} ({exc.__cause__})") from exc
 
@@ -262,10 +270,12 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)
         return 0
     _logging(args)
+    # Encoded up front: while sending, each cycle costs a send and nothing else.
+    frames = list(emulator.frames_from(meas, contract, T_s))
     stop = _stop_on_signals()
-    bus = _open_bus(args)
+    bus = _open_bus(args, receive=())
     try:
-        n = emulator.send_live(bus, emulator.frames_from(meas, contract, T_s), stop)
+        n = emulator.send_live(bus, frames, stop)
     finally:
         bus.shutdown()
     print(f"sent {n} frames", file=sys.stderr)
@@ -284,7 +294,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     import logging
 
     from sbw_can.calibration import default_calibration
-    from sbw_can.contract import load_contract
+    from sbw_can.contract import INPUTS, load_contract
     from sbw_can.engine import MonitorEngine
     from sbw_can.monitor import SystemdNotifier, run_monitor
 
@@ -293,7 +303,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     contract = load_contract(args.dbc)
     engine = MonitorEngine(default_calibration(args.variant), contract)
     stop = _stop_on_signals()
-    bus = _open_bus(args)
+    bus = _open_bus(args, receive=tuple(contract.message(n).frame_id for n in INPUTS))
     notifier = SystemdNotifier()
     seen = 0
 
@@ -335,7 +345,7 @@ def _cmd_supervise(args: argparse.Namespace) -> int:
     contract = load_contract(args.dbc)
     supervisor = Supervisor(contract, grace_s=args.startup_grace)
     stop = _stop_on_signals()
-    bus = _open_bus(args)
+    bus = _open_bus(args, receive=(contract.message("DIAG_FaultStatus").frame_id,))
     try:
         supervisor.run(bus, stop)
     finally:

@@ -298,7 +298,8 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(tmp_path, contract):
     err = (tmp_path / "monitor.err").read_text()
     assert rc == 0, err
     counts = err.rsplit("receiver ", 1)[1]
-    for status in ("WRONG_CRC", "REPEATED", "WRONG_DLC", "unknown_id"):
+    # (the monitor's socket filters on its input ids: the kernel drops the flood's other ids)
+    for status in ("WRONG_CRC", "REPEATED", "WRONG_DLC"):
         assert f"'{status}'" in counts, counts
     diag = good(read_candump(rec), 0x90, contract)
     assert all(sig["Diagnosis"] == 0 for _, _, sig in diag)
