@@ -13,10 +13,14 @@ from __future__ import annotations
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import Enum
+from typing import TYPE_CHECKING
 
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
 
 from sbw_can.contract import Contract
+
+if TYPE_CHECKING:
+    import can
 
 COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
 # No lost frame is tolerated: the thresholds were calibrated on complete data, and a
@@ -32,6 +36,19 @@ class E2EStatus(Enum):
     WRONG_CRC = "WRONG_CRC"
     NO_NEW_DATA = "NO_NEW_DATA"
     WRONG_DLC = "WRONG_DLC"  # not an E2E status: the frame cannot be checked at all
+
+
+def frame_of(msg: can.Message) -> tuple:
+    """A python-can message as the receivers take it: (ts, id, data, extended, remote, error, fd)."""
+    return (
+        msg.timestamp,
+        msg.arbitration_id,
+        bytes(msg.data),
+        msg.is_extended_id,
+        msg.is_remote_frame,
+        msg.is_error_frame,
+        msg.is_fd,
+    )
 
 
 class Transmitter:

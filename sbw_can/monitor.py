@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import can
 
+from sbw_can.codec import frame_of
 from sbw_can.engine import MonitorEngine, StatusFrame
 
 log = logging.getLogger("sbw_can.monitor")
@@ -95,15 +96,7 @@ def run_monitor(
     while not stop.is_set():
         msg = bus.recv(timeout=T)
         if msg is not None:
-            out = engine.feed(
-                msg.timestamp,
-                msg.arbitration_id,
-                bytes(msg.data),
-                msg.is_extended_id,
-                msg.is_remote_frame,
-                msg.is_error_frame,
-                msg.is_fd,
-            )
+            out = engine.feed(*frame_of(msg))
         else:
             # Silent bus: the steps still run (inputs go stale, the status says so), two
             # steps behind the wall clock so a frame in flight is not overtaken.

@@ -27,7 +27,7 @@ from enum import IntEnum
 import can
 
 import firmware_model as fm
-from sbw_can.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.codec import E2EStatus, Receiver, Transmitter, frame_of
 from sbw_can.contract import Contract
 
 log = logging.getLogger("sbw_can.supervisor")
@@ -147,15 +147,7 @@ class Supervisor:
         self.sent = 0
 
     def on_message(self, msg: can.Message) -> None:
-        got = self.rx.check(
-            msg.timestamp,
-            msg.arbitration_id,
-            bytes(msg.data),
-            msg.is_extended_id,
-            msg.is_remote_frame,
-            msg.is_error_frame,
-            msg.is_fd,
-        )
+        got = self.rx.check(*frame_of(msg))
         if got.name == "DIAG_FaultStatus" and got.status is E2EStatus.OK and got.signals is not None:
             self.logic.on_status(
                 msg.timestamp, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"])
