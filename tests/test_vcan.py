@@ -20,6 +20,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 from pathlib import Path
@@ -56,6 +57,36 @@ if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
 SBW = [sys.executable, "-m", "sbw_can.cli"]
 BUS = ["-i", "socketcan", "-c", IFACE]
+
+
+def workdir() -> Path:
+    """Recordings and logs go to a tmpfs where there is one: in the VM the root file system
+    is 9p with dirsync, and candump writing there cannot keep up with the bus."""
+    shm = Path("/dev/shm")
+    return Path(tempfile.mkdtemp(prefix="sbw-vcan-", dir=shm if shm.is_dir() else None))
+
+
+class Tail:
+    """Waits for a text in a growing file, reading only what was appended."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.pos, self.buf = path, 0, ""
+
+    def wait_for(self, text: str, timeout: float) -> None:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            try:
+                with open(self.path) as f:
+                    f.seek(self.pos)
+                    chunk = f.read()
+                    self.pos = f.tell()
+            except OSError:
+                chunk = ""
+            self.buf = (self.buf + chunk)[-200:]
+            if text in self.buf:
+                return
+            time.sleep(0.2)
+        raise TimeoutError(f"{text!r} not in {self.path}")
 
 
 def start(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
@@ -129,10 +160,10 @@ def contract():
 
 
 @pytest.fixture(scope="module")
-def session(tmp_path_factory):
+def session():
     """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
     yaw-rate fault; SIGTERM ends the monitor before the emulator stops."""
-    d = tmp_path_factory.mktemp("session")
+    d = workdir()
     rec = d / "candump.log"
     dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
     notify = Notify(d / "notify.sock")
@@ -141,9 +172,7 @@ def session(tmp_path_factory):
     notify.wait(b"READY=1", timeout=300)
     emu = start([*SBW, "emulate", *BUS, *emulate_args(SESSION)], d / "emulator.err")
     # The monitor runs until well after the fault; its SIGTERM is part of the record.
-    t_emu = time.monotonic()
-    while time.monotonic() - t_emu < 400 and not _saw_emulator_frames(rec):
-        time.sleep(0.2)
+    Tail(rec).wait_for(" 0A0#", timeout=400)
     time.sleep(SESSION["stop_monitor_at_s"])
     mon_rc, mon_stop_s = stop(mon)
     time.sleep(1.0)  # the supervisor notices the silence
@@ -162,13 +191,6 @@ def session(tmp_path_factory):
         "monitor_err": (d / "monitor.err").read_text(),
         "supervisor_err": (d / "supervisor.err").read_text(),
     }
-
-
-def _saw_emulator_frames(rec: Path) -> bool:
-    try:
-        return " 0A0#" in rec.read_text()
-    except OSError:
-        return False
 
 
 def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract):
@@ -210,9 +232,9 @@ def test_emulator_periods_hold_on_the_kernel_bus(session, contract):
         assert mean == pytest.approx(msg.cycle_time / 1000, rel=0.02)
 
 
-def test_replay_of_the_recording_gives_the_live_decisions(session, contract, tmp_path):
+def test_replay_of_the_recording_gives_the_live_decisions(session, contract):
     """`sbw-can replay` of candump's record: the same DIAG_FaultStatus frames, step by step."""
-    out = tmp_path / "replayed.log"
+    out = session["dir"] / "replayed.log"
     r = subprocess.run(
         [*SBW, "replay", str(session["record"]), "--output", str(out), "--json"],
         capture_output=True,
@@ -237,7 +259,8 @@ def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract):
     assert "silent or failing E2E" in session["supervisor_err"]
 
 
-def test_canplayer_log_is_diagnosed_live_like_replay(tmp_path, contract):
+def test_canplayer_log_is_diagnosed_live_like_replay(contract):
+    tmp_path = workdir()
     log = tmp_path / "emu.log"
     subprocess.run([*SBW, "emulate", *emulate_args(CANPLAYER), "--output", str(log)], check=True, timeout=600)
     rec = tmp_path / "live.log"
@@ -266,20 +289,20 @@ def test_canplayer_log_is_diagnosed_live_like_replay(tmp_path, contract):
     )  # canplayer's timing jitter may move a frame a step
 
 
-def test_bad_frames_and_flood_are_flagged_never_fatal(tmp_path, contract):
+def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     """cansend: a bad CRC, a repeated counter, a wrong DLC; cangen floods random frames.
     (Random frames on our ids pass Profile 1 about once in 2000; over this flood that
     leaves a ~0.3 % chance of a value being accepted, the protocol's residual risk.)"""
     from sbw_can.codec import Transmitter
 
+    tmp_path = workdir()
     rec = tmp_path / "flood.log"
     dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
     notify = Notify(tmp_path / "n.sock")
     mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
     notify.wait(b"READY=1", timeout=300)
     emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
-    while not _saw_emulator_frames(rec):
-        time.sleep(0.2)
+    Tail(rec).wait_for(" 0A0#", timeout=400)
     time.sleep(2.0)
     _, valid = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
     bad_crc = bytes([valid[0] ^ 0x5A]) + valid[1:]
