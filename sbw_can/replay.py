@@ -47,6 +47,7 @@ class ReplayReport:
     truncated: bool = False
     channel: str | None = None
     seconds: float = 0.0
+    bytes_read: int = 0  # of the (decompressed) text, for the progress bar
 
 
 class ReplayError(Exception):
@@ -71,6 +72,7 @@ def candump_frames(path: Path, report: ReplayReport, channel: str | None) -> Ite
         try:
             for line in f:
                 lineno += 1
+                report.bytes_read += len(line)
                 m = _LINE.match(line)
                 if m is None:
                     if line.strip():
@@ -145,23 +147,30 @@ def _is_candump(path: Path) -> bool:
 
 
 class _Progress:
-    """A progress bar (tqdm) on the bytes of the file, only on a terminal."""
+    """A progress bar (tqdm) on the bytes of the log, only on a terminal. The size of a
+    compressed log's text is not known ahead, so its bar counts without a total."""
 
     def __init__(self, path: Path, enabled: bool) -> None:
         self.bar = None
+        self._shown = 0
         if enabled and sys.stderr.isatty():
             from tqdm import tqdm
 
-            self.bar = tqdm(
-                total=os.path.getsize(path), unit="B", unit_scale=True, desc=path.name, file=sys.stderr
+            total = (
+                None if path.name.lower().endswith(".gz") or not _is_candump(path) else os.path.getsize(path)
             )
+            self.bar = tqdm(total=total, unit="B", unit_scale=True, desc=path.name, file=sys.stderr)
 
-    def update(self, frames: int) -> None:
-        if self.bar is not None and frames % 20000 == 0:
-            self.bar.set_postfix(frames=frames, refresh=False)
+    def update(self, report: ReplayReport) -> None:
+        if self.bar is not None and report.frames % 10000 == 0:
+            self.bar.update(report.bytes_read - self._shown)
+            self._shown = report.bytes_read
+            self.bar.set_postfix(frames=report.frames, refresh=False)
 
-    def close(self) -> None:
+    def close(self, report: ReplayReport) -> None:
         if self.bar is not None:
+            self.bar.update(report.bytes_read - self._shown)
+            self.bar.set_postfix(frames=report.frames, refresh=False)
             self.bar.close()
 
 
@@ -198,7 +207,7 @@ def replay(
                 if keep is not None:
                     keep.append(st)
             last_ts = max(last_ts, ts)
-            bar.update(report.frames)
+            bar.update(report)
         if math.isfinite(last_ts):
             # The step that holds the last frame completes too (the one step in [last, last + T_s)).
             for st in engine.advance_to(last_ts + cal.T_s_s):
@@ -207,7 +216,7 @@ def replay(
                 if keep is not None:
                     keep.append(st)
     finally:
-        bar.close()
+        bar.close(report)
         if out is not None:
             out.close()
     report.seconds = time.perf_counter() - t0
