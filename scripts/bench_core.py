@@ -79,7 +79,7 @@ def baseline_factory(cal: fm.Calibration):
 
 def startup_cost_s() -> tuple[float, float]:
     code = (
-        "import time; t=time.perf_counter(); import firmware_model as fm; t1=time.perf_counter();"
+        "import time; t=time.perf_counter(); import firmware_model.core as fm; t1=time.perf_counter();"
         "from sbw_can.calibration import default_calibration; cal=default_calibration(); s=fm.State();"
         "t2=time.perf_counter(); fm.step(cal, s, 0.0, 0.0, 0.0, 10.0, 0.0); t3=time.perf_counter();"
         "print(t1-t, t3-t2)"
@@ -135,7 +135,7 @@ def main() -> None:
     print(f"batch run() over the same inputs: {run_us:.3f} us/step")
     print(f"allocated blocks that stay allocated, per step: {blocks_per_step:.6f}")
     print(
-        f"start-up: import firmware_model {import_s:.2f} s, "
+        f"start-up: import firmware_model.core (numba) {import_s:.2f} s, "
         f"first step from the compile cache {first_call_s:.3f} s; "
         f"pays for itself after {first_call_s / max(saved_us, 1e-9) * 1e6:.0f} steps "
         f"({first_call_s / max(saved_us, 1e-9) * 1e6 * cal.T_s_s:.1f} s of bus time)"
