@@ -54,15 +54,14 @@ class ReplayError(Exception):
     """The file cannot be read at all."""
 
 
-def _open_text(path: Path) -> io.BufferedReader:
+def _open_text(path: Path) -> io.BufferedIOBase:
+    """The log's bytes, decompressed when it is a gzip (by its magic, not its name)."""
     try:
-        raw = open(path, "rb")
+        with open(path, "rb") as probe:
+            magic = probe.read(2)
+        return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")  # noqa: SIM115
     except OSError as exc:
         raise ReplayError(f"cannot open {path}: {exc.strerror or exc}") from exc
-    magic = raw.peek(2)[:2]
-    if magic == b"\x1f\x8b":
-        return io.BufferedReader(gzip.GzipFile(fileobj=raw))  # type: ignore[arg-type]
-    return raw
 
 
 def candump_frames(path: Path, report: ReplayReport, channel: str | None) -> Iterator[tuple]:
