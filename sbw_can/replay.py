@@ -59,7 +59,7 @@ def _open_text(path: Path) -> io.BufferedIOBase:
     try:
         with open(path, "rb") as probe:
             magic = probe.read(2)
-        return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")  # noqa: SIM115
+        return gzip.open(path, "rb") if magic == b"\x1f\x8b" else open(path, "rb")
     except OSError as exc:
         raise ReplayError(f"cannot open {path}: {exc.strerror or exc}") from exc
 
