@@ -57,10 +57,11 @@ class Transmitter:
     def __init__(self, contract: Contract) -> None:
         self.contract = contract
         self._counter: dict[str, int] = {}
+        self._msg: dict[str, object] = {}
 
     def encode(self, name: str, signals: dict[str, float | int | str]) -> tuple[int, bytes]:
         """(arbitration id, 8 protected bytes) for physical signal values (DBC units)."""
-        msg = self.contract.message(name)
+        msg = self._msg.get(name) or self._msg.setdefault(name, self.contract.message(name))
         counter = self._counter.get(name, 0)
         data = bytearray(msg.encode({**signals, "CRC": 0, "Counter": counter}, scaling=True, strict=False))
         e2e_p01_protect(data, msg.frame_id, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
@@ -93,6 +94,9 @@ class Receiver:
         self.names = names
         self._ids = {contract.message(n).frame_id: n for n in names}
         self._state = {n: _RxState() for n in names}
+        # Looked up once: the frame path runs hundreds of times a second.
+        self._msg = {n: contract.message(n) for n in names}
+        self._timeout = {n: contract.timeout_s(n) for n in names}
         self.counts: Counter[str] = Counter()  # "OK", "WRONG_CRC", ..., "unknown_id", "wrong_dlc", ...
 
     def check(
@@ -114,7 +118,7 @@ class Receiver:
             known = not is_extended and arbitration_id in self.contract.by_id
             self.counts["other_contract_id" if known else "unknown_id"] += 1
             return Received(None, None)
-        msg = self.contract.message(name)
+        msg = self._msg[name]
         st = self._state[name]
         if len(data) != msg.length:
             self.counts[E2EStatus.WRONG_DLC.value] += 1
@@ -157,7 +161,7 @@ class Receiver:
         NO_NEW_DATA when it never came or timed out; else the status of the failing frame
         that arrived since the last good one (a repeated frame does not invalidate)."""
         st = self._state[name]
-        if st.last_ok_ts is None or t - st.last_ok_ts > self.contract.timeout_s(name):
+        if st.last_ok_ts is None or t - st.last_ok_ts > self._timeout[name]:
             return E2EStatus.NO_NEW_DATA
         return st.bad or E2EStatus.OK
 

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 
 import firmware_model as fm
 from sbw_can.codec import E2EStatus, Receiver, Transmitter
-from sbw_can.contract import INPUTS, Contract, clamp_to_signal
+from sbw_can.contract import INPUTS, Contract
 
 SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
@@ -80,7 +80,12 @@ class MonitorEngine:
         self._diag = fm.Diagnosis.NONE
         self._status: fm.Status | None = None
         self._first_diag: StatusFrame | None = None
-        self._diag_msg = contract.message("DIAG_FaultStatus")
+        diag = contract.message("DIAG_FaultStatus")
+        # Residuals saturate at the signal's range (a residual beyond 32 deg is "large").
+        self._limits = {
+            s: (diag.get_signal_by_name(s).minimum, diag.get_signal_by_name(s).maximum)
+            for s in ("Residual1", "Residual2")
+        }
 
     @property
     def next_step_t(self) -> float | None:
@@ -165,11 +170,12 @@ class MonitorEngine:
         )
         y1, y2, diag, status = fm.step(self.cal, self.state, i, r, d, v, hw)
         rho1, rho2 = math.degrees(y1), math.degrees(y2)
+        (lo1, hi1), (lo2, hi2) = self._limits["Residual1"], self._limits["Residual2"]
         arb, data = self.tx.encode(
             "DIAG_FaultStatus",
             {
-                "Residual1": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual1", rho1),
-                "Residual2": clamp_to_signal(self.contract, "DIAG_FaultStatus", "Residual2", rho2),
+                "Residual1": min(max(rho1, lo1), hi1) if math.isfinite(rho1) else 0.0,
+                "Residual2": min(max(rho2, lo2), hi2) if math.isfinite(rho2) else 0.0,
                 "Diagnosis": int(diag),
                 "MonitorState": int(status),
             },
