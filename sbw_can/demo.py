@@ -107,16 +107,18 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
     sup_log = logging.getLogger("sbw_can.supervisor")
     handler = Echo()
     sup_log.addHandler(handler)
+    saved = sup_log.level, sup_log.propagate
     sup_log.setLevel(logging.INFO)
     sup_log.propagate = False
     threads = [
         threading.Thread(target=run_monitor, args=(mon_bus, engine, stop, None, on_status), daemon=True),
         threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
     ]
+    frames = list(frames_from(meas, contract, cal.T_s_s))  # encoded before the clock starts
     try:
         for t in threads:
             t.start()
-        send_live(emu_bus, frames_from(meas, contract, cal.T_s_s), stop, on_sent)
+        send_live(emu_bus, frames, stop, on_sent)
         time.sleep(0.1)  # let the last status frames reach the supervisor
     finally:
         stop.set()
@@ -125,6 +127,8 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
         for b in buses:
             b.shutdown()
         sup_log.removeHandler(handler)
+        sup_log.setLevel(saved[0])
+        sup_log.propagate = saved[1]
     first = engine.first_diagnosis
     onset = onset_wall[0] if onset_wall else None
     # Bus time: step times of the monitor are frame timestamps (wall clock on a live bus).
