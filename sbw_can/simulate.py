@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -170,7 +170,3 @@ def summarise(res: Result) -> dict:
         "units": "residuals and thresholds in deg (filtered unless raw), times in s; "
         "threshold = threshold + threshold_gain x E (E the filtered driver command, deg)",
     }
-
-
-def scenario_dict(sc: Scenario) -> dict:
-    return asdict(sc)
