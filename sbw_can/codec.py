@@ -10,6 +10,7 @@ wrong DLCs are counted, never raised: input never stops the receiver.
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from dataclasses import dataclass, field
 from enum import Enum
@@ -164,6 +165,11 @@ class Receiver:
         if st.last_ok_ts is None or t - st.last_ok_ts > self._timeout[name]:
             return E2EStatus.NO_NEW_DATA
         return st.bad or E2EStatus.OK
+
+    def age(self, name: str, t: float) -> float:
+        """Time since the last good frame of `name` (inf if none)."""
+        last = self._state[name].last_ok_ts
+        return math.inf if last is None else t - last
 
     def value(self, name: str, signal: str) -> float:
         """Last good value of a signal (DBC units)."""

@@ -7,7 +7,8 @@ frames sent on the cycle grid are never on a step boundary); step k uses the las
 value of every message received at or before t_k, and runs once a frame later than
 t_k has been seen (or, live, once the bus has been silent past t_k: `advance_to`).
 
-Inputs failing E2E, or older than 10 cycle times, make the step INPUT_INVALID: the core
+Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
+at 10), make the step INPUT_INVALID: the core
 gets no values from them (NaN) and re-initialises when they recover. The driver's
 command only scales the adaptive thresholds: without it the core assumes the worst
 case and goes on diagnosing.
@@ -24,6 +25,11 @@ from sbw_can.codec import E2EStatus, Receiver, Transmitter
 from sbw_can.contract import INPUTS, Contract
 
 SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
+# A sensor value older than four of its cycles is not used, long before the receiver's
+# 10-cycle NO_NEW_DATA timeout: a frame late by up to three cycles (jitter) is tolerated,
+# but the core run on a value held through a gap drifts from the plant and reads the
+# gap as a fault (seen 22 ms after a stream stopped, on a virtual bus).
+STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
 
 
@@ -82,6 +88,7 @@ class MonitorEngine:
         self._first_diag: StatusFrame | None = None
         diag = contract.message("DIAG_FaultStatus")
         # Residuals saturate at the signal's range (a residual beyond 32 deg is "large").
+        self._stale_s = {n: STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS}
         self._limits = {
             s: (diag.get_signal_by_name(s).minimum, diag.get_signal_by_name(s).maximum)
             for s in ("Residual1", "Residual2")
@@ -154,10 +161,15 @@ class MonitorEngine:
         t = self.next_step_t
         rx = self.rx
         bad = [(n, s) for n in SENSOR_INPUTS if (s := rx.fresh(n, t)) is not E2EStatus.OK]
+        bad += [
+            (n, "STALE")
+            for n in SENSOR_INPUTS
+            if not any(b[0] == n for b in bad) and rx.age(n, t) > self._stale_s[n]
+        ]
         if bad:
             i = r = d = v = math.nan
             for n, s in bad:
-                self.stats.invalid_steps[f"{n}.{s.value}"] += 1
+                self.stats.invalid_steps[f"{n}.{getattr(s, 'value', s)}"] += 1
         else:
             i = rx.value("SBW_Actuator", "MotorCurrent")
             d = math.radians(rx.value("SBW_Actuator", "SteerAngle"))
@@ -184,7 +196,11 @@ class MonitorEngine:
         thr1, thr2 = self.state.threshold_rad
         frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status, math.degrees(thr1), math.degrees(thr2))
         if status is not self._status:
-            cause = ", ".join(f"{n} {s.value}" for n, s in bad) if status is fm.Status.INPUT_INVALID else ""
+            cause = (
+                ", ".join(f"{n} {getattr(s, 'value', s)}" for n, s in bad)
+                if status is fm.Status.INPUT_INVALID
+                else ""
+            )
             self.transitions.append(
                 Transition(
                     t, n, "status", self._status.name if self._status is not None else "-", status.name, cause

@@ -189,3 +189,55 @@ def test_survives_10000_random_frames_among_real_traffic(cal, contract, clean_fr
 def test_survives_crafted_frames(cal, contract, clean_frames, extra):
     eng, out = merge_and_run(cal, contract, clean_frames, sorted(extra))
     check_survived(eng, out, clean_frames)
+
+
+def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, contract):
+    """The same bad frames sent on a python-can virtual bus to the running monitor loop."""
+    import threading
+    import uuid
+
+    import can
+
+    from sbw_can.codec import Transmitter
+    from sbw_can.emulator import send_live
+    from sbw_can.monitor import run_monitor
+
+    channel = f"bad-{uuid.uuid4().hex[:6]}"
+    emu, mon, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    engine = MonitorEngine(cal, contract)
+    stop = threading.Event()
+    th = threading.Thread(target=run_monitor, args=(mon, engine, stop))
+    th.start()
+    frames = list(frames_from(measurements(Scenario(duration_s=2.5, seed=4), cal.T_s_s), contract, cal.T_s_s))
+    # A rogue frame with a good CRC and an in-sequence counter is accepted (that is what
+    # E2E Profile 1 can and cannot tell), so the repeated one carries the true speed.
+    _, speed = Transmitter(contract).encode("ESC_Speed", {"VehicleSpeed": 6.5})
+
+    def inject(frame: Frame, sent_at: float) -> None:
+        if frame.t_s == 1.5 and frame.arbitration_id == 0xA0:
+            bad = bytearray(frame.data)
+            bad[0] ^= 0x5A
+            sends = [
+                (0xA0, bytes(bad)),
+                (0xD0, speed),
+                (0xD0, speed),
+                (0xA0, frame.data[:3]),
+                (0x555, b"\x01"),
+            ]
+            for arb, data in sends:
+                rogue.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+
+    send_live(emu, frames, on_sent=inject)
+    import time
+
+    time.sleep(0.2)
+    stop.set()
+    th.join()
+    for b in (emu, mon, rogue):
+        b.shutdown()
+    counts = engine.rx.counts
+    assert counts["WRONG_CRC"] == 1 and counts["REPEATED"] >= 1 and counts["WRONG_DLC"] == 1
+    assert counts["unknown_id"] == 1
+    assert engine.stats.invalid_steps  # the steps after the bad frames were flagged
+    assert engine.state.diagnosis is fm.Diagnosis.NONE
+    assert engine.stats.steps >= 2.5 / cal.T_s_s - 2

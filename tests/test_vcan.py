@@ -304,9 +304,12 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
     Tail(rec).wait_for(" 0A0#", timeout=400)
     time.sleep(2.0)
-    _, valid = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
-    bad_crc = bytes([valid[0] ^ 0x5A]) + valid[1:]
-    for frame in (f"0A0#{bad_crc.hex()}", f"0A0#{valid.hex()}", f"0A0#{valid.hex()}", "0A0#0011"):
+    # A frame with a good CRC and an in-sequence counter is accepted (E2E Profile 1 cannot
+    # tell a masquerade from the sender), so the repeated frame carries the true speed.
+    _, speed = Transmitter(contract).encode("ESC_Speed", {"VehicleSpeed": 6.5})
+    _, actuator = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
+    bad_crc = bytes([actuator[0] ^ 0x5A]) + actuator[1:]
+    for frame in (f"0A0#{bad_crc.hex()}", f"0D0#{speed.hex()}", f"0D0#{speed.hex()}", "0A0#0011"):
         subprocess.run(["cansend", IFACE, frame], check=True)
         time.sleep(0.05)
     t_flood = time.time()
