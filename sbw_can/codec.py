@@ -37,6 +37,7 @@ class E2EStatus(Enum):
     WRONG_CRC = "WRONG_CRC"
     NO_NEW_DATA = "NO_NEW_DATA"
     WRONG_DLC = "WRONG_DLC"  # not an E2E status: the frame cannot be checked at all
+    STALE = "STALE"  # not an E2E status: good, but older than the caller can use
 
 
 def frame_of(msg: can.Message) -> tuple:
@@ -157,19 +158,17 @@ class Receiver:
         st.bad = None
         return Received(name, status, signals)
 
-    def fresh(self, name: str, t: float) -> E2EStatus:
+    def fresh(self, name: str, t: float, max_age_s: float = math.inf) -> E2EStatus:
         """OK when the last frame of `name` was good and is within its timeout at time t;
         NO_NEW_DATA when it never came or timed out; else the status of the failing frame
-        that arrived since the last good one (a repeated frame does not invalidate)."""
+        that arrived since the last good one (a repeated frame does not invalidate);
+        STALE when good and within the timeout but older than `max_age_s`."""
         st = self._state[name]
         if st.last_ok_ts is None or t - st.last_ok_ts > self._timeout[name]:
             return E2EStatus.NO_NEW_DATA
-        return st.bad or E2EStatus.OK
-
-    def age(self, name: str, t: float) -> float:
-        """Time since the last good frame of `name` (inf if none)."""
-        last = self._state[name].last_ok_ts
-        return math.inf if last is None else t - last
+        if st.bad is not None:
+            return st.bad
+        return E2EStatus.STALE if t - st.last_ok_ts > max_age_s else E2EStatus.OK
 
     def value(self, name: str, signal: str) -> float:
         """Last good value of a signal (DBC units)."""

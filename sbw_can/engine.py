@@ -160,16 +160,11 @@ class MonitorEngine:
     def _step(self) -> StatusFrame:
         t = self.next_step_t
         rx = self.rx
-        bad = [(n, s) for n in SENSOR_INPUTS if (s := rx.fresh(n, t)) is not E2EStatus.OK]
-        bad += [
-            (n, "STALE")
-            for n in SENSOR_INPUTS
-            if not any(b[0] == n for b in bad) and rx.age(n, t) > self._stale_s[n]
-        ]
+        bad = [(n, s) for n in SENSOR_INPUTS if (s := rx.fresh(n, t, self._stale_s[n])) is not E2EStatus.OK]
         if bad:
             i = r = d = v = math.nan
             for n, s in bad:
-                self.stats.invalid_steps[f"{n}.{getattr(s, 'value', s)}"] += 1
+                self.stats.invalid_steps[f"{n}.{s.value}"] += 1
         else:
             i = rx.value("SBW_Actuator", "MotorCurrent")
             d = math.radians(rx.value("SBW_Actuator", "SteerAngle"))
@@ -196,11 +191,7 @@ class MonitorEngine:
         thr1, thr2 = self.state.threshold_rad
         frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status, math.degrees(thr1), math.degrees(thr2))
         if status is not self._status:
-            cause = (
-                ", ".join(f"{n} {getattr(s, 'value', s)}" for n, s in bad)
-                if status is fm.Status.INPUT_INVALID
-                else ""
-            )
+            cause = ", ".join(f"{n} {s.value}" for n, s in bad) if status is fm.Status.INPUT_INVALID else ""
             self.transitions.append(
                 Transition(
                     t, n, "status", self._status.name if self._status is not None else "-", status.name, cause
