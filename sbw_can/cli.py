@@ -72,7 +72,14 @@ def _add_variant(p: argparse.ArgumentParser) -> None:
     )
 
 
+# The commands whose parsers get python-can's bus options; None: all. main() names only
+# the one being run, so that the others (replay, simulate) start without importing can.
+_BUS_PARSERS: set[str] | None = None
+
+
 def _add_bus(p: argparse.ArgumentParser) -> None:
+    if _BUS_PARSERS is not None and p.prog.split()[-1] not in _BUS_PARSERS:
+        return
     import can.cli
 
     can.cli.add_bus_arguments(p)
@@ -412,16 +419,15 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     from sbw_can.contract import load_contract
     from sbw_can.replay import ReplayError, replay, summary
 
-    keep: list | None = [] if args.plot else None
     try:
-        engine, report = replay(
+        engine, report, trace = replay(
             args.input,
             default_calibration(args.variant),
             load_contract(args.dbc),
             args.output,
             args.channel,
             progress=not args.json,
-            keep=keep,
+            keep=bool(args.plot),
         )
     except ReplayError as exc:
         raise ValueError(str(exc)) from exc
@@ -429,7 +435,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if args.plot:
         from sbw_can.plot import plot_status_frames
 
-        plot_status_frames(keep, args.plot, f"replay of {args.input.name}")
+        plot_status_frames(trace, args.plot, f"replay of {args.input.name}")
         s["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(s))
@@ -458,7 +464,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI; with `command`, only that command's parser gets the bus options."""
+    global _BUS_PARSERS
+    _BUS_PARSERS = None if command is None else {command}
     parser = argparse.ArgumentParser(prog="sbw-can", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     for add in (
@@ -488,7 +497,9 @@ COMMANDS = {
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     try:
         return COMMANDS[args.command](args)
     except ValueError as exc:

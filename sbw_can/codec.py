@@ -6,31 +6,33 @@ BOTH). Receiver side: `Receiver.check` gives each frame a status (OK, REPEATED,
 WRONG_SEQUENCE, WRONG_CRC) and the decoded signals of good frames; `Receiver.fresh`
 says NO_NEW_DATA once a message is older than 10 cycle times. Unknown identifiers and
 wrong DLCs are counted, never raised: input never stops the receiver.
+
+Both run the compiled codec of `sbw_can.wire`, the one the monitor engine runs.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 from typing import TYPE_CHECKING
 
-from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
+import numpy as np
 
+from sbw_can import wire
 from sbw_can.contract import Contract
 
 if TYPE_CHECKING:
     import can
 
-COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
-# No lost frame is tolerated: the thresholds were calibrated on complete data, and a
-# lost sensor frame holds a value one cycle too long (seen on a loaded vcan0, where it
-# led to a false diagnosis). A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
-MAX_DELTA_COUNTER = 1
+COUNTER_MODULO = wire.COUNTER_MODULO
+MAX_DELTA_COUNTER = wire.MAX_DELTA_COUNTER
 
 
 class E2EStatus(Enum):
+    """Receiver statuses, in the order of the codes of `sbw_can.wire`."""
+
     OK = "OK"
     REPEATED = "REPEATED"
     WRONG_SEQUENCE = "WRONG_SEQUENCE"
@@ -38,6 +40,11 @@ class E2EStatus(Enum):
     NO_NEW_DATA = "NO_NEW_DATA"
     WRONG_DLC = "WRONG_DLC"  # not an E2E status: the frame cannot be checked at all
     STALE = "STALE"  # not an E2E status: good, but older than the caller can use
+
+
+STATUSES = tuple(E2EStatus)
+OTHER_KINDS = ("unknown_id", "other_contract_id", "error_frame", "remote_frame", "fd_frame")
+E2E_ERRORS = (wire.REPEATED, wire.WRONG_SEQUENCE, wire.WRONG_CRC, wire.WRONG_DLC)
 
 
 def frame_of(msg: can.Message) -> tuple:
@@ -53,22 +60,35 @@ def frame_of(msg: can.Message) -> tuple:
     )
 
 
+def frame_flags(is_extended: bool, is_remote: bool, is_error: bool, is_fd: bool) -> int:
+    return (
+        (wire.F_EXTENDED if is_extended else 0)
+        | (wire.F_REMOTE if is_remote else 0)
+        | (wire.F_ERROR if is_error else 0)
+        | (wire.F_FD if is_fd else 0)
+    )
+
+
 class Transmitter:
     """Encodes messages of the contract with counter and CRC; one counter per message."""
 
     def __init__(self, contract: Contract) -> None:
         self.contract = contract
+        self.layout = contract.layout
         self._counter: dict[str, int] = {}
-        self._msg: dict[str, object] = {}
 
-    def encode(self, name: str, signals: dict[str, float | int | str]) -> tuple[int, bytes]:
-        """(arbitration id, 8 protected bytes) for physical signal values (DBC units)."""
-        msg = self._msg.get(name) or self._msg.setdefault(name, self.contract.message(name))
+    def encode(self, name: str, signals: dict[str, float | int]) -> tuple[int, bytes]:
+        """(arbitration id, 8 protected bytes) for physical signal values (DBC units).
+        Every signal of the message must be given (KeyError otherwise)."""
+        lay = self.layout
+        m = lay.index(name)
+        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
+        values = np.array([float(signals[s]) for s in lay.signal_names[m]], dtype=np.float64)
         counter = self._counter.get(name, 0)
-        data = bytearray(msg.encode({**signals, "CRC": 0, "Counter": counter}, scaling=True, strict=False))
-        e2e_p01_protect(data, msg.frame_id, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+        data = np.zeros(8, dtype=np.uint8)
+        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, counter, data)
         self._counter[name] = (counter + 1) % COUNTER_MODULO
-        return msg.frame_id, bytes(data)
+        return frame_id, data.tobytes()
 
 
 @dataclass
@@ -80,26 +100,21 @@ class Received:
     signals: dict[str, float] | None = None  # physical values of an OK frame, DBC units
 
 
-@dataclass
-class _RxState:
-    last_counter: int | None = None
-    last_ok_ts: float | None = None
-    bad: E2EStatus | None = None  # WRONG_CRC / WRONG_SEQUENCE / WRONG_DLC until the next OK frame
-    signals: dict[str, float] = field(default_factory=dict)
-
-
 class Receiver:
-    """Checks and decodes frames of the messages it is told to receive."""
+    """Checks and decodes frames of the messages it is told to receive. Its state is
+    the arrays of `sbw_can.wire` (`rx_i`, `rx_f`, `other`), which the compiled monitor
+    engine updates in place."""
 
     def __init__(self, contract: Contract, names: tuple[str, ...]) -> None:
         self.contract = contract
         self.names = names
-        self._ids = {contract.message(n).frame_id: n for n in names}
-        self._state = {n: _RxState() for n in names}
-        # Looked up once: the frame path runs hundreds of times a second.
-        self._msg = {n: contract.message(n) for n in names}
-        self._timeout = {n: contract.timeout_s(n) for n in names}
-        self.counts: Counter[str] = Counter()  # "OK", "WRONG_CRC", ..., "unknown_id", "wrong_dlc", ...
+        self.layout = lay = contract.layout
+        self.rx_i, self.rx_f = lay.rx_arrays()
+        for n in names:
+            self.rx_i[lay.index(n), wire.RX_WANTED] = 1
+        self.other = np.zeros(wire.N_OTHER, dtype=np.int64)
+        self._buf = np.zeros(wire.MAX_DATA, dtype=np.uint8)
+        self._max_age = {n: math.inf for n in names}
 
     def check(
         self,
@@ -111,70 +126,65 @@ class Receiver:
         is_error: bool = False,
         is_fd: bool = False,
     ) -> Received:
-        if is_error or is_remote or is_fd:
-            self.counts["error_frame" if is_error else "remote_frame" if is_remote else "fd_frame"] += 1
+        lay = self.layout
+        n = min(len(data), wire.MAX_DATA)
+        self._buf[:n] = np.frombuffer(data, dtype=np.uint8, count=n)
+        dlen = len(data) if n == len(data) else -1
+        m, status = wire.rx_check(
+            lay.msg_i,
+            lay.sig_i,
+            lay.sig_f,
+            lay.id_map,
+            self.rx_i,
+            self.rx_f,
+            self.other,
+            float(ts),
+            int(arbitration_id),
+            frame_flags(is_extended, is_remote, is_error, is_fd),
+            dlen,
+            self._buf,
+        )
+        if m < 0:
             return Received(None, None)
-        name = None if is_extended else self._ids.get(arbitration_id)
-        if name is None:
-            # Other messages of the contract are traffic for other nodes, not an error.
-            known = not is_extended and arbitration_id in self.contract.by_id
-            self.counts["other_contract_id" if known else "unknown_id"] += 1
-            return Received(None, None)
-        msg = self._msg[name]
-        st = self._state[name]
-        if len(data) != msg.length:
-            self.counts[E2EStatus.WRONG_DLC.value] += 1
-            self.counts[f"{name}.{E2EStatus.WRONG_DLC.value}"] += 1
-            st.bad = E2EStatus.WRONG_DLC
-            return Received(name, E2EStatus.WRONG_DLC)
-        buf = bytearray(data)
-        if not e2e_p01_check(buf, msg.frame_id, data_id_mode=E2E_P01_DATAID_BOTH):
-            status = E2EStatus.WRONG_CRC
-        else:
-            counter = data[1] & 0x0F
-            if counter >= COUNTER_MODULO:
-                status = E2EStatus.WRONG_SEQUENCE
-            elif st.last_counter is None:
-                status = E2EStatus.OK
-            else:
-                delta = (counter - st.last_counter) % COUNTER_MODULO
-                if delta == 0:
-                    status = E2EStatus.REPEATED
-                elif delta <= MAX_DELTA_COUNTER:
-                    status = E2EStatus.OK
-                else:
-                    status = E2EStatus.WRONG_SEQUENCE
-            if status is not E2EStatus.REPEATED and counter < COUNTER_MODULO:
-                st.last_counter = counter  # re-synchronise on a wrong sequence, as Profile 1 does
-        self.counts[status.value] += 1
-        if status is not E2EStatus.OK:
-            self.counts[f"{name}.{status.value}"] += 1
-            if status is not E2EStatus.REPEATED:
-                st.bad = status
-            return Received(name, status)
-        signals = msg.decode(bytes(data), decode_choices=False, scaling=True)
-        st.signals = signals
-        st.last_ok_ts = ts
-        st.bad = None
-        return Received(name, status, signals)
+        name = lay.names[m]
+        if status != wire.OK:
+            return Received(name, STATUSES[status])
+        names = lay.signal_names[m]
+        values = self.rx_f[m, wire.RX_VALUES : wire.RX_VALUES + len(names)].tolist()
+        return Received(name, E2EStatus.OK, dict(zip(names, values, strict=True)))
 
     def fresh(self, name: str, t: float, max_age_s: float = math.inf) -> E2EStatus:
         """OK when the last frame of `name` was good and is within its timeout at time t;
         NO_NEW_DATA when it never came or timed out; else the status of the failing frame
         that arrived since the last good one (a repeated frame does not invalidate);
         STALE when good and within the timeout but older than `max_age_s`."""
-        st = self._state[name]
-        if st.last_ok_ts is None or t - st.last_ok_ts > self._timeout[name]:
-            return E2EStatus.NO_NEW_DATA
-        if st.bad is not None:
-            return st.bad
-        return E2EStatus.STALE if t - st.last_ok_ts > max_age_s else E2EStatus.OK
+        m = self.layout.index(name)
+        return STATUSES[wire.rx_fresh(self.layout.msg_f, self.rx_i, self.rx_f, m, t, max_age_s)]
 
     def value(self, name: str, signal: str) -> float:
         """Last good value of a signal (DBC units)."""
-        return float(self._state[name].signals[signal])
+        m = self.layout.index(name)
+        return float(self.rx_f[m, wire.RX_VALUES + self.layout.signal(name, signal)])
+
+    @property
+    def counts(self) -> Counter[str]:
+        """ "OK", "WRONG_CRC", ... over the wanted messages, "<message>.<status>" for the
+        failing ones, and "unknown_id", "other_contract_id", "error_frame", ..."""
+        out: Counter[str] = Counter()
+        for m, name in enumerate(self.layout.names):
+            if not self.rx_i[m, wire.RX_WANTED]:
+                continue
+            for code, st in enumerate(STATUSES):
+                k = int(self.rx_i[m, wire.RX_COUNTS + code])
+                if k:
+                    out[st.value] += k
+                    if code != wire.OK:
+                        out[f"{name}.{st.value}"] += k
+        for kind, k in zip(OTHER_KINDS, self.other.tolist(), strict=True):
+            if k:
+                out[kind] += k
+        return out
 
     @property
     def e2e_errors(self) -> int:
-        bad = (E2EStatus.WRONG_CRC, E2EStatus.WRONG_SEQUENCE, E2EStatus.REPEATED, E2EStatus.WRONG_DLC)
-        return sum(self.counts[s.value] for s in bad)
+        return int(self.rx_i[:, wire.RX_COUNTS + np.array(E2E_ERRORS)].sum())

@@ -59,6 +59,13 @@ class Contract:
     def by_id(self) -> dict[int, cantools.database.can.Message]:
         return {m.frame_id: m for m in self.db.messages}
 
+    @cached_property
+    def layout(self):  # -> sbw_can.wire.Layout (imported late: wire needs this module)
+        """The messages as arrays for the compiled codec."""
+        from sbw_can.wire import compile_layout
+
+        return compile_layout(self)
+
     @property
     def bitrate(self) -> int:
         attrs = self.db.dbc.attributes if self.db.dbc else {}

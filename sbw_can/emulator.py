@@ -9,7 +9,6 @@ candump log on the simulated clock, as fast as the machine allows.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -18,10 +17,12 @@ from pathlib import Path
 from typing import TextIO
 
 import can
+import numpy as np
 
-from sbw_can.codec import Transmitter
-from sbw_can.contract import Contract, bus_load, clamp_to_signal
+from sbw_can import candump, wire
+from sbw_can.contract import Contract, bus_load
 from sbw_can.scenario import Measurements
+from sbw_can.wire import kernel
 
 EMULATED = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")
 
@@ -33,32 +34,59 @@ class Frame:
     data: bytes
 
 
-def _signals(meas: Measurements, n: int) -> dict[str, dict[str, float]]:
-    deg = math.degrees
+def _signals(meas: Measurements) -> dict[str, dict[str, np.ndarray]]:
+    """Physical values of every sample, per message and signal (DBC units)."""
+    deg = np.degrees
     return {
-        "SBW_Actuator": {
-            "SteerAngle": deg(meas.steer_angle_rad[n]),
-            "MotorCurrent": float(meas.current_A[n]),
-        },
-        "SBW_DriverCmd": {"HandwheelAngle": deg(meas.handwheel_rad[n])},
-        "ESC_Yaw": {"YawRate": deg(meas.yaw_rate_rad_s[n]), "LatAccel": float(meas.lat_accel_m_s2[n])},
-        "ESC_Speed": {"VehicleSpeed": float(meas.speed_m_s[n])},
+        "SBW_Actuator": {"SteerAngle": deg(meas.steer_angle_rad), "MotorCurrent": meas.current_A},
+        "SBW_DriverCmd": {"HandwheelAngle": deg(meas.handwheel_rad)},
+        "ESC_Yaw": {"YawRate": deg(meas.yaw_rate_rad_s), "LatAccel": meas.lat_accel_m_s2},
+        "ESC_Speed": {"VehicleSpeed": meas.speed_m_s},
     }
+
+
+@kernel
+def _encode_rows(sig_i, sig_f, first, count, frame_id, values, data):
+    """Row r of values (n, count) into data[r], alive counter r mod 15."""
+    for r in range(values.shape[0]):
+        wire.encode_into(sig_i, sig_f, first, count, frame_id, values[r], r % wire.COUNTER_MODULO, data[r])
+
+
+def frame_arrays(
+    meas: Measurements, contract: Contract, T_s: float, t0: float = 0.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(t, ids, data) of the emulated ECUs' frames in time order, within one instant by
+    identifier (priority); each message every cycle, values saturated to the DBC range,
+    encoded with counter and CRC by the compiled codec, all samples at once."""
+    lay = contract.layout
+    signals = _signals(meas)
+    n_samples = meas.t_s.shape[0]
+    parts = []
+    for name in EMULATED:
+        m = lay.index(name)
+        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
+        rows = np.arange(0, n_samples, round(contract.cycle_s(name) / T_s))
+        values = np.empty((rows.shape[0], count))
+        for q, sig in enumerate(lay.signal_names[m]):
+            lo, hi = lay.sig_f[first + q, 2], lay.sig_f[first + q, 3]
+            lo, hi = (-np.inf if np.isnan(lo) else lo), (np.inf if np.isnan(hi) else hi)
+            v = np.asarray(signals[name][sig], dtype=np.float64)[rows]
+            values[:, q] = np.where(np.isfinite(v), np.clip(v, lo, hi), 0.0)
+        data = np.zeros((rows.shape[0], 8), dtype=np.uint8)
+        _encode_rows(lay.sig_i, lay.sig_f, first, count, frame_id, values, data)
+        parts.append((rows, np.full(rows.shape[0], frame_id, dtype=np.int64), data))
+    sample = np.concatenate([p[0] for p in parts])
+    ids = np.concatenate([p[1] for p in parts])
+    data = np.concatenate([p[2] for p in parts])
+    order = np.lexsort((ids, sample))
+    return t0 + sample[order] * T_s, ids[order], data[order]
 
 
 def frames_from(meas: Measurements, contract: Contract, T_s: float, t0: float = 0.0) -> Iterator[Frame]:
     """Frames of the emulated ECUs in time order; within one instant by identifier (priority)."""
-    tx = Transmitter(contract)
-    every = {name: round(contract.cycle_s(name) / T_s) for name in EMULATED}
-    order = sorted(EMULATED, key=lambda name: contract.message(name).frame_id)
-    for n in range(meas.t_s.shape[0]):
-        due = [name for name in order if n % every[name] == 0]
-        values = _signals(meas, n)
-        t = t0 + n * T_s
-        for name in due:
-            sig = {k: clamp_to_signal(contract, name, k, v) for k, v in values[name].items()}
-            arb, data = tx.encode(name, sig)
-            yield Frame(t, arb, data)
+    t, ids, data = frame_arrays(meas, contract, T_s, t0)
+    for k in range(t.shape[0]):
+        yield Frame(float(t[k]), int(ids[k]), data[k].tobytes())
 
 
 def candump_line(t_s: float, channel: str, arbitration_id: int, data: bytes) -> str:
@@ -146,5 +174,14 @@ def emulator_load(contract: Contract) -> float:
 def write_log(
     meas: Measurements, contract: Contract, T_s: float, path: Path, channel: str = "vcan0", t0: float = 0.0
 ) -> int:
-    with open(path, "w") as out:
-        return write_candump(frames_from(meas, contract, T_s, t0), out, channel)
+    """The emulator's frames as a candump -l log at `path`; returns the frames written."""
+    t, ids, data = frame_arrays(meas, contract, T_s, t0)
+    chan = np.frombuffer(channel.encode(), dtype=np.uint8)
+    block = 1 << 16
+    buf = np.zeros(block * (64 + len(chan)), dtype=np.uint8)
+    with open(path, "wb") as out:
+        for a in range(0, t.shape[0], block):
+            n = min(block, t.shape[0] - a)
+            nb = candump.format_lines(t[a : a + n], ids[a : a + n], data[a : a + n], n, chan, len(chan), buf)
+            out.write(memoryview(buf)[:nb])
+    return int(t.shape[0])

@@ -8,21 +8,31 @@ value of every message received at or before t_k, and runs once a frame later th
 t_k has been seen (or, live, once the bus has been silent past t_k: `advance_to`).
 
 Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
-at 10), make the step INPUT_INVALID: the core
-gets no values from them (NaN) and re-initialises when they recover. The driver's
-command only scales the adaptive thresholds: without it the core assumes the worst
-case and goes on diagnosing.
+at 10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
+re-initialises when they recover. The driver's command only scales the adaptive
+thresholds: without it the core assumes the worst case and goes on diagnosing.
+
+The per-frame work (E2E check, decode, step grid, core step, DIAG encode) is one
+numba function, `_feed`, over preallocated arrays: the live daemon calls it with one
+frame, replay with a block of parsed frames, so both take the same steps with the
+same bits. `MonitorEngine` is the Python face of those arrays.
 """
 
 from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
+import numpy as np
+
 import firmware_model as fm
-from sbw_can.codec import E2EStatus, Receiver, Transmitter
+from firmware_model.core import THR1, THR2, _kernel
+from sbw_can import wire
+from sbw_can.codec import STATUSES, Receiver, frame_flags
 from sbw_can.contract import INPUTS, Contract
+from sbw_can.wire import kernel
 
 SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 # A sensor value older than four of its cycles is not used, long before the receiver's
@@ -31,6 +41,24 @@ SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 # gap as a fault (seen 22 ms after a stream stopped, on a virtual bus).
 STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
+
+# ef: float64 engine state
+T0, LAST_TS, PEND_TS, T_S, MAX_GAP, N_EF = range(6)
+# ei: int64 engine state; PHASE is where a frame stopped when the output filled:
+# 0 not started, 1 stepping up to it, 2 stepped (check it next)
+ANCHORED, K, STEPS, FRAMES, BACKWARDS, JUMPS, BAD_TS, PREV_STATUS, PREV_DIAG, TX_COUNTER, PHASE, N_EI = range(
+    12
+)
+# sel: message indices and value columns the engine reads and writes
+(ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
+    range(15)
+)
+# events (ev_i columns): step, kind, old, new, cause; ev_f: t, a, b
+EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
+# out_f columns
+O_T, O_RHO1, O_RHO2, O_THR1, O_THR2 = range(5)
+# out_i columns
+O_STEP, O_DIAG, O_STATUS = range(3)
 
 
 @dataclass(frozen=True, slots=True)
@@ -53,7 +81,7 @@ class StatusFrame:
 class Transition:
     t_s: float
     step: int
-    what: str  # "diagnosis" or "status"
+    what: str  # "diagnosis", "status" or "timebase"
     old: str
     new: str
     cause: str = ""
@@ -66,42 +94,372 @@ class EngineStats:
     time_backwards: int = 0
     time_jumps: int = 0
     bad_timestamps: int = 0
-    invalid_steps: Counter = field(default_factory=Counter)  # cause -> steps
+    invalid_steps: Counter = field(default_factory=Counter)  # "<message>.<status>" -> steps
+
+
+@dataclass
+class Frames:
+    """A block of received frames as arrays (what the candump parser fills)."""
+
+    ts: np.ndarray  # float64 (n,)
+    ids: np.ndarray  # int64 (n,)
+    flags: np.ndarray  # int64 (n,), wire.F_* bits
+    dlen: np.ndarray  # int64 (n,), data length (-1: longer than wire.MAX_DATA)
+    data: np.ndarray  # uint8 (n, wire.MAX_DATA)
+
+    @classmethod
+    def empty(cls, n: int) -> Frames:
+        return cls(
+            np.zeros(n),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64),
+            np.zeros((n, wire.MAX_DATA), dtype=np.uint8),
+        )
+
+
+@dataclass
+class Outputs:
+    """Preallocated status-frame rows and events of one call of the kernel."""
+
+    f: np.ndarray  # (cap, 5) float64: t, rho1, rho2, thr1, thr2 (deg)
+    i: np.ndarray  # (cap, 3) int64: step, diagnosis, status
+    d: np.ndarray  # (cap, 8) uint8: the DIAG_FaultStatus bytes
+    ev_f: np.ndarray  # (2 cap + 1, 3)
+    ev_i: np.ndarray  # (2 cap + 1, 5)
+
+    @classmethod
+    def empty(cls, cap: int) -> Outputs:
+        return cls(
+            np.zeros((cap, 5)),
+            np.zeros((cap, 3), dtype=np.int64),
+            np.zeros((cap, 8), dtype=np.uint8),
+            np.zeros((2 * cap + 1, 3)),
+            np.zeros((2 * cap + 1, 5), dtype=np.int64),
+        )
+
+
+@kernel
+def _clamp(x, lo, hi):
+    if not math.isfinite(x):
+        return 0.0
+    if lo == lo and x < lo:
+        return lo
+    if hi == hi and x > hi:
+        return hi
+    return x
+
+
+@kernel
+def _step(
+    c,
+    s,
+    msg_i,
+    msg_f,
+    sig_i,
+    sig_f,
+    rx_i,
+    rx_f,
+    ef,
+    ei,
+    inv,
+    sel,
+    stale,
+    scratch,
+    o_f,
+    o_i,
+    o_d,
+    n,
+    ev_f,
+    ev_i,
+    e,
+):
+    """Step k of the grid into output row n and events from e; returns the new event count."""
+    t = ef[T0] + (ei[K] + 0.5) * ef[T_S]
+    cause = 0
+    for q in range(3):
+        m = sel[(ACT, YAW, SPD)[q]]
+        st = wire.rx_fresh(msg_f, rx_i, rx_f, m, t, stale[q])
+        if st != wire.OK:
+            inv[m, st] += 1
+            cause |= (st + 1) << (4 * q)
+    if cause:
+        i = r = d = v = math.nan
+    else:
+        i = rx_f[sel[ACT], wire.RX_VALUES + sel[ACT_I]]
+        d = math.radians(rx_f[sel[ACT], wire.RX_VALUES + sel[ACT_D]])
+        r = math.radians(rx_f[sel[YAW], wire.RX_VALUES + sel[YAW_R]])
+        v = rx_f[sel[SPD], wire.RX_VALUES + sel[SPD_V]]
+    hw = math.nan
+    if wire.rx_fresh(msg_f, rx_i, rx_f, sel[DRV], t, math.inf) == wire.OK:
+        hw = math.radians(rx_f[sel[DRV], wire.RX_VALUES + sel[DRV_HW]])
+    y1, y2, dg, status = _kernel(c, s, i, r, d, v, hw)
+    rho1 = math.degrees(y1)
+    rho2 = math.degrees(y2)
+    dm = sel[DIAG]
+    first = msg_i[dm, 2]
+    scratch[sel[DG_R1]] = _clamp(rho1, sig_f[first + sel[DG_R1], 2], sig_f[first + sel[DG_R1], 3])
+    scratch[sel[DG_R2]] = _clamp(rho2, sig_f[first + sel[DG_R2], 2], sig_f[first + sel[DG_R2], 3])
+    scratch[sel[DG_DIAG]] = dg
+    scratch[sel[DG_STATE]] = status
+    wire.encode_into(sig_i, sig_f, first, msg_i[dm, 3], msg_i[dm, 0], scratch, ei[TX_COUNTER], o_d[n])
+    ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
+    step = ei[STEPS]
+    o_f[n, O_T] = t
+    o_f[n, O_RHO1] = rho1
+    o_f[n, O_RHO2] = rho2
+    o_f[n, O_THR1] = math.degrees(s[THR1])
+    o_f[n, O_THR2] = math.degrees(s[THR2])
+    o_i[n, O_STEP] = step
+    o_i[n, O_DIAG] = dg
+    o_i[n, O_STATUS] = status
+    if status != ei[PREV_STATUS]:
+        ev_f[e, 0] = t
+        ev_i[e, 0] = step
+        ev_i[e, 1] = EV_STATUS
+        ev_i[e, 2] = ei[PREV_STATUS]
+        ev_i[e, 3] = status
+        ev_i[e, 4] = cause if status == 3 else 0
+        ei[PREV_STATUS] = status
+        e += 1
+    if dg != ei[PREV_DIAG]:
+        ev_f[e, 0] = t
+        ev_f[e, 1] = rho1
+        ev_f[e, 2] = rho2
+        ev_i[e, 0] = step
+        ev_i[e, 1] = EV_DIAGNOSIS
+        ev_i[e, 2] = ei[PREV_DIAG]
+        ev_i[e, 3] = dg
+        ei[PREV_DIAG] = dg
+        e += 1
+    ei[K] += 1
+    ei[STEPS] += 1
+    return e
+
+
+@kernel
+def _feed(
+    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, ef, ei, inv, sel, stale, scratch,
+    ts_in, ids, flags, dlen, data, start, stop, t_until, o_f, o_i, o_d, ev_f, ev_i,
+):  # fmt: skip
+    """Frames start..stop-1 through the engine, then (t_until finite) the steps before
+    t_until. Returns (next frame, rows written, events written, done); stops early (not
+    done), to be called again from the frame it returns, when the outputs are full."""
+    cap = o_f.shape[0]
+    ev_cap = ev_f.shape[0] - 3  # room for one frame's or one step's events
+    n = 0
+    e = 0
+    j = start
+    while j < stop:
+        if ei[PHASE] == 0:
+            if e > ev_cap:
+                return j, n, e, False
+            ei[FRAMES] += 1
+            ts = ts_in[j]
+            if not math.isfinite(ts):
+                ei[BAD_TS] += 1
+                j += 1
+                continue
+            ei[PHASE] = 1
+            if ei[ANCHORED] == 0:
+                ei[ANCHORED] = 1
+                ef[T0] = ts
+                ei[K] = 0
+                ei[PHASE] = 2
+            elif ts < ef[LAST_TS]:
+                # Out of order: take the frame into the current step, do not step backwards.
+                ei[BACKWARDS] += 1
+                ts = ef[LAST_TS]
+                ei[PHASE] = 2
+            elif ts - (ef[T0] + (ei[K] + 0.5) * ef[T_S]) > ef[MAX_GAP]:
+                ei[JUMPS] += 1
+                ev_f[e, 0] = ts
+                ev_f[e, 1] = ef[LAST_TS]
+                ev_f[e, 2] = ts
+                ev_i[e, 0] = ei[STEPS]
+                ev_i[e, 1] = EV_TIMEBASE
+                e += 1
+                ef[T0] = ts
+                ei[K] = 0
+                ei[PHASE] = 2
+            ef[PEND_TS] = ts
+        if ei[PHASE] == 1:
+            ts = ef[PEND_TS]
+            while ef[T0] + (ei[K] + 0.5) * ef[T_S] < ts:
+                if n == cap or e > ev_cap:
+                    return j, n, e, False
+                e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
+                          o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+                n += 1
+        ts = ef[PEND_TS]
+        ef[LAST_TS] = ts
+        wire.rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j])
+        ei[PHASE] = 0
+        j += 1
+    if ei[ANCHORED] and math.isfinite(t_until):
+        while ef[T0] + (ei[K] + 0.5) * ef[T_S] < t_until:
+            if n == cap or e > ev_cap:
+                return j, n, e, False
+            e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
+                      o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+            n += 1
+    return j, n, e, True
 
 
 class MonitorEngine:
-    """Deterministic frame-driven monitor around `firmware_model.step`."""
+    """Deterministic frame-driven monitor around the core's step (`firmware_model`)."""
 
-    def __init__(self, cal: fm.Calibration, contract: Contract) -> None:
+    def __init__(self, cal: fm.Calibration, contract: Contract, capacity: int = 4096) -> None:
         self.cal = cal
         self.contract = contract
         self.rx = Receiver(contract, INPUTS)
-        self.tx = Transmitter(contract)
         self.state = fm.State()
-        self.stats = EngineStats()
         self.transitions: list[Transition] = []
-        self._t0: float | None = None
-        self._k = 0  # index of the next step on the grid
-        self._last_ts = -math.inf
-        self._diag = fm.Diagnosis.NONE
-        self._status: fm.Status | None = None
         self._first_diag: StatusFrame | None = None
-        diag = contract.message("DIAG_FaultStatus")
-        # Residuals saturate at the signal's range (a residual beyond 32 deg is "large").
-        self._stale_s = {n: STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS}
-        self._limits = {
-            s: (diag.get_signal_by_name(s).minimum, diag.get_signal_by_name(s).maximum)
-            for s in ("Residual1", "Residual2")
-        }
+        lay = self.layout = contract.layout
+        self.ef = np.zeros(N_EF)
+        self.ef[T_S] = cal.T_s_s
+        self.ef[MAX_GAP] = MAX_GAP_S
+        self.ef[LAST_TS] = -math.inf
+        self.ei = np.zeros(N_EI, dtype=np.int64)
+        self.ei[PREV_STATUS] = -1
+        self.inv = np.zeros((len(lay.names), wire.N_STATUS), dtype=np.int64)
+        self.sel = np.array(
+            [
+                lay.index("SBW_Actuator"),
+                lay.signal("SBW_Actuator", "MotorCurrent"),
+                lay.signal("SBW_Actuator", "SteerAngle"),
+                lay.index("ESC_Yaw"),
+                lay.signal("ESC_Yaw", "YawRate"),
+                lay.index("ESC_Speed"),
+                lay.signal("ESC_Speed", "VehicleSpeed"),
+                lay.index("SBW_DriverCmd"),
+                lay.signal("SBW_DriverCmd", "HandwheelAngle"),
+                lay.index("DIAG_FaultStatus"),
+                *(
+                    lay.signal("DIAG_FaultStatus", s)
+                    for s in ("Residual1", "Residual2", "Diagnosis", "MonitorState")
+                ),
+            ],
+            dtype=np.int64,
+        )
+        self.stale = np.array([STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS])
+        self.scratch = np.zeros(max(lay.max_signals, 1))
+        self.out = Outputs.empty(capacity)
+        self._one = Frames.empty(1)
+        self._one_data = memoryview(self._one.data.reshape(-1))  # bytes in without numpy's overhead
+        self.diag_id = int(lay.msg_i[self.sel[DIAG], 0])
+        # The arrays are updated in place, so the argument lists are built once.
+        self._state_args = (
+            cal.buffer, self.state.s, lay.msg_i, lay.msg_f, lay.sig_i, lay.sig_f, lay.id_map, self.rx.rx_i,
+            self.rx.rx_f, self.rx.other, self.ef, self.ei, self.inv, self.sel, self.stale, self.scratch,
+        )  # fmt: skip
+        o = self.out
+        self._out_args = (o.f, o.i, o.d, o.ev_f, o.ev_i)
+        # Load (or compile) the kernel now, not at the first frame: a daemon reports
+        # READY after this, and its watchdog must not wait on a compiler.
+        self._call(self._one, 0, 0, math.nan)
 
     @property
     def next_step_t(self) -> float | None:
-        return None if self._t0 is None else self._t0 + (self._k + 0.5) * self.cal.T_s_s
+        if not self.ei[ANCHORED]:
+            return None
+        return float(self.ef[T0] + (self.ei[K] + 0.5) * self.ef[T_S])
+
+    @property
+    def last_frame_t(self) -> float | None:
+        """Timestamp of the latest frame taken (the engine's timebase), None before any."""
+        t = float(self.ef[LAST_TS])
+        return t if math.isfinite(t) else None
+
+    @property
+    def empty_block(self) -> Frames:
+        """A block to pass with stop=0 (steps only)."""
+        return self._one
 
     @property
     def first_diagnosis(self) -> StatusFrame | None:
         """The status frame at which a diagnosis was first latched."""
         return self._first_diag
+
+    @property
+    def stats(self) -> EngineStats:
+        inv: Counter = Counter()
+        for m, name in enumerate(self.layout.names):
+            for code, k in enumerate(self.inv[m].tolist()):
+                if k:
+                    inv[f"{name}.{STATUSES[code].value}"] = k
+        ei = self.ei
+        return EngineStats(
+            int(ei[FRAMES]), int(ei[STEPS]), int(ei[BACKWARDS]), int(ei[JUMPS]), int(ei[BAD_TS]), inv
+        )
+
+    def _call(self, fr: Frames, start: int, stop: int, t_until: float) -> tuple[int, int, bool]:
+        steps_before = int(self.ei[STEPS])
+        j, n, e, done = _feed(
+            *self._state_args,
+            fr.ts,
+            fr.ids,
+            fr.flags,
+            fr.dlen,
+            fr.data,
+            start,
+            stop,
+            t_until,
+            *self._out_args,
+        )
+        if e:
+            self._events(e, steps_before)
+        return j, n, done
+
+    def _events(self, e: int, steps_before: int) -> None:
+        o = self.out
+        for (t, a, b), (step, kind, old, new, cause) in zip(
+            o.ev_f[:e].tolist(), o.ev_i[:e].tolist(), strict=True
+        ):
+            if kind == EV_TIMEBASE:
+                self.transitions.append(
+                    Transition(
+                        t, step, "timebase", f"{a:.6f}", f"{b:.6f}", "timestamp jump, step grid re-anchored"
+                    )
+                )
+            elif kind == EV_STATUS:
+                why = ", ".join(
+                    f"{name} {STATUSES[code - 1].value}"
+                    for q, name in enumerate(SENSOR_INPUTS)
+                    if (code := (cause >> (4 * q)) & 0xF)
+                )
+                old_name = fm.Status(old).name if old >= 0 else "-"
+                self.transitions.append(Transition(t, step, "status", old_name, fm.Status(new).name, why))
+            else:
+                self.transitions.append(
+                    Transition(
+                        t,
+                        step,
+                        "diagnosis",
+                        fm.Diagnosis(old).name,
+                        fm.Diagnosis(new).name,
+                        f"rho1' {a:+.3f} deg, rho2' {b:+.3f} deg",
+                    )
+                )
+                if self._first_diag is None and new != 0:
+                    self._first_diag = self._row(step - steps_before)
+
+    def _row(self, n: int) -> StatusFrame:
+        f = self.out.f[n].tolist()
+        step, dg, st = self.out.i[n].tolist()
+        return StatusFrame(
+            f[O_T], step, self.diag_id, self.out.d[n].tobytes(), f[O_RHO1], f[O_RHO2],
+            fm.Diagnosis(dg), fm.Status(st), f[O_THR1], f[O_THR2],
+        )  # fmt: skip
+
+    def _frames(self, fr: Frames, stop: int, t_until: float) -> list[StatusFrame]:
+        out: list[StatusFrame] = []
+        j, done = 0, False
+        while not done:
+            j, n, done = self._call(fr, j, stop, t_until)
+            out += [self._row(k) for k in range(n)]
+        return out
 
     def feed(
         self,
@@ -114,104 +472,25 @@ class MonitorEngine:
         is_fd: bool = False,
     ) -> list[StatusFrame]:
         """Take one received frame; returns the status frames of the steps it completes."""
-        out: list[StatusFrame] = []
-        self.stats.frames += 1
-        if not math.isfinite(ts):
-            self.stats.bad_timestamps += 1
-            return out
-        if self._t0 is None:
-            self._anchor(ts)
-        elif ts < self._last_ts:
-            # Out of order: take the frame into the current step, do not step backwards.
-            self.stats.time_backwards += 1
-            ts = self._last_ts
-        elif ts - self.next_step_t > MAX_GAP_S:
-            self.stats.time_jumps += 1
-            self.transitions.append(
-                Transition(
-                    ts,
-                    self.stats.steps,
-                    "timebase",
-                    f"{self._last_ts:.6f}",
-                    f"{ts:.6f}",
-                    "timestamp jump, step grid re-anchored",
-                )
-            )
-            self._anchor(ts)
-        else:
-            out = self.advance_to(ts)
-        self._last_ts = ts
-        self.rx.check(ts, arbitration_id, data, is_extended, is_remote, is_error, is_fd)
-        return out
+        fr = self._one
+        n = len(data)
+        fr.ts[0] = ts
+        fr.ids[0] = arbitration_id
+        fr.flags[0] = frame_flags(is_extended, is_remote, is_error, is_fd)
+        fr.dlen[0] = n if n <= wire.MAX_DATA else -1
+        if n <= wire.MAX_DATA:
+            self._one_data[:n] = data
+        return self._frames(fr, 1, math.nan)
 
     def advance_to(self, t: float) -> list[StatusFrame]:
         """Run every step whose time is before t (the live monitor calls this when the bus is silent)."""
-        out = []
-        if self._t0 is None:
-            return out
-        while self.next_step_t < t:
-            out.append(self._step())
-        return out
+        return self._frames(self._one, 0, t)
 
-    def _anchor(self, ts: float) -> None:
-        self._t0 = ts
-        self._k = 0
-
-    def _step(self) -> StatusFrame:
-        t = self.next_step_t
-        rx = self.rx
-        bad = [(n, s) for n in SENSOR_INPUTS if (s := rx.fresh(n, t, self._stale_s[n])) is not E2EStatus.OK]
-        if bad:
-            i = r = d = v = math.nan
-            for n, s in bad:
-                self.stats.invalid_steps[f"{n}.{s.value}"] += 1
-        else:
-            i = rx.value("SBW_Actuator", "MotorCurrent")
-            d = math.radians(rx.value("SBW_Actuator", "SteerAngle"))
-            r = math.radians(rx.value("ESC_Yaw", "YawRate"))
-            v = rx.value("ESC_Speed", "VehicleSpeed")
-        hw = (
-            math.radians(rx.value("SBW_DriverCmd", "HandwheelAngle"))
-            if rx.fresh("SBW_DriverCmd", t) is E2EStatus.OK
-            else math.nan
-        )
-        y1, y2, diag, status = fm.step(self.cal, self.state, i, r, d, v, hw)
-        rho1, rho2 = math.degrees(y1), math.degrees(y2)
-        (lo1, hi1), (lo2, hi2) = self._limits["Residual1"], self._limits["Residual2"]
-        arb, data = self.tx.encode(
-            "DIAG_FaultStatus",
-            {
-                "Residual1": min(max(rho1, lo1), hi1) if math.isfinite(rho1) else 0.0,
-                "Residual2": min(max(rho2, lo2), hi2) if math.isfinite(rho2) else 0.0,
-                "Diagnosis": int(diag),
-                "MonitorState": int(status),
-            },
-        )
-        n = self.stats.steps
-        thr1, thr2 = self.state.threshold_rad
-        frame = StatusFrame(t, n, arb, data, rho1, rho2, diag, status, math.degrees(thr1), math.degrees(thr2))
-        if status is not self._status:
-            cause = ", ".join(f"{n} {s.value}" for n, s in bad) if status is fm.Status.INPUT_INVALID else ""
-            self.transitions.append(
-                Transition(
-                    t, n, "status", self._status.name if self._status is not None else "-", status.name, cause
-                )
-            )
-            self._status = status
-        if diag is not self._diag:
-            self.transitions.append(
-                Transition(
-                    t,
-                    n,
-                    "diagnosis",
-                    self._diag.name,
-                    diag.name,
-                    f"rho1' {rho1:+.3f} deg, rho2' {rho2:+.3f} deg",
-                )
-            )
-            self._diag = diag
-            if self._first_diag is None and diag is not fm.Diagnosis.NONE:
-                self._first_diag = frame
-        self._k += 1
-        self.stats.steps += 1
-        return frame
+    def feed_block(self, fr: Frames, stop: int, t_until: float = math.nan) -> Iterator[int]:
+        """Frames 0..stop-1 of a block (replay), then the steps before t_until: yields
+        the number of rows written by each call; they are in `self.out` until the next."""
+        j, done = 0, False
+        while not done:
+            j, n, done = self._call(fr, j, stop, t_until)
+            if n:
+                yield n

@@ -60,25 +60,25 @@ def plot_result(res: Result, path: Path) -> None:
     plt.close(fig)
 
 
-def plot_status_frames(frames: list, path: Path, title: str) -> None:
-    """Filtered residuals and thresholds of a replay (from the monitor's status frames)."""
+def plot_status_frames(trace, path: Path, title: str) -> None:
+    """Filtered residuals and thresholds of a replay (a `replay.StatusTrace`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    t = np.array([f.t_s for f in frames])
+    t = trace.t_s
+    active = trace.status == fm.Status.ACTIVE
+    flagged = np.flatnonzero(trace.diagnosis != fm.Diagnosis.NONE)
     fig, axes = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     for j, (ax, colour) in enumerate(zip(axes, ("tab:blue", "tab:orange"), strict=True)):
-        rho = np.array([f.rho1_deg if j == 0 else f.rho2_deg for f in frames])
-        thr = np.array([f.threshold1_deg if j == 0 else f.threshold2_deg for f in frames])
-        active = np.array([f.status is fm.Status.ACTIVE for f in frames])
+        rho, thr = trace.rho_deg[:, j], trace.threshold_deg[:, j]
         ax.plot(t, np.where(active, rho, np.nan), color=colour, lw=0.9, label=f"filtered rho{j + 1}")
         ax.plot(t, np.where(active, thr, np.nan), "k:", lw=1.0, label="threshold")
         ax.plot(t, np.where(active, -thr, np.nan), "k:", lw=1.0)
-        flagged = [f for f in frames if f.diagnosis is not fm.Diagnosis.NONE]
-        if flagged:
-            ax.axvline(flagged[0].t_s, color="tab:green", lw=0.8, label=flagged[0].diagnosis.name)
+        if len(flagged):
+            k = flagged[0]
+            ax.axvline(t[k], color="tab:green", lw=0.8, label=fm.Diagnosis(int(trace.diagnosis[k])).name)
         ax.set_ylabel("deg")
         ax.grid(alpha=0.3)
         ax.legend(loc="upper right", fontsize=7)

@@ -1,9 +1,10 @@
 """candump replay: a recorded bus log through the monitor's own engine.
 
-`candump -l` logs (plain or .gz) are parsed here, line by line and streamed (memory
-does not grow with the log); python-can's other formats (.asc, .blf, .trc, ...) go
-through `can.LogReader`. Every frame is fed to the same `MonitorEngine` the live
-monitor runs, so a recorded session replays to the same fault-status frames.
+`candump -l` logs (plain or .gz) are read in blocks of bytes, parsed by compiled code
+(`sbw_can.candump`) into frame arrays and fed block by block to the same compiled
+engine the live monitor runs, so a recorded session replays to the same fault-status
+frames, and memory does not grow with the log. python-can's other formats (.asc, .blf,
+.trc, ...) go through `can.LogReader` into the same blocks.
 
 Bad input never stops a replay: malformed lines are reported with their line numbers,
 frames of other buses are counted, timestamps that run backwards or jump are handled
@@ -16,26 +17,24 @@ import gzip
 import io
 import math
 import os
-import re
 import sys
 import time
 import zlib
-from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import firmware_model as fm
-from sbw_can.contract import Contract
-from sbw_can.emulator import candump_line
-from sbw_can.engine import MonitorEngine
+import numpy as np
 
-# (1700000000.123456) can0 123#DEADBEEF [T|R]; 8-digit IDs are extended; ##F... is CAN FD;
-# R after # is a remote frame.
-_LINE = re.compile(
-    rb"^\((?P<ts>[0-9]+(?:\.[0-9]*)?)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
-    rb"#(?P<body>#?[0-9A-Fa-f]*|R[0-9]?)(?:\s+[TR])?\s*$"
-)
+import firmware_model as fm
+from sbw_can import candump, wire
+from sbw_can.codec import frame_flags
+from sbw_can.contract import Contract
+from sbw_can.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, Frames, MonitorEngine
+
 CANDUMP_SUFFIXES = (".log", ".candump", ".txt")
+BLOCK_BYTES = 1 << 20
+BLOCK_FRAMES = 1 << 15
+LINE_BYTES = 320  # longest status line: timestamp, a 255-byte channel name, ID, 8 bytes
 
 
 @dataclass
@@ -64,79 +63,14 @@ def _open_text(path: Path) -> io.BufferedIOBase:
         raise ReplayError(f"cannot open {path}: {exc.strerror or exc}") from exc
 
 
-def candump_frames(path: Path, report: ReplayReport, channel: str | None) -> Iterator[tuple]:
-    """(ts, arbitration_id, data, is_extended, is_remote, is_fd) of one bus of a candump -l log."""
-    with _open_text(path) as f:
-        lineno = 0
-        try:
-            for line in f:
-                lineno += 1
-                report.bytes_read += len(line)
-                m = _LINE.match(line)
-                if m is None:
-                    if line.strip():
-                        _malformed(report, lineno, line)
-                    continue
-                ch = m["ch"].decode()
-                if report.channel is None:
-                    report.channel = channel or ch
-                if ch != report.channel:
-                    report.other_bus_frames += 1
-                    continue
-                body = m["body"]
-                ident = m["id"]
-                is_remote = body[:1] == b"R"
-                is_fd = body[:1] == b"#"
-                hexdata = b"" if is_remote else (body[2:] if is_fd else body)
-                if len(hexdata) % 2:
-                    _malformed(report, lineno, line)
-                    continue
-                ts = float(m["ts"])
-                report.frames += 1
-                yield ts, int(ident, 16), bytes.fromhex(hexdata.decode()), len(ident) > 3, is_remote, is_fd
-        except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
-            report.truncated = True
-            _malformed(report, lineno + 1, f"<compressed data ends: {exc}>".encode())
-        except OSError as exc:
-            if lineno == 0:
-                raise ReplayError(f"cannot read {path}: {exc}") from exc
-            report.truncated = True
+def _example(report: ReplayReport, lineno: int, line: bytes) -> None:
+    if len(report.malformed_examples) < candump.MAX_EXAMPLES:
+        report.malformed_examples.append((lineno, line.decode(errors="replace").rstrip()[:120]))
 
 
 def _malformed(report: ReplayReport, lineno: int, line: bytes) -> None:
     report.malformed_lines += 1
-    if len(report.malformed_examples) < 10:
-        report.malformed_examples.append((lineno, line.decode(errors="replace").rstrip()[:120]))
-
-
-def logreader_frames(path: Path, report: ReplayReport, channel: str | None) -> Iterator[tuple]:
-    """Frames of python-can's other log formats, through can.LogReader."""
-    import can
-
-    try:
-        reader = can.LogReader(str(path))
-    except (OSError, ValueError, NotImplementedError) as exc:
-        raise ReplayError(f"cannot read {path}: {exc}") from exc
-    try:
-        for msg in reader:
-            ch = None if msg.channel is None else str(msg.channel)
-            if report.channel is None:
-                report.channel = channel or ch
-            if ch != report.channel:
-                report.other_bus_frames += 1
-                continue
-            report.frames += 1
-            yield (
-                msg.timestamp,
-                msg.arbitration_id,
-                bytes(msg.data),
-                msg.is_extended_id,
-                msg.is_remote_frame,
-                msg.is_fd,
-            )
-    except (EOFError, ValueError, zlib.error) as exc:
-        report.truncated = True
-        _malformed(report, 0, f"<log ends: {exc}>".encode())
+    _example(report, lineno, line)
 
 
 def _is_candump(path: Path) -> bool:
@@ -161,7 +95,7 @@ class _Progress:
             self.bar = tqdm(total=total, unit="B", unit_scale=True, desc=path.name, file=sys.stderr)
 
     def update(self, report: ReplayReport) -> None:
-        if self.bar is not None and report.frames % 10000 == 0:
+        if self.bar is not None:
             self.bar.update(report.bytes_read - self._shown)
             self._shown = report.bytes_read
             self.bar.set_postfix(frames=report.frames, refresh=False)
@@ -173,6 +107,153 @@ class _Progress:
             self.bar.close()
 
 
+@dataclass
+class StatusTrace:
+    """What a plot needs of the status frames of a replay, as arrays."""
+
+    t_s: np.ndarray
+    rho_deg: np.ndarray  # (n, 2)
+    threshold_deg: np.ndarray  # (n, 2)
+    diagnosis: np.ndarray
+    status: np.ndarray
+
+
+class _Sink:
+    """Writes the engine's status rows as candump lines; keeps them for a plot if asked."""
+
+    def __init__(self, engine: MonitorEngine, output: Path | None, keep: bool) -> None:
+        self.engine = engine
+        self.file = open(output, "wb") if output is not None else None
+        self.buf = np.zeros(len(engine.out.f) * LINE_BYTES, dtype=np.uint8)
+        self.ids = np.full(len(engine.out.f), engine.diag_id, dtype=np.int64)
+        self.chunks: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
+        self.chan = np.frombuffer(b"can0", dtype=np.uint8)
+
+    def rows(self, n: int) -> None:
+        out = self.engine.out
+        if self.file is not None:
+            nb = candump.format_lines(out.f[:, O_T], self.ids, out.d, n, self.chan, len(self.chan), self.buf)
+            self.file.write(memoryview(self.buf)[:nb])
+        if self.chunks is not None:
+            self.chunks.append((out.f[:n].copy(), out.i[:n].copy()))
+
+    def trace(self) -> StatusTrace | None:
+        if self.chunks is None:
+            return None
+        f = np.concatenate([c[0] for c in self.chunks]) if self.chunks else np.zeros((0, 5))
+        i = np.concatenate([c[1] for c in self.chunks]) if self.chunks else np.zeros((0, 3), dtype=np.int64)
+        return StatusTrace(f[:, O_T], f[:, [O_RHO1, O_RHO2]], f[:, [O_THR1, O_THR2]], i[:, 1], i[:, 2])
+
+    def close(self) -> None:
+        if self.file is not None:
+            self.file.close()
+
+
+def _feed(engine: MonitorEngine, sink: _Sink, fr: Frames, k: int, t_until: float = math.nan) -> None:
+    for n in engine.feed_block(fr, k, t_until):
+        sink.rows(n)
+
+
+def _replay_candump(
+    path: Path, engine: MonitorEngine, sink: _Sink, report: ReplayReport, channel: str | None, bar: _Progress
+) -> None:
+    buf = np.zeros(BLOCK_BYTES, dtype=np.uint8)
+    view = memoryview(buf)
+    fr = Frames.empty(BLOCK_FRAMES)
+    chan = np.zeros(candump.MAX_CHANNEL + 1, dtype=np.uint8)
+    ci = np.zeros(candump.N_CI, dtype=np.int64)
+    if channel:
+        name = channel.encode()[: candump.MAX_CHANNEL]
+        chan[: len(name)] = np.frombuffer(name, dtype=np.uint8)
+        ci[candump.CHAN_LEN] = len(name)
+    mal = np.zeros((candump.MAX_EXAMPLES, 3), dtype=np.int64)
+    slow = np.zeros((BLOCK_FRAMES, 3), dtype=np.int64)
+    fill = 0
+    eof = False
+    ended: str | None = None  # why a compressed log ended early
+    with _open_text(path) as f:
+        while True:
+            # readinto1: a gzip that ends early still gives the data before the cut
+            while not eof and fill < BLOCK_BYTES:
+                try:
+                    got = f.readinto1(view[fill:])
+                except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
+                    got, ended = 0, str(exc) or type(exc).__name__
+                except OSError as exc:
+                    if report.bytes_read == 0 and fill == 0:
+                        raise ReplayError(f"cannot read {path}: {exc}") from exc
+                    got, ended = 0, str(exc)
+                if not got:
+                    eof = True
+                    if ended is not None:
+                        # The line the data ends in is cut: not a frame.
+                        fill = bytes(view[:fill]).rfind(b"\n") + 1
+                fill += got
+            used, k, nm, ns = candump.parse_block(
+                buf, fill, eof, chan, ci, fr.ts, fr.ids, fr.flags, fr.dlen, fr.data, mal, slow
+            )
+            for lineno, a, b in mal[:nm].tolist():
+                _example(report, lineno, bytes(view[a:b]))
+            for row, a, b in slow[:ns].tolist():
+                fr.ts[row] = float(bytes(view[a:b]))
+            if ci[candump.CHAN_LEN] and report.channel is None:
+                report.channel = bytes(chan[: ci[candump.CHAN_LEN]]).decode(errors="replace")
+                sink.chan = chan[: ci[candump.CHAN_LEN]].copy()
+            _feed(engine, sink, fr, k)
+            report.bytes_read += used
+            report.frames = int(ci[candump.FRAMES])
+            report.other_bus_frames = int(ci[candump.OTHER_BUS])
+            bar.update(report)
+            buf[: fill - used] = buf[used:fill]
+            fill -= used
+            if eof and (fill == 0 or (used == 0 and k == 0)):
+                break
+    report.malformed_lines = int(ci[candump.MALFORMED])
+    if ended is not None:
+        report.truncated = True
+        _malformed(report, int(ci[candump.LINENO]) + 1, f"<compressed data ends: {ended}>".encode())
+
+
+def _replay_logreader(
+    path: Path, engine: MonitorEngine, sink: _Sink, report: ReplayReport, channel: str | None, bar: _Progress
+) -> None:
+    """python-can's other log formats, through can.LogReader, into the same blocks."""
+    import can
+
+    try:
+        reader = can.LogReader(str(path))
+    except (OSError, ValueError, NotImplementedError) as exc:
+        raise ReplayError(f"cannot read {path}: {exc}") from exc
+    fr = Frames.empty(BLOCK_FRAMES)
+    k = 0
+    try:
+        for msg in reader:
+            ch = None if msg.channel is None else str(msg.channel)
+            if report.channel is None:
+                report.channel = channel or ch
+                if report.channel is not None:
+                    sink.chan = np.frombuffer(report.channel.encode()[: candump.MAX_CHANNEL], dtype=np.uint8)
+            if ch != report.channel:
+                report.other_bus_frames += 1
+                continue
+            report.frames += 1
+            data = bytes(msg.data)
+            fr.ts[k] = msg.timestamp
+            fr.ids[k] = msg.arbitration_id
+            fr.flags[k] = frame_flags(msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd)
+            fr.dlen[k] = len(data) if len(data) <= wire.MAX_DATA else -1
+            fr.data[k, : min(len(data), wire.MAX_DATA)] = np.frombuffer(data[: wire.MAX_DATA], dtype=np.uint8)
+            k += 1
+            if k == BLOCK_FRAMES:
+                _feed(engine, sink, fr, k)
+                k = 0
+                bar.update(report)
+    except (EOFError, ValueError, zlib.error) as exc:
+        report.truncated = True
+        _malformed(report, 0, f"<log ends: {exc}>".encode())
+    _feed(engine, sink, fr, k)
+
+
 def replay(
     path: Path,
     cal: fm.Calibration,
@@ -180,48 +261,33 @@ def replay(
     output: Path | None = None,
     channel: str | None = None,
     progress: bool = False,
-    keep: list | None = None,
-) -> tuple[MonitorEngine, ReplayReport]:
-    """Feed every frame of the log to a fresh engine; write its status frames as a candump log.
-    `keep`, if given, collects the StatusFrames (for a plot)."""
+    keep: bool = False,
+) -> tuple[MonitorEngine, ReplayReport, StatusTrace | None]:
+    """Feed every frame of the log to a fresh engine; write its status frames as a
+    candump log. With `keep`, the status frames come back as arrays (for a plot)."""
     path = Path(path)
     if not path.exists():
         raise ReplayError(f"cannot open {path}: no such file")
     report = ReplayReport()
     engine = MonitorEngine(cal, contract)
-    frames = (
-        candump_frames(path, report, channel)
-        if _is_candump(path)
-        else logreader_frames(path, report, channel)
-    )
-    out = open(output, "w") if output is not None else None
+    sink = _Sink(engine, output, keep)
     bar = _Progress(path, progress)
     t0 = time.perf_counter()
-    last_ts = -math.inf
     try:
-        for ts, arb, data, ext, rtr, fd in frames:
-            for st in engine.feed(ts, arb, data, ext, rtr, False, fd):
-                if out is not None:
-                    out.write(candump_line(st.t_s, report.channel or "can0", st.arbitration_id, st.data))
-                if keep is not None:
-                    keep.append(st)
-            last_ts = max(last_ts, ts)
-            bar.update(report)
-        if math.isfinite(last_ts):
+        if _is_candump(path):
+            _replay_candump(path, engine, sink, report, channel, bar)
+        else:
+            _replay_logreader(path, engine, sink, report, channel, bar)
+        if engine.last_frame_t is not None:
             # The step that holds the last frame completes too (the one step in [last, last + T_s)).
-            for st in engine.advance_to(last_ts + cal.T_s_s):
-                if out is not None:
-                    out.write(candump_line(st.t_s, report.channel or "can0", st.arbitration_id, st.data))
-                if keep is not None:
-                    keep.append(st)
+            _feed(engine, sink, engine.empty_block, 0, engine.last_frame_t + cal.T_s_s)
     finally:
         bar.close(report)
-        if out is not None:
-            out.close()
+        sink.close()
     report.seconds = time.perf_counter() - t0
     if report.frames == 0 and report.malformed_lines > 0 and not report.truncated:
         raise ReplayError(f"{path}: not a candump log (no frame in {report.malformed_lines} lines)")
-    return engine, report
+    return engine, report, sink.trace()
 
 
 def summary(engine: MonitorEngine, report: ReplayReport) -> dict:

@@ -35,7 +35,7 @@ def fault_log(tmp_path_factory, cal, contract):
 
 def test_replay_equals_simulate_and_is_repeatable(cal, contract, fault_log, tmp_path):
     sc, path = fault_log
-    eng, rep = replay(path, cal, contract, tmp_path / "d1.log")
+    eng, rep, _ = replay(path, cal, contract, tmp_path / "d1.log")
     s = summary(eng, rep)
     sim = run_scenario(sc, cal).summary()
     assert s["diagnosis"] == sim["diagnosis"] == "STEER_ANGLE_SENSOR"
@@ -82,9 +82,10 @@ def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path)
     with open(path, "w") as f:
         for m in recorded:
             f.write(candump_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)))
-    kept: list = []
-    eng2, _ = replay(path, cal, contract, keep=kept)
-    replayed = [st.data for st in kept]
+    eng2, _, _ = replay(path, cal, contract, tmp_path / "replayed.log")
+    replayed = [
+        bytes.fromhex(line.split("#")[1]) for line in (tmp_path / "replayed.log").read_text().splitlines()
+    ]
     # The recorder stops with the monitor: the last few live frames may not be on record,
     # and the replay steps on through the record's last timestamps. Compare what both have.
     n = min(len(live), len(replayed))
@@ -103,7 +104,7 @@ def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, t
     lines.append("(9999.0) vcan0 123#00\n")  # a jump
     bad = tmp_path / "bad.log"
     bad.write_text("".join(lines))
-    eng, rep = replay(bad, cal, contract)
+    eng, rep, _ = replay(bad, cal, contract)
     s = summary(eng, rep)
     assert s["malformed_lines"] == 2
     assert [e["line"] for e in s["malformed_examples"]] == [11, 21]
@@ -115,11 +116,11 @@ def test_gzip_and_truncated_gzip(cal, contract, fault_log, tmp_path):
     _, path = fault_log
     gz = tmp_path / "a.log.gz"
     gz.write_bytes(gzip.compress(path.read_bytes()))
-    full = summary(*replay(gz, cal, contract))
+    full = summary(*replay(gz, cal, contract)[:2])
     assert full["frames"] == 4.0 / cal.T_s_s * 2.25 and not full["truncated"]
     cut = tmp_path / "cut.log.gz"
     cut.write_bytes(gz.read_bytes()[: len(gz.read_bytes()) // 2])
-    part = summary(*replay(cut, cal, contract))
+    part = summary(*replay(cut, cal, contract)[:2])
     assert part["truncated"] and 0 < part["frames"] < full["frames"]
 
 
@@ -129,7 +130,7 @@ def test_other_formats_through_logreader(cal, contract, fault_log, tmp_path):
     with can.ASCWriter(str(asc)) as w:
         for m in can.LogReader(str(path)):
             w.on_message_received(m)
-    s = summary(*replay(asc, cal, contract))
+    s = summary(*replay(asc, cal, contract)[:2])
     assert s["diagnosis"] == "STEER_ANGLE_SENSOR"
 
 

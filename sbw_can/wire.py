@@ -1,0 +1,280 @@
+"""The DBC's frame layouts compiled to arrays, and the compiled codec over them.
+
+cantools reads the DBC (the contract) once; `Layout` turns every message into rows of
+plain arrays (identifier, length, cycle, and per signal the bit positions, sign, scale,
+offset and range), so that decoding, encoding and the AUTOSAR E2E Profile 1 check run
+in numba at a few nanoseconds a frame, live and in replay alike. The arithmetic follows
+cantools exactly (decode raw * scale + offset; encode by its divmod-then-round rule) and
+the CRC is Profile 1's (CRC-8 SAE J1850 over Data ID low, high, then bytes 1..7, start
+0, no final XOR; mode BOTH); tests/test_wire.py holds both to cantools and the
+`autosar-e2e` package bit for bit.
+
+Receiver state per message lives in two arrays (see `RX_*`), so that the one check in
+`rx_check` serves the Python `Receiver` and the compiled monitor engine.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from sbw_can.contract import TIMEOUT_CYCLES, Contract
+
+# The compiled functions here and in engine/candump allocate nothing, so they run without
+# numba's reference counting: with it, every call increfs and decrefs each array
+# argument (atomic operations), which cost more than the work itself (measured: 147 of
+# 181 ns a frame in rx_check). `_nrt` is numba's own switch for that.
+kernel = njit(cache=True, nogil=True, _nrt=False)
+
+COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
+# No lost frame is tolerated: the thresholds were calibrated on complete data, and a
+# lost sensor frame holds a value one cycle too long (seen on a loaded vcan0, where it
+# led to a false diagnosis). A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
+MAX_DELTA_COUNTER = 1
+MAX_DATA = 64  # bytes of a CAN FD frame, the longest frame a log can hold
+
+# Status codes, in the order of codec.E2EStatus
+OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE = range(7)
+N_STATUS = 7
+# Frames that are not checked at all, counted by kind
+UNKNOWN_ID, OTHER_CONTRACT_ID, ERROR_FRAME, REMOTE_FRAME, FD_FRAME = range(5)
+N_OTHER = 5
+# Flag bits of a frame
+F_EXTENDED, F_REMOTE, F_ERROR, F_FD = 1, 2, 4, 8
+
+# rx_i columns: last counter (-1: none), failing status since the last good frame (-1:
+# none), wanted (the receiver checks this message), then N_STATUS counts
+RX_COUNTER, RX_BAD, RX_WANTED, RX_COUNTS = 0, 1, 2, 3
+# rx_f columns: time of the last good frame (NaN: none), then the signals' values
+RX_TS, RX_VALUES = 0, 1
+
+
+def _crc_table() -> np.ndarray:
+    table = np.zeros(256, dtype=np.uint8)
+    for b in range(256):
+        c = b
+        for _ in range(8):
+            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table[b] = c
+    return table
+
+
+CRC_TABLE = _crc_table()
+
+
+def _bit_positions(start: int, length: int, byte_order: str) -> list[int]:
+    """Positions (byte * 8 + bit) of a signal's bits, least significant first, as cantools
+    numbers them: Intel counts up from the LSB at `start`; Motorola starts at the MSB
+    and walks the DBC's sawtooth (down a byte's bits, then to bit 7 of the next byte)."""
+    if byte_order == "little_endian":
+        return list(range(start, start + length))
+    msb_first = []
+    p = start
+    for _ in range(length):
+        msb_first.append(p)
+        p = p - 1 if p % 8 else p + 15
+    return msb_first[::-1]
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Every message of the contract as arrays; message m's signals are rows
+    first[m] .. first[m] + count[m] of the signal arrays, in the DBC's order."""
+
+    names: tuple[str, ...]
+    signal_names: tuple[tuple[str, ...], ...]
+    msg_i: np.ndarray  # (M, 4) int64: frame id, length, first signal row, signal count
+    msg_f: np.ndarray  # (M, 2) float64: cycle (s), timeout (s)
+    sig_i: np.ndarray  # (S, 3 + 64) int64: bit count, signed, LSB of a contiguous Intel
+    #                    signal (-1: other layouts), bit positions LSB first
+    sig_f: np.ndarray  # (S, 4) float64: scale, offset, minimum, maximum (NaN: none)
+    id_map: np.ndarray  # (2048,) int64: message index of an 11-bit identifier, -1 none
+
+    @property
+    def max_signals(self) -> int:
+        return int(self.msg_i[:, 3].max()) if len(self.names) else 0
+
+    def index(self, name: str) -> int:
+        return self.names.index(name)
+
+    def signal(self, message: str, signal: str) -> int:
+        """Column of `signal` among its message's values (0-based)."""
+        return self.signal_names[self.index(message)].index(signal)
+
+    def rx_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fresh receiver state for all messages, none wanted yet."""
+        rx_i = np.zeros((len(self.names), RX_COUNTS + N_STATUS), dtype=np.int64)
+        rx_i[:, RX_COUNTER] = -1
+        rx_i[:, RX_BAD] = -1
+        rx_f = np.full((len(self.names), RX_VALUES + self.max_signals), np.nan)
+        return rx_i, rx_f
+
+
+def compile_layout(contract: Contract) -> Layout:
+    """The contract's messages as arrays. Raises ValueError for what the compiled codec
+    does not carry (float or multiplexed signals, signals longer than 63 bits)."""
+    names, sig_names, msg_i, msg_f, sig_i, sig_f = [], [], [], [], [], []
+    id_map = np.full(2048, -1, dtype=np.int64)
+    for msg in contract.db.messages:
+        if msg.is_extended_frame or msg.is_multiplexed():
+            raise ValueError(f"{msg.name}: extended or multiplexed messages are not supported")
+        sigs = [s for s in msg.signals if s.name not in ("CRC", "Counter")]
+        id_map[msg.frame_id] = len(names)
+        names.append(msg.name)
+        sig_names.append(tuple(s.name for s in sigs))
+        cycle = (msg.cycle_time or 0) / 1000.0
+        msg_i.append((msg.frame_id, msg.length, len(sig_i), len(sigs)))
+        msg_f.append((cycle, TIMEOUT_CYCLES * cycle if cycle else np.inf))
+        for s in sigs:
+            if s.is_float or s.length > 63:
+                raise ValueError(f"{msg.name}.{s.name}: float or >63-bit signals are not supported")
+            pos = _bit_positions(s.start, s.length, s.byte_order)
+            if max(pos) >= 8 * min(msg.length, 8) or min(pos) < 0:
+                raise ValueError(f"{msg.name}.{s.name} lies outside the first 8 bytes of the frame")
+            intel = pos == list(range(pos[0], pos[0] + s.length))
+            sig_i.append(
+                [s.length, int(s.is_signed), pos[0] if intel else -1, *pos, *([0] * (64 - len(pos)))]
+            )
+            sig_f.append(
+                (
+                    float(s.scale),
+                    float(s.offset),
+                    np.nan if s.minimum is None else float(s.minimum),
+                    np.nan if s.maximum is None else float(s.maximum),
+                )
+            )
+    return Layout(
+        tuple(names),
+        tuple(sig_names),
+        np.array(msg_i, dtype=np.int64).reshape(-1, 4),
+        np.array(msg_f, dtype=np.float64).reshape(-1, 2),
+        np.array(sig_i, dtype=np.int64).reshape(-1, 67),
+        np.array(sig_f, dtype=np.float64).reshape(-1, 4),
+        id_map,
+    )
+
+
+@kernel
+def crc_p01(data, frame_id):
+    """E2E Profile 1 CRC of an 8-byte frame with the CRC in byte 0 (Data ID mode BOTH)."""
+    c = CRC_TABLE[frame_id & 0xFF]
+    c = CRC_TABLE[c ^ ((frame_id >> 8) & 0xFF)]
+    for b in range(1, 8):
+        c = CRC_TABLE[c ^ data[b]]
+    return c
+
+
+@kernel
+def _word(data):
+    """The first 8 bytes as one little-endian 64-bit word (bit p of the frame is bit p)."""
+    w = np.uint64(0)
+    for b in range(8):
+        w |= np.uint64(data[b]) << np.uint64(8 * b)
+    return w
+
+
+@kernel
+def decode_into(sig_i, sig_f, first, count, data, out, o):
+    """Physical values (DBC units) of a message's signals into out[o:o + count]."""
+    w = _word(data)
+    for q in range(count):
+        row = first + q
+        n = sig_i[row, 0]
+        if sig_i[row, 2] >= 0:
+            raw = np.int64((w >> np.uint64(sig_i[row, 2])) & np.uint64((1 << n) - 1))
+        else:
+            raw = 0
+            for j in range(n):
+                raw |= np.int64((w >> np.uint64(sig_i[row, 3 + j])) & np.uint64(1)) << j
+        if sig_i[row, 1] and raw >> (n - 1):
+            raw -= 1 << n
+        out[o + q] = raw * sig_f[row, 0] + sig_f[row, 1]
+
+
+@kernel
+def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
+    """Pack physical values (DBC units; NaN packs as 0) of a message's signals, the alive
+    counter and the Profile 1 CRC into the 8 bytes `data`."""
+    w = np.uint64(0)
+    for q in range(count):
+        row = first + q
+        v = values[q]
+        if v != v:
+            v = sig_f[row, 1]
+        # cantools divides unless the value is an exact multiple of the scale, where its
+        # divmod quotient is that same x / scale; then it rounds half to even, as round does.
+        raw = round((v - sig_f[row, 1]) / sig_f[row, 0])
+        n = sig_i[row, 0]
+        bits = np.uint64(raw & ((1 << n) - 1))
+        if sig_i[row, 2] >= 0:
+            w |= bits << np.uint64(sig_i[row, 2])
+        else:
+            for j in range(n):
+                w |= ((bits >> np.uint64(j)) & np.uint64(1)) << np.uint64(sig_i[row, 3 + j])
+    w = (w & ~np.uint64(0xFFF)) | np.uint64((counter & 0x0F) << 8)  # CRC byte, counter nibble
+    for b in range(8):
+        data[b] = (w >> np.uint64(8 * b)) & np.uint64(0xFF)
+    data[0] = crc_p01(data, frame_id)
+
+
+@kernel
+def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id, flags, dlen, data):
+    """Check one frame at the receiver; returns (message index or -1, status or -1).
+
+    Error, remote and FD frames, unknown identifiers and messages this receiver does
+    not want are counted in `other` and get status -1. A wanted message gets OK,
+    REPEATED, WRONG_SEQUENCE, WRONG_CRC or WRONG_DLC; an OK frame's values replace the
+    held ones. A failing frame (not a repeat) marks the message bad until the next OK."""
+    if flags & (F_ERROR | F_REMOTE | F_FD):
+        other[ERROR_FRAME if flags & F_ERROR else REMOTE_FRAME if flags & F_REMOTE else FD_FRAME] += 1
+        return -1, -1
+    m = -1
+    if not flags & F_EXTENDED and 0 <= arbitration_id < 2048:
+        m = id_map[arbitration_id]
+    if m < 0 or rx_i[m, RX_WANTED] == 0:
+        # Other messages of the contract are traffic for other nodes, not an error.
+        other[OTHER_CONTRACT_ID if m >= 0 else UNKNOWN_ID] += 1
+        return -1, -1
+    if dlen != msg_i[m, 1]:
+        rx_i[m, RX_COUNTS + WRONG_DLC] += 1
+        rx_i[m, RX_BAD] = WRONG_DLC
+        return m, WRONG_DLC
+    frame_id = msg_i[m, 0]
+    if crc_p01(data, frame_id) != data[0]:
+        status = WRONG_CRC
+    else:
+        counter = data[1] & 0x0F
+        last = rx_i[m, RX_COUNTER]
+        if counter >= COUNTER_MODULO:
+            status = WRONG_SEQUENCE
+        elif last < 0:
+            status = OK
+        else:
+            delta = (counter - last) % COUNTER_MODULO
+            status = REPEATED if delta == 0 else OK if delta <= MAX_DELTA_COUNTER else WRONG_SEQUENCE
+        if status != REPEATED and counter < COUNTER_MODULO:
+            rx_i[m, RX_COUNTER] = counter  # re-synchronise on a wrong sequence, as Profile 1 does
+    rx_i[m, RX_COUNTS + status] += 1
+    if status == OK:
+        decode_into(sig_i, sig_f, msg_i[m, 2], msg_i[m, 3], data, rx_f[m], RX_VALUES)
+        rx_f[m, RX_TS] = ts
+        rx_i[m, RX_BAD] = -1
+    elif status != REPEATED:
+        rx_i[m, RX_BAD] = status
+    return m, status
+
+
+@kernel
+def rx_fresh(msg_f, rx_i, rx_f, m, t, max_age_s):
+    """OK when message m's last frame was good and is within its timeout at time t;
+    NO_NEW_DATA when it never came or timed out; else the status of the failing frame
+    since the last good one (a repeat does not invalidate); STALE when good and within
+    the timeout but older than max_age_s."""
+    last = rx_f[m, RX_TS]
+    if not last == last or t - last > msg_f[m, 1]:
+        return NO_NEW_DATA
+    if rx_i[m, RX_BAD] >= 0:
+        return rx_i[m, RX_BAD]
+    return STALE if t - last > max_age_s else OK
