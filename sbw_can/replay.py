@@ -20,6 +20,7 @@ import os
 import sys
 import time
 import zlib
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -127,12 +128,13 @@ class _Sink:
         self.buf = np.zeros(len(engine.out.f) * LINE_BYTES, dtype=np.uint8)
         self.ids = np.full(len(engine.out.f), engine.diag_id, dtype=np.int64)
         self.chunks: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
-        self.chan = np.frombuffer(b"can0", dtype=np.uint8)
+        self.channel: str | None = None  # of the log, for the status lines (can0 until known)
 
     def rows(self, n: int) -> None:
         out = self.engine.out
         if self.file is not None:
-            nb = candump.format_lines(out.f[:, O_T], self.ids, out.d, n, self.chan, len(self.chan), self.buf)
+            chan = np.frombuffer((self.channel or "can0").encode()[: candump.MAX_CHANNEL], dtype=np.uint8)
+            nb = candump.format_lines(out.f[:, O_T], self.ids, out.d, n, chan, len(chan), self.buf)
             self.file.write(memoryview(self.buf)[:nb])
         if self.chunks is not None:
             self.chunks.append((out.f[:n].copy(), out.i[:n].copy()))
@@ -154,12 +156,18 @@ def _feed(engine: MonitorEngine, sink: _Sink, fr: Frames, k: int, t_until: float
         sink.rows(n)
 
 
-def _replay_candump(
-    path: Path, engine: MonitorEngine, sink: _Sink, report: ReplayReport, channel: str | None, bar: _Progress
-) -> None:
-    buf = np.zeros(BLOCK_BYTES, dtype=np.uint8)
+def candump_blocks(
+    path: Path,
+    report: ReplayReport,
+    channel: str | None = None,
+    block_bytes: int = BLOCK_BYTES,
+    block_frames: int = BLOCK_FRAMES,
+) -> Iterator[tuple[Frames, int]]:
+    """Blocks of frames of one bus of a candump -l log (plain or gzip): yields the block
+    and its frame count; the block's arrays are reused for the next one."""
+    buf = np.zeros(block_bytes, dtype=np.uint8)
     view = memoryview(buf)
-    fr = Frames.empty(BLOCK_FRAMES)
+    fr = Frames.empty(block_frames)
     chan = np.zeros(candump.MAX_CHANNEL + 1, dtype=np.uint8)
     ci = np.zeros(candump.N_CI, dtype=np.int64)
     if channel:
@@ -167,14 +175,14 @@ def _replay_candump(
         chan[: len(name)] = np.frombuffer(name, dtype=np.uint8)
         ci[candump.CHAN_LEN] = len(name)
     mal = np.zeros((candump.MAX_EXAMPLES, 3), dtype=np.int64)
-    slow = np.zeros((BLOCK_FRAMES, 3), dtype=np.int64)
+    slow = np.zeros((block_frames, 3), dtype=np.int64)
     fill = 0
     eof = False
     ended: str | None = None  # why a compressed log ended early
     with _open_text(path) as f:
         while True:
             # readinto1: a gzip that ends early still gives the data before the cut
-            while not eof and fill < BLOCK_BYTES:
+            while not eof and fill < block_bytes:
                 try:
                     got = f.readinto1(view[fill:])
                 except (EOFError, zlib.error, gzip.BadGzipFile) as exc:
@@ -198,26 +206,24 @@ def _replay_candump(
                 fr.ts[row] = float(bytes(view[a:b]))
             if ci[candump.CHAN_LEN] and report.channel is None:
                 report.channel = bytes(chan[: ci[candump.CHAN_LEN]]).decode(errors="replace")
-                sink.chan = chan[: ci[candump.CHAN_LEN]].copy()
-            _feed(engine, sink, fr, k)
             report.bytes_read += used
             report.frames = int(ci[candump.FRAMES])
             report.other_bus_frames = int(ci[candump.OTHER_BUS])
-            bar.update(report)
+            report.malformed_lines = int(ci[candump.MALFORMED])
+            yield fr, k
             buf[: fill - used] = buf[used:fill]
             fill -= used
             if eof and (fill == 0 or (used == 0 and k == 0)):
                 break
-    report.malformed_lines = int(ci[candump.MALFORMED])
     if ended is not None:
         report.truncated = True
         _malformed(report, int(ci[candump.LINENO]) + 1, f"<compressed data ends: {ended}>".encode())
 
 
-def _replay_logreader(
-    path: Path, engine: MonitorEngine, sink: _Sink, report: ReplayReport, channel: str | None, bar: _Progress
-) -> None:
-    """python-can's other log formats, through can.LogReader, into the same blocks."""
+def logreader_blocks(
+    path: Path, report: ReplayReport, channel: str | None = None
+) -> Iterator[tuple[Frames, int]]:
+    """python-can's other log formats, through can.LogReader, as the same blocks."""
     import can
 
     try:
@@ -231,8 +237,6 @@ def _replay_logreader(
             ch = None if msg.channel is None else str(msg.channel)
             if report.channel is None:
                 report.channel = channel or ch
-                if report.channel is not None:
-                    sink.chan = np.frombuffer(report.channel.encode()[: candump.MAX_CHANNEL], dtype=np.uint8)
             if ch != report.channel:
                 report.other_bus_frames += 1
                 continue
@@ -245,13 +249,12 @@ def _replay_logreader(
             fr.data[k, : min(len(data), wire.MAX_DATA)] = np.frombuffer(data[: wire.MAX_DATA], dtype=np.uint8)
             k += 1
             if k == BLOCK_FRAMES:
-                _feed(engine, sink, fr, k)
+                yield fr, k
                 k = 0
-                bar.update(report)
     except (EOFError, ValueError, zlib.error) as exc:
         report.truncated = True
         _malformed(report, 0, f"<log ends: {exc}>".encode())
-    _feed(engine, sink, fr, k)
+    yield fr, k
 
 
 def replay(
@@ -274,10 +277,12 @@ def replay(
     bar = _Progress(path, progress)
     t0 = time.perf_counter()
     try:
-        if _is_candump(path):
-            _replay_candump(path, engine, sink, report, channel, bar)
-        else:
-            _replay_logreader(path, engine, sink, report, channel, bar)
+        blocks = candump_blocks if _is_candump(path) else logreader_blocks
+        for fr, k in blocks(path, report, channel):
+            if report.channel is not None and sink.channel is None:
+                sink.channel = report.channel
+            _feed(engine, sink, fr, k)
+            bar.update(report)
         if engine.last_frame_t is not None:
             # The step that holds the last frame completes too (the one step in [last, last + T_s)).
             _feed(engine, sink, engine.empty_block, 0, engine.last_frame_t + cal.T_s_s)

@@ -15,12 +15,30 @@ Receiver state per message lives in two arrays (see `RX_*`), so that the one che
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from sbw_can.contract import TIMEOUT_CYCLES, Contract
+
+
+def _load_numba_numpy_support() -> None:
+    """numba loads its numpy support at the first compile or cache load, and that probes
+    scipy for BLAS: importing scipy.linalg is 0.4 s, a third of a replay's start-up, for
+    np.dot, which these kernels do not use. Load it now with scipy hidden from the probe;
+    numba probes again when something does compile np.dot, so nothing is lost."""
+    if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
+        return
+    sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # its import -> ImportError
+    try:
+        import numba.np.arraymath  # noqa: F401
+    finally:
+        del sys.modules["scipy.linalg"]
+
+
+_load_numba_numpy_support()
 
 # The compiled functions here and in engine/candump allocate nothing, so they run without
 # numba's reference counting: with it, every call increfs and decrefs each array

@@ -1,13 +1,18 @@
 """Benchmark candump replay against the baseline a user would write today.
 
-Generates a log of at least 1,000,000 frames with the emulator (the 6.5 m/s slalom,
-a steer-angle fault half way), then in the same run times
-  (a) `sbw-can replay LOG --output OUT --json` end to end (a fresh process), and
+Generates a log of at least 1,000,000 frames with the emulator (the 6.5 m/s slalom, a
+steer-angle fault half way) and a long log of R copies of it end to end (timestamps
+shifted by its length, which is a multiple of 15 cycles of every message, so counters
+run on without a seam: one continuous log; 16 copies = 16 M frames, the issue's hour
+of a loaded bus). Then in the same run it times
+  (a) `sbw-can replay LOG --output OUT --json` end to end, a fresh process, on both logs
+      (with its peak memory: flat in the log's length), and
   (b) the baseline: can.LogReader + cantools decode_message + the core step per frame
       (holding the last value of each signal, one step per SBW_Actuator frame).
 Last line: {"frames": ..., "replay_frames_per_s": ..., "baseline_frames_per_s": ..., "ratio": ...}
+for the long log; the 1 M-frame figures are printed above it and carried in the JSON too.
 
-Usage: python scripts/bench_replay.py [--frames 1000000] [--keep DIR]
+Usage: python scripts/bench_replay.py [--frames 1000000] [--repeat 16] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -22,12 +27,17 @@ import time
 from pathlib import Path
 
 import can
+import numpy as np
 
 import firmware_model as fm
+from sbw_can import candump
 from sbw_can.calibration import default_calibration
 from sbw_can.contract import load_contract
-from sbw_can.emulator import write_log
+from sbw_can.emulator import frame_arrays
 from sbw_can.simulate import Scenario, measurements
+
+FRAMES_PER_S = 450.0  # of the emulator's bus
+SEAMLESS_S = 3.0  # 15 counter values of the slowest message (20 ms): copies join without a gap
 
 
 def baseline(path: Path) -> tuple[int, float, str]:
@@ -59,66 +69,114 @@ def baseline(path: Path) -> tuple[int, float, str]:
     return n, time.perf_counter() - t0, diag.name
 
 
+def write_copies(
+    t: np.ndarray, ids: np.ndarray, data: np.ndarray, period_s: float, copies: int, path: Path
+) -> int:
+    chan = np.frombuffer(b"vcan0", dtype=np.uint8)
+    block = 1 << 16
+    buf = np.zeros(block * 64, dtype=np.uint8)
+    with open(path, "wb") as out:
+        for c in range(copies):
+            for a in range(0, t.shape[0], block):
+                n = min(block, t.shape[0] - a)
+                nb = candump.format_lines(
+                    t[a : a + n] + c * period_s, ids[a : a + n], data[a : a + n], n, chan, 5, buf
+                )
+                out.write(memoryview(buf)[:nb])
+    return copies * t.shape[0]
+
+
+# `sbw-can replay` as the console script runs it, reporting its own peak memory at exit
+# (VmHWM of its address space: getrusage's maxrss would carry the forking parent's over exec)
+_CLI = (
+    "import sys\n"
+    "from sbw_can.cli import main\n"
+    "rc = main(sys.argv[1:])\n"
+    "hwm = [line.split()[1] for line in open('/proc/self/status') if line.startswith('VmHWM')][0]\n"
+    "print('maxrss_kib', hwm, file=sys.stderr)\n"
+    "sys.exit(rc)\n"
+)
+
+
+def replay_process(log: Path, out: Path) -> tuple[dict, float, float]:
+    """`sbw-can replay` in a fresh process: (its JSON, wall seconds, peak RSS in MiB)."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", _CLI, "replay", str(log), "--output", str(out), "--json"],
+        capture_output=True,
+        text=True,
+    )
+    wall = time.perf_counter() - t0
+    if proc.returncode:
+        raise SystemExit(f"replay failed: {proc.stderr}")
+    rss_kib = next(int(line.split()[1]) for line in proc.stderr.splitlines() if line.startswith("maxrss_kib"))
+    return json.loads(proc.stdout), wall, rss_kib / 1024
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=1_000_000)
-    ap.add_argument("--keep", type=Path, default=None, help="directory to keep the generated log in")
+    ap.add_argument("--repeat", type=int, default=16, help="copies in the long log (0: none)")
+    ap.add_argument("--keep", type=Path, default=None, help="directory to keep the generated logs in")
     args = ap.parse_args()
     cal = default_calibration()
-    duration = math.ceil(args.frames / 450.0 / 10) * 10  # 450 frames per second of bus time
+    duration = math.ceil(args.frames / FRAMES_PER_S / SEAMLESS_S) * SEAMLESS_S
     work = args.keep or Path(tempfile.mkdtemp(prefix="sbw-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    log = work / "bench.log"
     t0 = time.perf_counter()
     meas = measurements(
         Scenario(fault="steer-angle-bias", onset_s=duration / 2, duration_s=duration, seed=1), cal.T_s_s
     )
-    frames = write_log(meas, load_contract(), cal.T_s_s, log)
-    gen_s = time.perf_counter() - t0
+    t, ids, data = frame_arrays(meas, load_contract(), cal.T_s_s)
+    log = work / "bench.log"
+    frames = write_copies(t, ids, data, duration, 1, log)
+    long_log = work / "bench-long.log"
+    long_frames = write_copies(t, ids, data, duration, args.repeat, long_log) if args.repeat else 0
     print(
-        f"generated {frames} frames ({duration} s of bus time, "
-        f"{log.stat().st_size / 1e6:.1f} MB) in {gen_s:.1f} s"
+        f"generated {frames} frames ({duration:g} s of bus time, {log.stat().st_size / 1e6:.1f} MB)"
+        + (f" and {long_frames} frames ({long_log.stat().st_size / 1e6:.0f} MB)" if long_frames else "")
+        + f" in {time.perf_counter() - t0:.1f} s"
     )
 
-    t0 = time.perf_counter()
-    out = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "sbw_can.cli",
-            "replay",
-            str(log),
-            "--output",
-            str(work / "out.log"),
-            "--json",
-        ],
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    replay_s = time.perf_counter() - t0
-    rep = json.loads(out.stdout)
+    rep, wall, rss = replay_process(log, work / "out.log")
     print(
-        f"replay: {rep['frames']} frames, {rep['steps']} steps, "
-        f"{rep['diagnosis']} at {rep['detection_time_s']} s, "
-        f"{replay_s:.2f} s end to end (inner loop {rep['seconds']:.2f} s)"
+        f"replay 1x: {rep['frames']} frames, {rep['steps']} steps, {rep['diagnosis']} at "
+        f"{rep['detection_time_s']} s (fault at {duration / 2:g} s), {wall:.2f} s end to end "
+        f"(of which reading and diagnosing {rep['seconds']:.2f} s, start-up {wall - rep['seconds']:.2f} s), "
+        f"peak memory {rss:.0f} MiB"
     )
-
+    fps_1 = rep["frames"] / wall
+    fps_long = None
+    if long_frames:
+        rep_l, wall_l, rss_l = replay_process(long_log, work / "out-long.log")
+        fps_long = rep_l["frames"] / wall_l
+        print(
+            f"replay {args.repeat}x: {rep_l['frames']} frames, {rep_l['steps']} steps, {rep_l['diagnosis']}, "
+            f"{wall_l:.2f} s end to end (reading and diagnosing {rep_l['seconds']:.2f} s), "
+            f"peak memory {rss_l:.0f} MiB"
+        )
+        (work / "out-long.log").unlink()
     n_base, base_s, base_diag = baseline(log)
-    print(f"baseline: {n_base} frames, {base_diag}, {base_s:.2f} s")
-    replay_fps = rep["frames"] / replay_s
     base_fps = n_base / base_s
-    print(
-        f"replay {replay_fps:,.0f} frames/s end to end; baseline {base_fps:,.0f} frames/s; "
-        f"ratio {replay_fps / base_fps:.2f} (target >= 1,000,000 frames/s and >= 4x)"
-    )
+    print(f"baseline: {n_base} frames, {base_diag}, {base_s:.2f} s")
+    print(f"replay 1x {fps_1:,.0f} frames/s end to end, ratio {fps_1 / base_fps:.2f} to the baseline")
+    if fps_long is not None:
+        print(f"replay {args.repeat}x {fps_long:,.0f} frames/s end to end, ratio {fps_long / base_fps:.2f}")
+    print(f"baseline {base_fps:,.0f} frames/s (target: replay >= 1,000,000 frames/s and >= 4x)")
+    if args.keep is None:
+        for p in (log, long_log, work / "out.log"):
+            p.unlink(missing_ok=True)
+    best = fps_long if fps_long is not None else fps_1
     print(
         json.dumps(
             {
-                "frames": rep["frames"],
-                "replay_frames_per_s": round(replay_fps),
+                "frames": long_frames or rep["frames"],
+                "replay_frames_per_s": round(best),
                 "baseline_frames_per_s": round(base_fps),
-                "ratio": round(replay_fps / base_fps, 3),
+                "ratio": round(best / base_fps, 3),
+                "frames_1x": rep["frames"],
+                "replay_1x_frames_per_s": round(fps_1),
+                "ratio_1x": round(fps_1 / base_fps, 3),
             }
         )
     )

@@ -1,0 +1,163 @@
+"""The compiled candump parser and writer against a plain-Python reference."""
+
+import math
+import re
+import struct
+
+import numpy as np
+import pytest
+
+from sbw_can import candump
+from sbw_can.emulator import candump_line
+from sbw_can.replay import ReplayReport, candump_blocks
+
+# The reference: candump -l's line as a regular expression, Python's float for the time.
+LINE = re.compile(
+    rb"^\((?P<ts>[0-9]+(?:\.[0-9]*)?)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{1,8})"
+    rb"#(?P<body>#?[0-9A-Fa-f]*|R[0-9]?)(?:\s+[TR])?\s*$"
+)
+
+
+def reference(text: bytes):
+    """(frames, malformed line numbers, other-bus count) of a log, by the regex."""
+    frames, malformed, other, channel = [], [], 0, None
+    for n, line in enumerate(text.split(b"\n"), 1):
+        if n == len(text.split(b"\n")) and line == b"":
+            break
+        m = LINE.match(line)
+        if m is None:
+            if line.strip():
+                malformed.append(n)
+            continue
+        body = m["body"]
+        remote, fd = body[:1] == b"R", body[:1] == b"#"
+        hexdata = b"" if remote else (body[2:] if fd else body)
+        if len(hexdata) % 2 or len(hexdata) > 128:
+            malformed.append(n)
+            continue
+        channel = channel or m["ch"]
+        if m["ch"] != channel:
+            other += 1
+            continue
+        frames.append(
+            (float(m["ts"]), int(m["id"], 16), bytes.fromhex(hexdata.decode()), len(m["id"]) > 3, remote, fd)
+        )
+    return frames, malformed, other
+
+
+def random_line(rng) -> bytes:
+    sec = int(rng.integers(0, 2_000_000_000))
+    ts = rng.choice(
+        [
+            f"{sec}.{int(rng.integers(0, 10**6)):06d}",
+            f"{sec}.{int(rng.integers(0, 10**9)):09d}",
+            f"{sec}",
+            f"{sec}.",
+            "0.5",
+        ]
+    )
+    ch = rng.choice(["vcan0", "vcan0", "vcan0", "can1", "any0"])
+    n_id = int(rng.choice([3, 3, 3, 8, 1, 2, 5]))
+    ident = "".join(rng.choice(list("0123456789ABCDEFabcdef"), n_id))
+    kind = rng.random()
+    if kind < 0.1:
+        body = rng.choice(["R", "R5", "R0"])
+    else:
+        n = int(rng.choice([8, 8, 8, 0, 1, 7, 12, 64, 65]))
+        data = bytes(rng.integers(0, 256, n, dtype=np.uint8)).hex()
+        data = data.upper() if rng.random() < 0.8 else data
+        body = ("#" + rng.choice(list("0123456789AF")) + data) if kind < 0.2 else data
+    sep = rng.choice([" ", " ", "\t", "  "])
+    suffix = rng.choice(["", "", " T", " R", "  ", "\t", "\r", " X"])
+    line = f"({ts}){sep}{ch}{sep}{ident}#{body}{suffix}"
+    if rng.random() < 0.25:  # corrupt it
+        pos = int(rng.integers(0, len(line)))
+        what = rng.random()
+        junk = chr(int(rng.integers(32, 127)))
+        line = line[:pos] + (junk if what < 0.66 else "") + line[pos + (what > 0.33) :]
+    if rng.random() < 0.03:
+        line = rng.choice(["", "   ", "\t", "garbage"])
+    return line.encode()
+
+
+def parsed(path, **kw):
+    report = ReplayReport()
+    frames = []
+    for fr, k in candump_blocks(path, report, **kw):
+        for j in range(k):
+            n = int(fr.dlen[j])
+            fl = int(fr.flags[j])
+            frames.append(
+                (
+                    float(fr.ts[j]),
+                    int(fr.ids[j]),
+                    fr.data[j, :n].tobytes(),
+                    bool(fl & 1),
+                    bool(fl & 2),
+                    bool(fl & 8),
+                )
+            )
+    return frames, report
+
+
+# Blocks longer than the longest line (~180 bytes) but short enough to cut lines often.
+@pytest.mark.parametrize("block", [(256, 3), (301, 1000), (4096, 7), (1 << 20, 1 << 15)])
+def test_parser_equals_the_reference_on_random_and_corrupted_lines(tmp_path, block):
+    rng = np.random.default_rng(block[0])
+    first = b"(1.000000) vcan0 0A0#0011223344556677"  # the bus replayed
+    text = b"\n".join([first, *(random_line(rng) for _ in range(3000))]) + b"\n"
+    path = tmp_path / "random.log"
+    path.write_bytes(text)
+    ref_frames, ref_malformed, ref_other = reference(text)
+    frames, report = parsed(path, block_bytes=block[0], block_frames=block[1])
+    assert frames == ref_frames  # the same frames, timestamps equal to float(text) to the bit
+    assert report.malformed_lines == len(ref_malformed)
+    assert [n for n, _ in report.malformed_examples] == ref_malformed[:10]
+    assert report.other_bus_frames == ref_other
+    assert len(frames) > 1000 and len(ref_malformed) > 300  # the mix exercises both sides
+
+
+def test_timestamps_are_pythons_float(tmp_path):
+    rng = np.random.default_rng(5)
+    stamps = [
+        f"{int(rng.integers(0, 10**a))}.{int(rng.integers(0, 10**b)):0{b}d}"
+        for a in range(1, 11)
+        for b in range(0, 13)
+        for _ in range(20)
+    ]
+    path = tmp_path / "ts.log"
+    path.write_bytes(b"".join(f"({s}) can0 123#00\n".encode() for s in stamps))
+    frames, _ = parsed(path)
+    got = [f[0] for f in frames]
+    assert [struct.pack("<d", x) for x in got] == [struct.pack("<d", float(s)) for s in stamps]
+
+
+def test_a_line_longer_than_a_block_is_one_malformed_line(tmp_path):
+    path = tmp_path / "long.log"
+    path.write_bytes(b"(1.000000) can0 0A0#00\n" + b"x" * 10_000 + b"\n(2.000000) can0 0A0#11\n")
+    frames, report = parsed(path, block_bytes=256)
+    assert [f[0] for f in frames] == [1.0, 2.0]
+    assert report.malformed_lines == 1 and report.malformed_examples[0][0] == 2
+
+
+def test_writer_equals_candump_line():
+    rng = np.random.default_rng(9)
+    t = np.concatenate(
+        [
+            rng.uniform(0, 2e9, 3000),
+            rng.integers(0, 10**6, 1000) / 1e6 + 1.7e9,
+            np.array([0.0, 0.0078125, 1.0078125, 0.9999995, 0.9999994999, 123.0000005, 2.0**-20]),
+            1700000000.0 + (np.arange(1000) + 0.5) * 0.005,
+        ]
+    )
+    ids = rng.integers(0, 0x20000000, t.shape[0])
+    ids[: t.shape[0] // 2] &= 0x7FF
+    data = rng.integers(0, 256, (t.shape[0], 8), dtype=np.uint8)
+    chan = np.frombuffer(b"vcan0", dtype=np.uint8)
+    out = np.zeros(t.shape[0] * 64, dtype=np.uint8)
+    n = candump.format_lines(t, ids, data, t.shape[0], chan, len(chan), out)
+    ours = out[:n].tobytes().decode().splitlines(keepends=True)
+    assert ours == [
+        candump_line(float(x), "vcan0", int(i), d.tobytes()) for x, i, d in zip(t, ids, data, strict=True)
+    ]
+    assert not any(math.isnan(x) for x in t)
