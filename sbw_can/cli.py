@@ -314,7 +314,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
     notifier = SystemdNotifier()
     seen = 0
 
-    def report(frame) -> None:
+    def report() -> None:
         nonlocal seen
         for tr in engine.transitions[seen:]:
             log.info("t=%.4f step %d %s %s -> %s %s", tr.t_s, tr.step, tr.what, tr.old, tr.new, tr.cause)
@@ -322,7 +322,7 @@ def _cmd_monitor(args: argparse.Namespace) -> int:
 
     log.info("monitoring %s, variant %s", bus.channel_info, engine.cal.variant)
     try:
-        run_monitor(bus, engine, stop, notifier, report)
+        run_monitor(bus, engine, stop, notifier, on_batch=report)
     finally:
         bus.shutdown()
         notifier.close()

@@ -1,8 +1,10 @@
 """The monitor engine: frames in, one core step per T_s, fault-status frames out.
 
-Time is the frames' own timestamps, never the wall clock, so a live session and a
-replay of its recording take the same steps with the same inputs. Steps sit on a grid
-t_k = t_0 + (k + 1/2) T_s anchored at the first frame (half a step after it, so that
+Time is the input frames' own timestamps, never the wall clock, so a live session and a
+replay of its recording take the same steps with the same inputs. Only the monitor's
+input messages drive the clock: the daemon's kernel filter keeps the rest from it, and
+in a replay they are counted and passed over, so that both see the same frames. Steps
+sit on a grid t_k = t_0 + (k + 1/2) T_s anchored at the first input frame (half a step after it, so that
 frames sent on the cycle grid are never on a step boundary); step k uses the last good
 value of every message received at or before t_k, and runs once a frame later than
 t_k has been seen (or, live, once the bus has been silent past t_k: `advance_to`).
@@ -255,6 +257,14 @@ def _feed(
             if e > ev_cap:
                 return j, n, e, False
             ei[FRAMES] += 1
+            if wire.rx_wanted(id_map, rx_i, ids[j], flags[j]) < 0:
+                # Not an input: counted, and it does not move the step clock either, as
+                # the live daemon's kernel filter keeps it from the engine altogether.
+                wire.rx_check(
+                    msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, 0.0, ids[j], flags[j], dlen[j], data[j]
+                )
+                j += 1
+                continue
             ts = ts_in[j]
             if not math.isfinite(ts):
                 ei[BAD_TS] += 1
@@ -443,9 +453,10 @@ class MonitorEngine:
                     )
                 )
                 if self._first_diag is None and new != 0:
-                    self._first_diag = self._row(step - steps_before)
+                    self._first_diag = self.row(step - steps_before)
 
-    def _row(self, n: int) -> StatusFrame:
+    def row(self, n: int) -> StatusFrame:
+        """Row n of the last call's outputs as a StatusFrame."""
         f = self.out.f[n].tolist()
         step, dg, st = self.out.i[n].tolist()
         return StatusFrame(
@@ -458,7 +469,7 @@ class MonitorEngine:
         j, done = 0, False
         while not done:
             j, n, done = self._call(fr, j, stop, t_until)
-            out += [self._row(k) for k in range(n)]
+            out += [self.row(k) for k in range(n)]
         return out
 
     def feed(

@@ -285,6 +285,15 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
 
 
 @kernel
+def rx_wanted(id_map, rx_i, arbitration_id, flags):
+    """Message index of a frame the receiver checks, -1 for any other frame."""
+    if flags & (F_ERROR | F_REMOTE | F_FD | F_EXTENDED) or not 0 <= arbitration_id < 2048:
+        return -1
+    m = id_map[arbitration_id]
+    return m if m >= 0 and rx_i[m, RX_WANTED] else -1
+
+
+@kernel
 def rx_fresh(msg_f, rx_i, rx_f, m, t, max_age_s):
     """OK when message m's last frame was good and is within its timeout at time t;
     NO_NEW_DATA when it never came or timed out; else the status of the failing frame

@@ -101,7 +101,9 @@ def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, t
     lines.insert(20, "(12.5) vcan0 0A0#123\n")  # odd number of hex digits
     lines.insert(30, "(0.1) can1 0A0#0011223344556677\n")  # another bus
     lines.insert(40, "(0.0001) vcan0 0A0#0011223344556677\n")  # backwards in time, bad CRC too
-    lines.append("(9999.0) vcan0 123#00\n")  # a jump
+    lines.append(
+        "(9999.0) vcan0 0C0#0011223344556677\n"
+    )  # a jump (an input frame: only inputs drive the clock)
     bad = tmp_path / "bad.log"
     bad.write_text("".join(lines))
     eng, rep, _ = replay(bad, cal, contract)

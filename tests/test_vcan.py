@@ -66,6 +66,12 @@ def workdir() -> Path:
     return Path(tempfile.mkdtemp(prefix="sbw-vcan-", dir=shm if shm.is_dir() else None))
 
 
+def keep(d: Path) -> None:
+    """SBW_VCAN_KEEP=DIR: copy a test's recordings and process logs there (out of the VM's tmpfs)."""
+    if os.environ.get("SBW_VCAN_KEEP"):
+        shutil.copytree(d, Path(os.environ["SBW_VCAN_KEEP"]) / d.name, dirs_exist_ok=True)
+
+
 class Tail:
     """Waits for a text in a growing file, reading only what was appended."""
 
@@ -181,6 +187,7 @@ def session():
     time.sleep(0.3)
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=10)
+    keep(d)
     return {
         "dir": d,
         "record": rec,

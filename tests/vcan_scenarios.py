@@ -20,20 +20,38 @@ def emulate_args(sc: dict) -> list[str]:
 
 
 def warm() -> None:
-    """Fill the caches the VM's processes read: calibration, measurements, numba kernels."""
+    """Fill the caches the VM's processes read: calibration, measurements, and every numba
+    kernel they load (compiled here for the CPU named by NUMBA_CPU_NAME)."""
+    import tempfile
+    from pathlib import Path
+
     import firmware_model as fm
     from sbw_can.calibration import default_calibration
     from sbw_can.cli import _scenario, build_parser
+    from sbw_can.codec import Receiver, Transmitter
+    from sbw_can.contract import load_contract
+    from sbw_can.emulator import write_log
     from sbw_can.params import load_settings
+    from sbw_can.replay import replay
     from sbw_can.simulate import measurements, run_scenario
 
     cal = default_calibration()
+    contract = load_contract()
     T_s = float(load_settings()["core"]["T_s_s"])
+    meas = None
     for sc in (SESSION, CANPLAYER, FLOOD):
-        args = build_parser().parse_args(["emulate", *emulate_args(sc)])
-        measurements(_scenario(args), T_s, cache=True)
+        args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
+        meas = measurements(_scenario(args), T_s, cache=True)
     fm.step(cal, fm.State(), 0.0, 0.0, 0.0, 10.0, 0.0)
-    run_scenario(_scenario(build_parser().parse_args(["simulate", "--duration", "1"])), cal)
+    run_scenario(_scenario(build_parser("simulate").parse_args(["simulate", "--duration", "1"])), cal)
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "warm.log"
+        write_log(meas, contract, T_s, log)  # emulator encode, candump writer
+        replay(log, cal, contract, Path(tmp) / "out.log")  # parser, engine, status writer
+    arb, data = Transmitter(contract).encode("SUP_State", {"Mode": 0})
+    rx = Receiver(contract, ("SUP_State",))
+    rx.check(0.0, arb, data)
+    rx.fresh("SUP_State", 0.0)
 
 
 if __name__ == "__main__":
