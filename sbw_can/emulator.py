@@ -9,6 +9,7 @@ candump log on the simulated clock, as fast as the machine allows.
 
 from __future__ import annotations
 
+import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -102,6 +103,26 @@ def write_candump(frames: Iterator[Frame], out: TextIO, channel: str = "vcan0") 
     return n
 
 
+def _sender(bus: can.BusABC) -> Callable[[Frame], None]:
+    """Send one frame: on SocketCAN straight on python-can's socket (a prebuilt struct
+    can_frame, one system call), elsewhere through `bus.send`. In the software-emulated
+    CI guest a `bus.send` took about 1 ms, so the four frames of one instant spread over
+    more than the half step (2.5 ms) between the frame grid and the monitor's step grid."""
+    sock = getattr(bus, "socket", None)
+    if type(bus).__name__ == "SocketcanBus" and sock is not None:
+        header = struct.Struct("=IBB1xB")
+
+        def send_raw(f: Frame) -> None:
+            sock.send(header.pack(f.arbitration_id, len(f.data), 0, 0) + f.data.ljust(8, b"\0"))
+
+        return send_raw
+
+    def send_bus(f: Frame) -> None:
+        bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
+
+    return send_bus
+
+
 def send_live(
     bus: can.BusABC,
     frames: Iterator[Frame],
@@ -110,6 +131,7 @@ def send_live(
 ) -> int:
     """Send frames on monotonic deadlines start + t_s (drift-free); returns frames sent.
     `on_sent(frame, wall_time_of_send)` is called after each frame."""
+    send = _sender(bus)
     start = time.monotonic()
     t_first = None
     sent = 0
@@ -125,11 +147,10 @@ def send_live(
                     break
             else:
                 time.sleep(delay)
-        msg = can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False)
         sent_at = time.time()
         try:
-            bus.send(msg)
-        except can.CanError:
+            send(f)
+        except (can.CanError, OSError):
             continue  # a full queue or a bus error must not stop the emulator: the frame is lost
         sent += 1
         if on_sent is not None:

@@ -174,6 +174,14 @@ class Supervisor:
                     continue
                 if time.monotonic() < deadline:
                     continue
+            # Judge silence only on what is on the bus: take every queued frame first. A
+            # supervisor behind on its queue otherwise compares the wall clock with an old
+            # frame and reads its own lag as a silent monitor (seen in the CI guest).
+            for _ in range(1000):  # bounded: a flood must not hold SUP_State back
+                msg = bus.recv(timeout=0.0)
+                if msg is None:
+                    break
+                self.on_message(msg)
             self.logic.tick(time.time())
             try:
                 bus.send(self.state_frame())

@@ -194,3 +194,28 @@ def test_cli_acceptance(tmp_path):
         "frames_per_s",
     } <= s.keys()
     assert d1.read_bytes() == d2.read_bytes()
+
+
+def test_only_input_frames_drive_the_step_clock(cal, contract, fault_log, tmp_path):
+    """Frames of other messages (here the supervisor's SUP_State for 30 s before the
+    emulator starts) are counted but do not anchor or advance the steps: the live
+    daemon's kernel filter keeps them from its engine, and replay must match it."""
+    _, path = fault_log
+    t0 = 1_700_000_000.0
+    sup = [candump_line(t0 - 30.0 + 0.01 * k, "vcan0", 0x080, bytes(8)) for k in range(3000)]
+    shifted = [
+        f"({float(line[1 : line.index(')')]) + t0:.6f}){line[line.index(')') + 1 :]}"
+        for line in path.read_text().splitlines(keepends=True)
+    ]
+    mixed = tmp_path / "mixed.log"
+    mixed.write_text("".join(sorted(sup + shifted, key=lambda line: float(line[1 : line.index(")")]))))
+    eng, _, _ = replay(mixed, cal, contract, tmp_path / "d.log")
+    plain, _, _ = replay(path, cal, contract, tmp_path / "d0.log")
+    assert eng.rx.counts["other_contract_id"] == 3000
+    assert eng.stats.steps == plain.stats.steps  # no steps for the 30 s before the first input
+    first = (tmp_path / "d.log").read_text().splitlines()[0]
+    assert first.startswith(f"({t0 + cal.T_s_s / 2:.6f}) vcan0 090#")
+    assert eng.first_diagnosis.step == plain.first_diagnosis.step
+    ours = [line.split("#")[1] for line in (tmp_path / "d.log").read_text().splitlines()]
+    theirs = [line.split("#")[1] for line in (tmp_path / "d0.log").read_text().splitlines()]
+    assert ours == theirs  # the same status frames, byte for byte
