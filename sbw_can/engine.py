@@ -45,12 +45,24 @@ STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
 
 # ef: float64 engine state
-T0, LAST_TS, PEND_TS, T_S, MAX_GAP, N_EF = range(6)
+T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, N_EF = range(7)
 # ei: int64 engine state; PHASE is where a frame stopped when the output filled:
 # 0 not started, 1 stepping up to it, 2 stepped (check it next)
-ANCHORED, K, STEPS, FRAMES, BACKWARDS, JUMPS, BAD_TS, PREV_STATUS, PREV_DIAG, TX_COUNTER, PHASE, N_EI = range(
-    12
-)
+(
+    ANCHORED,
+    K,
+    STEPS,
+    FRAMES,
+    BACKWARDS,
+    JUMPS,
+    BAD_TS,
+    PREV_STATUS,
+    PREV_DIAG,
+    TX_COUNTER,
+    PHASE,
+    REANCHOR,
+    N_EI,
+) = range(13)
 # sel: message indices and value columns the engine reads and writes
 (ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
     range(15)
@@ -292,6 +304,11 @@ def _feed(
                 ef[T0] = ts
                 ei[K] = 0
                 ei[PHASE] = 2
+            else:
+                # Inputs silent past every timeout (all NO_NEW_DATA): step through the
+                # silence, then put the grid half a step after this frame again, as at
+                # the start, so that a restarted sender's frames are not on step boundaries.
+                ei[REANCHOR] = ts - ef[LAST_TS] > ef[RESYNC]
             ef[PEND_TS] = ts
         if ei[PHASE] == 1:
             ts = ef[PEND_TS]
@@ -301,6 +318,10 @@ def _feed(
                 e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
                           o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
                 n += 1
+            if ei[REANCHOR]:
+                ef[T0] = ts
+                ei[K] = 0
+                ei[REANCHOR] = 0
         ts = ef[PEND_TS]
         ef[LAST_TS] = ts
         wire.rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j])
@@ -330,6 +351,7 @@ class MonitorEngine:
         self.ef = np.zeros(N_EF)
         self.ef[T_S] = cal.T_s_s
         self.ef[MAX_GAP] = MAX_GAP_S
+        self.ef[RESYNC] = max(contract.timeout_s(n) for n in SENSOR_INPUTS)
         self.ef[LAST_TS] = -math.inf
         self.ei = np.zeros(N_EI, dtype=np.int64)
         self.ei[PREV_STATUS] = -1

@@ -1,6 +1,7 @@
 """candump replay: same engine as the live monitor, deterministic, bad input survives."""
 
 import gzip
+import itertools
 import json
 import subprocess
 import sys
@@ -219,3 +220,31 @@ def test_only_input_frames_drive_the_step_clock(cal, contract, fault_log, tmp_pa
     ours = [line.split("#")[1] for line in (tmp_path / "d.log").read_text().splitlines()]
     theirs = [line.split("#")[1] for line in (tmp_path / "d0.log").read_text().splitlines()]
     assert ours == theirs  # the same status frames, byte for byte
+
+
+def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_it(
+    cal, contract, fault_log, tmp_path
+):
+    """Inputs silent past every timeout, then back at another phase of the step grid (a
+    restarted sender): the grid is re-anchored half a step after the first frame back, so
+    that the restarted frames do not sit on step boundaries."""
+    _, path = fault_log
+    lines = path.read_text().splitlines(keepends=True)
+    stamp = [float(line[1 : line.index(")")]) for line in lines]
+    gap = 5.0013  # a silence of 5 s, and 1.3 ms off the old grid
+    moved = [
+        f"({t + gap:.6f}){line[line.index(')') + 1 :]}" if t >= 1.0 else line
+        for t, line in zip(stamp, lines, strict=True)
+    ]
+    restarted = tmp_path / "restart.log"
+    restarted.write_text("".join(moved))
+    eng, _, _ = replay(restarted, cal, contract, tmp_path / "d.log")
+    steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d.log").read_text().splitlines()]
+    back = 1.0 + gap
+    after = [t for t in steps if t > back]
+    assert after[0] == pytest.approx(back + cal.T_s_s / 2, abs=1e-6)
+    assert all(b - a == pytest.approx(cal.T_s_s, abs=1e-6) for a, b in itertools.pairwise(after))
+    # the silence itself was stepped through, flagged, on the old grid
+    during = [t for t in steps if 1.0 + 0.2 < t < back]
+    assert len(during) == pytest.approx((gap - 0.2) / cal.T_s_s, abs=2)
+    assert eng.stats.invalid_steps["SBW_Actuator.NO_NEW_DATA"] > 0

@@ -282,18 +282,27 @@ def test_canplayer_log_is_diagnosed_live_like_replay(contract):
     rc, _ = stop(mon)
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=10)
+    keep(tmp_path)
     assert rc == 0
-    live = good(read_candump(rec), 0x90, contract)
-    live_diag = [(k, sig["Diagnosis"]) for k, (_, _, sig) in enumerate(live) if sig["Diagnosis"] != 0]
+    recorded = read_candump(rec)
+    live = good(recorded, 0x90, contract)
+    live_diag = [(t, sig["Diagnosis"]) for t, _, sig in live if sig["Diagnosis"] != 0]
     r = subprocess.run([*SBW, "replay", str(log), "--json"], capture_output=True, text=True, timeout=600)
     import json
 
     rep = json.loads(r.stdout)
     assert rep["diagnosis"] == "YAW_RATE_SENSOR"
     assert live_diag and live_diag[0][1] == 2
-    assert (
-        abs(live_diag[0][0] - rep["detection_step"]) <= 1
-    )  # canplayer's timing jitter may move a frame a step
+    # Compare where in the data, not at which step: canplayer in a slow guest falls behind
+    # and catches up in bursts, which the live monitor's clock (the frames' arrival) sees
+    # as fewer steps. The n-th actuator frame on the bus is the log's n-th.
+    played = [t for t, i, _ in recorded if i == 0xA0]
+    logged = [t for t, i, _ in read_candump(log) if i == 0xA0]
+    assert len(played) == len(logged)  # canplayer sent every frame, candump saw it
+    n_live = sum(t < live_diag[0][0] for t in played)
+    n_replay = sum(t < rep["detection_time_s"] for t in logged)
+    print(f"diagnosis after actuator frame {n_live} live, {n_replay} in replay")
+    assert abs(n_live - n_replay) <= 1
 
 
 def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
@@ -308,17 +317,19 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     notify = Notify(tmp_path / "n.sock")
     mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
     notify.wait(b"READY=1", timeout=300)
-    emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
-    Tail(rec).wait_for(" 0A0#", timeout=400)
-    time.sleep(2.0)
+    # The bad frames go first, before the emulator sends: a repeated counter is a copy of
+    # the frame before it, and no emulator frame may come between the two (a cansend takes
+    # longer than the 20 ms cycle in the guest).
     # A frame with a good CRC and an in-sequence counter is accepted (E2E Profile 1 cannot
-    # tell a masquerade from the sender), so the repeated frame carries the true speed.
+    # tell a masquerade from the sender), so the repeated frame carries a true speed.
     _, speed = Transmitter(contract).encode("ESC_Speed", {"VehicleSpeed": 6.5})
     _, actuator = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
     bad_crc = bytes([actuator[0] ^ 0x5A]) + actuator[1:]
     for frame in (f"0A0#{bad_crc.hex()}", f"0D0#{speed.hex()}", f"0D0#{speed.hex()}", "0A0#0011"):
         subprocess.run(["cansend", IFACE, frame], check=True)
-        time.sleep(0.05)
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
+    Tail(rec).wait_for(" 0A0#", timeout=400)
+    time.sleep(2.0)
     t_flood = time.time()
     subprocess.run(["cangen", IFACE, "-g", "1", "-n", str(FLOOD["flood_frames"])], check=True, timeout=120)
     t_flood_end = time.time()
@@ -328,6 +339,7 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     emu.wait(timeout=FLOOD["duration"] + 120)
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=10)
+    keep(tmp_path)
     err = (tmp_path / "monitor.err").read_text()
     assert rc == 0, err
     counts = err.rsplit("receiver ", 1)[1]
