@@ -496,15 +496,30 @@ COMMANDS = {
 }
 
 
+DAEMONS = ("monitor", "supervise")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     try:
-        return COMMANDS[args.command](args)
+        rc = COMMANDS[args.command](args)
     except ValueError as exc:
         print(f"sbw-can {args.command}: {exc}", file=sys.stderr)
         return 2
+    if args.command in DAEMONS:
+        # A daemon's stop must be quick (systemd's stop timeout; the issue asks for 1 s):
+        # the bus is shut down and the logs are written, and Python's own teardown of the
+        # loaded numba/LLVM code would add 0.25 s here, over 1 s in the emulated CI guest.
+        import logging
+        import os
+
+        logging.shutdown()
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    return rc
 
 
 if __name__ == "__main__":

@@ -114,7 +114,6 @@ class Receiver:
             self.rx_i[lay.index(n), wire.RX_WANTED] = 1
         self.other = np.zeros(wire.N_OTHER, dtype=np.int64)
         self._buf = np.zeros(wire.MAX_DATA, dtype=np.uint8)
-        self._max_age = {n: math.inf for n in names}
 
     def check(
         self,

@@ -3,11 +3,12 @@
 cantools reads the DBC (the contract) once; `Layout` turns every message into rows of
 plain arrays (identifier, length, cycle, and per signal the bit positions, sign, scale,
 offset and range), so that decoding, encoding and the AUTOSAR E2E Profile 1 check run
-in numba at a few nanoseconds a frame, live and in replay alike. The arithmetic follows
-cantools exactly (decode raw * scale + offset; encode by its divmod-then-round rule) and
-the CRC is Profile 1's (CRC-8 SAE J1850 over Data ID low, high, then bytes 1..7, start
-0, no final XOR; mode BOTH); tests/test_wire.py holds both to cantools and the
-`autosar-e2e` package bit for bit.
+in numba at tens of nanoseconds a frame, live and in replay alike. The arithmetic
+follows cantools exactly (decode raw * scale + offset; encode round((v - offset) /
+scale), half to even, which is what its divmod-then-round rule gives) and the CRC is
+Profile 1's (CRC-8 SAE J1850 over Data ID low, high, then bytes 1..7, start 0, no final
+XOR; mode BOTH); tests/test_wire.py holds both to cantools and the `autosar-e2e`
+package bit for bit.
 
 Receiver state per message lives in two arrays (see `RX_*`), so that the one check in
 `rx_check` serves the Python `Receiver` and the compiled monitor engine.
