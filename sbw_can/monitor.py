@@ -3,7 +3,7 @@
 Frames are taken in batches: the first with a timeout of one step, then all that are
 already queued, and the batch goes through the compiled engine in one call. On SocketCAN
 the frames are read straight from the socket python-can opened (its kernel filters, its
-SO_TIMESTAMPNS timestamps, parsed as python-can parses them): python-can's `recv` costs a
+SO_TIMESTAMPNS timestamps, kept to the microsecond as candump records them): python-can's `recv` costs a
 select() and a `can.Message` per frame, which in the software-emulated CI guest was most
 of the monitor's CPU and made it lose frames. Other interfaces go through `bus.recv`.
 
@@ -146,8 +146,15 @@ class _SocketReader:
                 break
             can_id, length, _, _ = _HEADER.unpack_from(cf)
             length = min(length, len(cf) - 8)
-            sec, nsec = _TIMESPEC.unpack_from(anc[0][2]) if anc else (math.nan, 0)
-            fr.ts[n] = sec + nsec * 1e-9  # as python-can computes msg.timestamp
+            if anc:
+                # To the microsecond, truncated, as candump -l records it: a recorded
+                # session then replays to the same steps bit for bit (a ns timestamp
+                # within a microsecond of a step boundary would otherwise fall on the
+                # other side of it in the record).
+                sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
+                fr.ts[n] = (sec * 1_000_000 + nsec // 1000) / 1e6
+            else:
+                fr.ts[n] = math.nan
             ext = bool(can_id & CAN_EFF_FLAG)
             fr.ids[n] = can_id & (0x1FFFFFFF if ext else 0x7FF)
             fr.flags[n] = frame_flags(
