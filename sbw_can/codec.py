@@ -69,6 +69,10 @@ def frame_flags(is_extended: bool, is_remote: bool, is_error: bool, is_fd: bool)
     )
 
 
+def message_flags(msg: can.Message) -> int:
+    return frame_flags(msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd)
+
+
 class Transmitter:
     """Encodes messages of the contract with counter and CRC; one counter per message."""
 
@@ -113,7 +117,7 @@ class Receiver:
         for n in names:
             self.rx_i[lay.index(n), wire.RX_WANTED] = 1
         self.other = np.zeros(wire.N_OTHER, dtype=np.int64)
-        self._buf = np.zeros(wire.MAX_DATA, dtype=np.uint8)
+        self._one = wire.Frames.empty(1)
 
     def check(
         self,
@@ -126,23 +130,12 @@ class Receiver:
         is_fd: bool = False,
     ) -> Received:
         lay = self.layout
-        n = min(len(data), wire.MAX_DATA)
-        self._buf[:n] = np.frombuffer(data, dtype=np.uint8, count=n)
-        dlen = len(data) if n == len(data) else -1
+        one = self._one
+        one.put(0, ts, arbitration_id, frame_flags(is_extended, is_remote, is_error, is_fd), data)
         m, status = wire.rx_check(
-            lay.msg_i,
-            lay.sig_i,
-            lay.sig_f,
-            lay.id_map,
-            self.rx_i,
-            self.rx_f,
-            self.other,
-            float(ts),
-            int(arbitration_id),
-            frame_flags(is_extended, is_remote, is_error, is_fd),
-            dlen,
-            self._buf,
-        )
+            lay.msg_i, lay.sig_i, lay.sig_f, lay.id_map, self.rx_i, self.rx_f, self.other,
+            one.ts[0], one.ids[0], one.flags[0], one.dlen[0], one.data[0],
+        )  # fmt: skip
         if m < 0:
             return Received(None, None)
         name = lay.names[m]

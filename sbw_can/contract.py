@@ -6,7 +6,6 @@ the list of names the tools rely on, checked when the DBC is loaded.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
@@ -131,13 +130,3 @@ def bus_load(contract: Contract, names: tuple[str, ...]) -> list[tuple[str, floa
             )
         )
     return rows
-
-
-def clamp_to_signal(contract: Contract, message: str, signal: str, value: float) -> float:
-    """Saturate a physical value to the signal's range (the DBC minimum/maximum)."""
-    sig = contract.message(message).get_signal_by_name(signal)
-    if not math.isfinite(value):
-        return 0.0
-    lo = sig.minimum if sig.minimum is not None else -math.inf
-    hi = sig.maximum if sig.maximum is not None else math.inf
-    return min(max(value, lo), hi)

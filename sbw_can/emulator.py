@@ -9,13 +9,12 @@ candump log on the simulated clock, as fast as the machine allows.
 
 from __future__ import annotations
 
-import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import BinaryIO
 
 import can
 import numpy as np
@@ -23,6 +22,7 @@ import numpy as np
 from sbw_can import candump, wire
 from sbw_can.contract import Contract, bus_load
 from sbw_can.scenario import Measurements
+from sbw_can.socketcan import raw_socket
 from sbw_can.wire import kernel
 
 EMULATED = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")
@@ -57,8 +57,8 @@ def frame_arrays(
     meas: Measurements, contract: Contract, T_s: float, t0: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, ids, data) of the emulated ECUs' frames in time order, within one instant by
-    identifier (priority); each message every cycle, values saturated to the DBC range,
-    encoded with counter and CRC by the compiled codec, all samples at once."""
+    identifier (priority); each message every cycle, encoded (saturated at the DBC's
+    ranges) with counter and CRC by the compiled codec, all samples at once."""
     lay = contract.layout
     signals = _signals(meas)
     n_samples = meas.t_s.shape[0]
@@ -69,10 +69,7 @@ def frame_arrays(
         rows = np.arange(0, n_samples, round(contract.cycle_s(name) / T_s))
         values = np.empty((rows.shape[0], count))
         for q, sig in enumerate(lay.signal_names[m]):
-            lo, hi = lay.sig_f[first + q, 2], lay.sig_f[first + q, 3]
-            lo, hi = (-np.inf if np.isnan(lo) else lo), (np.inf if np.isnan(hi) else hi)
-            v = np.asarray(signals[name][sig], dtype=np.float64)[rows]
-            values[:, q] = np.where(np.isfinite(v), np.clip(v, lo, hi), 0.0)
+            values[:, q] = np.asarray(signals[name][sig], dtype=np.float64)[rows]
         data = np.zeros((rows.shape[0], 8), dtype=np.uint8)
         _encode_rows(lay.sig_i, lay.sig_f, first, count, frame_id, values, data)
         parts.append((rows, np.full(rows.shape[0], frame_id, dtype=np.int64), data))
@@ -95,32 +92,13 @@ def candump_line(t_s: float, channel: str, arbitration_id: int, data: bytes) -> 
     return f"({t_s:.6f}) {channel} {arbitration_id:03X}#{data.hex().upper()}\n"
 
 
-def write_candump(frames: Iterator[Frame], out: TextIO, channel: str = "vcan0") -> int:
-    n = 0
-    for f in frames:
-        out.write(candump_line(f.t_s, channel, f.arbitration_id, f.data))
-        n += 1
-    return n
-
-
 def _sender(bus: can.BusABC) -> Callable[[Frame], None]:
-    """Send one frame: on SocketCAN straight on python-can's socket (a prebuilt struct
-    can_frame, one system call), elsewhere through `bus.send`. In the software-emulated
-    CI guest a `bus.send` took about 1 ms, so the four frames of one instant spread over
-    more than the half step (2.5 ms) between the frame grid and the monitor's step grid."""
-    sock = getattr(bus, "socket", None)
-    if type(bus).__name__ == "SocketcanBus" and sock is not None:
-        header = struct.Struct("=IBB1xB")
-
-        def send_raw(f: Frame) -> None:
-            sock.send(header.pack(f.arbitration_id, len(f.data), 0, 0) + f.data.ljust(8, b"\0"))
-
-        return send_raw
-
-    def send_bus(f: Frame) -> None:
-        bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
-
-    return send_bus
+    """Send one frame: on SocketCAN straight on python-can's socket (`sbw_can.socketcan`:
+    an instant's frames go out back to back), elsewhere through `bus.send`."""
+    raw = raw_socket(bus)
+    if raw is not None:
+        return lambda f: raw.send(f.arbitration_id, f.data)
+    return lambda f: bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
 
 
 def send_live(
@@ -192,17 +170,23 @@ def emulator_load(contract: Contract) -> float:
     return sum(r[4] for r in bus_load(contract, EMULATED))
 
 
+def write_frames(
+    out: BinaryIO, t: np.ndarray, ids: np.ndarray, data: np.ndarray, channel: str = "vcan0"
+) -> int:
+    """Frames (t, ids, data rows) as candump -l lines into a binary file; returns the count."""
+    chan = np.frombuffer(channel.encode(), dtype=np.uint8)
+    block = 1 << 16
+    buf = np.zeros(block * (64 + len(chan)), dtype=np.uint8)
+    for a in range(0, t.shape[0], block):
+        n = min(block, t.shape[0] - a)
+        nb = candump.format_lines(t[a : a + n], ids[a : a + n], data[a : a + n], n, chan, len(chan), buf)
+        out.write(memoryview(buf)[:nb])
+    return int(t.shape[0])
+
+
 def write_log(
     meas: Measurements, contract: Contract, T_s: float, path: Path, channel: str = "vcan0", t0: float = 0.0
 ) -> int:
     """The emulator's frames as a candump -l log at `path`; returns the frames written."""
-    t, ids, data = frame_arrays(meas, contract, T_s, t0)
-    chan = np.frombuffer(channel.encode(), dtype=np.uint8)
-    block = 1 << 16
-    buf = np.zeros(block * (64 + len(chan)), dtype=np.uint8)
     with open(path, "wb") as out:
-        for a in range(0, t.shape[0], block):
-            n = min(block, t.shape[0] - a)
-            nb = candump.format_lines(t[a : a + n], ids[a : a + n], data[a : a + n], n, chan, len(chan), buf)
-            out.write(memoryview(buf)[:nb])
-    return int(t.shape[0])
+        return write_frames(out, *frame_arrays(meas, contract, T_s, t0), channel)

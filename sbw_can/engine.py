@@ -34,7 +34,7 @@ from firmware_model.core import THR1, THR2, _kernel
 from sbw_can import wire
 from sbw_can.codec import STATUSES, Receiver, frame_flags
 from sbw_can.contract import INPUTS, Contract
-from sbw_can.wire import kernel
+from sbw_can.wire import Frames, kernel
 
 SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 # A sensor value older than four of its cycles is not used, long before the receiver's
@@ -112,27 +112,6 @@ class EngineStats:
 
 
 @dataclass
-class Frames:
-    """A block of received frames as arrays (what the candump parser fills)."""
-
-    ts: np.ndarray  # float64 (n,)
-    ids: np.ndarray  # int64 (n,)
-    flags: np.ndarray  # int64 (n,), wire.F_* bits
-    dlen: np.ndarray  # int64 (n,), data length (-1: longer than wire.MAX_DATA)
-    data: np.ndarray  # uint8 (n, wire.MAX_DATA)
-
-    @classmethod
-    def empty(cls, n: int) -> Frames:
-        return cls(
-            np.zeros(n),
-            np.zeros(n, dtype=np.int64),
-            np.zeros(n, dtype=np.int64),
-            np.zeros(n, dtype=np.int64),
-            np.zeros((n, wire.MAX_DATA), dtype=np.uint8),
-        )
-
-
-@dataclass
 class Outputs:
     """Preallocated status-frame rows and events of one call of the kernel."""
 
@@ -154,14 +133,9 @@ class Outputs:
 
 
 @kernel
-def _clamp(x, lo, hi):
-    if not math.isfinite(x):
-        return 0.0
-    if lo == lo and x < lo:
-        return lo
-    if hi == hi and x > hi:
-        return hi
-    return x
+def _next_t(ef, ei):
+    """Time of the next step on the grid, t_0 + (k + 1/2) T_s."""
+    return ef[T0] + (ei[K] + 0.5) * ef[T_S]
 
 
 @kernel
@@ -189,7 +163,7 @@ def _step(
     e,
 ):
     """Step k of the grid into output row n and events from e; returns the new event count."""
-    t = ef[T0] + (ei[K] + 0.5) * ef[T_S]
+    t = _next_t(ef, ei)
     cause = 0
     for q in range(3):
         m = sel[(ACT, YAW, SPD)[q]]
@@ -212,8 +186,10 @@ def _step(
     rho2 = math.degrees(y2)
     dm = sel[DIAG]
     first = msg_i[dm, 2]
-    scratch[sel[DG_R1]] = _clamp(rho1, sig_f[first + sel[DG_R1], 2], sig_f[first + sel[DG_R1], 3])
-    scratch[sel[DG_R2]] = _clamp(rho2, sig_f[first + sel[DG_R2], 2], sig_f[first + sel[DG_R2], 3])
+    scratch[sel[DG_R1]] = (
+        rho1  # encode_into saturates at the signal's range (a residual beyond 32 deg is "large")
+    )
+    scratch[sel[DG_R2]] = rho2
     scratch[sel[DG_DIAG]] = dg
     scratch[sel[DG_STATE]] = status
     wire.encode_into(sig_i, sig_f, first, msg_i[dm, 3], msg_i[dm, 0], scratch, ei[TX_COUNTER], o_d[n])
@@ -252,6 +228,20 @@ def _step(
 
 
 @kernel
+def _steps_before(t, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
+                  o_f, o_i, o_d, n, ev_f, ev_i, e):  # fmt: skip
+    """The grid's steps before time t into output rows n.., events e..; returns (rows, events,
+    complete), not complete when the outputs filled first."""
+    while _next_t(ef, ei) < t:
+        if n == o_f.shape[0] or e > ev_f.shape[0] - 3:  # room for one step's events
+            return n, e, False
+        e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
+                  o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+        n += 1
+    return n, e, True
+
+
+@kernel
 def _feed(
     c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, ef, ei, inv, sel, stale, scratch,
     ts_in, ids, flags, dlen, data, start, stop, t_until, o_f, o_i, o_d, ev_f, ev_i,
@@ -259,8 +249,7 @@ def _feed(
     """Frames start..stop-1 through the engine, then (t_until finite) the steps before
     t_until. Returns (next frame, rows written, events written, done); stops early (not
     done), to be called again from the frame it returns, when the outputs are full."""
-    cap = o_f.shape[0]
-    ev_cap = ev_f.shape[0] - 3  # room for one frame's or one step's events
+    ev_cap = ev_f.shape[0] - 3  # room for one frame's events
     n = 0
     e = 0
     j = start
@@ -293,7 +282,7 @@ def _feed(
                 ei[BACKWARDS] += 1
                 ts = ef[LAST_TS]
                 ei[PHASE] = 2
-            elif ts - (ef[T0] + (ei[K] + 0.5) * ef[T_S]) > ef[MAX_GAP]:
+            elif ts - _next_t(ef, ei) > ef[MAX_GAP]:
                 ei[JUMPS] += 1
                 ev_f[e, 0] = ts
                 ev_f[e, 1] = ef[LAST_TS]
@@ -312,12 +301,10 @@ def _feed(
             ef[PEND_TS] = ts
         if ei[PHASE] == 1:
             ts = ef[PEND_TS]
-            while ef[T0] + (ei[K] + 0.5) * ef[T_S] < ts:
-                if n == cap or e > ev_cap:
-                    return j, n, e, False
-                e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
-                          o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
-                n += 1
+            n, e, complete = _steps_before(ts, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel,
+                                           stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+            if not complete:
+                return j, n, e, False
             if ei[REANCHOR]:
                 ef[T0] = ts
                 ei[K] = 0
@@ -328,12 +315,9 @@ def _feed(
         ei[PHASE] = 0
         j += 1
     if ei[ANCHORED] and math.isfinite(t_until):
-        while ef[T0] + (ei[K] + 0.5) * ef[T_S] < t_until:
-            if n == cap or e > ev_cap:
-                return j, n, e, False
-            e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
-                      o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
-            n += 1
+        n, e, complete = _steps_before(t_until, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv,
+                                       sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+        return j, n, e, complete
     return j, n, e, True
 
 
@@ -379,7 +363,6 @@ class MonitorEngine:
         self.scratch = np.zeros(max(lay.max_signals, 1))
         self.out = Outputs.empty(capacity)
         self._one = Frames.empty(1)
-        self._one_data = memoryview(self._one.data.reshape(-1))  # bytes in without numpy's overhead
         self.diag_id = int(lay.msg_i[self.sel[DIAG], 0])
         # The arrays are updated in place, so the argument lists are built once.
         self._state_args = (
@@ -488,9 +471,7 @@ class MonitorEngine:
 
     def _frames(self, fr: Frames, stop: int, t_until: float) -> list[StatusFrame]:
         out: list[StatusFrame] = []
-        j, done = 0, False
-        while not done:
-            j, n, done = self._call(fr, j, stop, t_until)
+        for n in self.feed_block(fr, stop, t_until):
             out += [self.row(k) for k in range(n)]
         return out
 
@@ -505,15 +486,8 @@ class MonitorEngine:
         is_fd: bool = False,
     ) -> list[StatusFrame]:
         """Take one received frame; returns the status frames of the steps it completes."""
-        fr = self._one
-        n = len(data)
-        fr.ts[0] = ts
-        fr.ids[0] = arbitration_id
-        fr.flags[0] = frame_flags(is_extended, is_remote, is_error, is_fd)
-        fr.dlen[0] = n if n <= wire.MAX_DATA else -1
-        if n <= wire.MAX_DATA:
-            self._one_data[:n] = data
-        return self._frames(fr, 1, math.nan)
+        self._one.put(0, ts, arbitration_id, frame_flags(is_extended, is_remote, is_error, is_fd), data)
+        return self._frames(self._one, 1, math.nan)
 
     def advance_to(self, t: float) -> list[StatusFrame]:
         """Run every step whose time is before t (the live monitor calls this when the bus is silent)."""

@@ -2,10 +2,8 @@
 
 Frames are taken in batches: the first with a timeout of one step, then all that are
 already queued, and the batch goes through the compiled engine in one call. On SocketCAN
-the frames are read straight from the socket python-can opened (its kernel filters, its
-SO_TIMESTAMPNS timestamps, kept to the microsecond as candump records them): python-can's `recv` costs a
-select() and a `can.Message` per frame, which in the software-emulated CI guest was most
-of the monitor's CPU and made it lose frames. Other interfaces go through `bus.recv`.
+the frames go straight through the socket python-can opened (`sbw_can.socketcan`);
+other interfaces go through `bus.recv` and `bus.send`.
 
 systemd: with NOTIFY_SOCKET set it sends READY=1 once the bus is open, WATCHDOG=1 at
 half of WATCHDOG_USEC while the loop runs, STOPPING=1 on the way out (Type=notify,
@@ -15,21 +13,18 @@ scripts/sbw-can-monitor.service). SIGTERM and SIGINT end the loop cleanly.
 from __future__ import annotations
 
 import logging
-import math
 import os
-import select
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable
 
 import can
-import numpy as np
 
-from sbw_can import wire
-from sbw_can.codec import frame_flags
-from sbw_can.engine import Frames, MonitorEngine, StatusFrame
+from sbw_can.codec import message_flags
+from sbw_can.engine import MonitorEngine, StatusFrame
+from sbw_can.socketcan import raw_socket
+from sbw_can.wire import Frames
 
 log = logging.getLogger("sbw_can.monitor")
 
@@ -94,14 +89,10 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
 
 
 BATCH = 256  # frames taken per engine call at most
-CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
-CANFD_MTU = 72
-_HEADER = struct.Struct("=IBB1xB")  # struct can_frame / canfd_frame: id, len, flags, len8_dlc
-_TIMESPEC = struct.Struct("@ll")
 
 
 class _BusReader:
-    """Batches through python-can's `recv` (any interface)."""
+    """Batches through python-can's `recv` and `send` (any interface)."""
 
     def __init__(self, bus: can.BusABC) -> None:
         self.bus = bus
@@ -110,13 +101,7 @@ class _BusReader:
         n = 0
         msg = self.bus.recv(timeout=timeout)
         while msg is not None:
-            data = bytes(msg.data)
-            k = min(len(data), wire.MAX_DATA)
-            fr.ts[n] = msg.timestamp
-            fr.ids[n] = msg.arbitration_id
-            fr.flags[n] = frame_flags(msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd)
-            fr.dlen[n] = len(data) if len(data) <= wire.MAX_DATA else -1
-            fr.data[n, :k] = np.frombuffer(data, dtype=np.uint8, count=k)
+            fr.put(n, msg.timestamp, msg.arbitration_id, message_flags(msg), bytes(msg.data))
             n += 1
             if n == len(fr.ts):
                 break
@@ -125,55 +110,6 @@ class _BusReader:
 
     def send(self, arbitration_id: int, data: bytes) -> None:
         self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
-
-
-class _SocketReader:
-    """Batches straight from a python-can SocketCAN bus's socket: one select() a batch,
-    one recvmsg() a frame, no can.Message."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-
-    def read(self, fr: Frames, timeout: float) -> int:
-        if not select.select([self.sock], [], [], timeout)[0]:
-            return 0
-        n = 0
-        flat = memoryview(fr.data.reshape(-1))
-        while n < len(fr.ts):
-            try:
-                cf, anc, _, _ = self.sock.recvmsg(CANFD_MTU, 32, socket.MSG_DONTWAIT)
-            except BlockingIOError:
-                break
-            can_id, length, _, _ = _HEADER.unpack_from(cf)
-            length = min(length, len(cf) - 8)
-            if anc:
-                # To the microsecond, truncated, as candump -l records it: a recorded
-                # session then replays to the same steps bit for bit (a ns timestamp
-                # within a microsecond of a step boundary would otherwise fall on the
-                # other side of it in the record).
-                sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
-                fr.ts[n] = (sec * 1_000_000 + nsec // 1000) / 1e6
-            else:
-                fr.ts[n] = math.nan
-            ext = bool(can_id & CAN_EFF_FLAG)
-            fr.ids[n] = can_id & (0x1FFFFFFF if ext else 0x7FF)
-            fr.flags[n] = frame_flags(
-                ext, bool(can_id & CAN_RTR_FLAG), bool(can_id & CAN_ERR_FLAG), len(cf) == CANFD_MTU
-            )
-            fr.dlen[n] = length
-            flat[n * wire.MAX_DATA : n * wire.MAX_DATA + length] = cf[8 : 8 + length]
-            n += 1
-        return n
-
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        self.sock.send(_HEADER.pack(arbitration_id, len(data), 0, 0) + data.ljust(8, b"\0"))
-
-
-def _reader(bus: can.BusABC) -> _BusReader | _SocketReader:
-    sock = getattr(bus, "socket", None)
-    if type(bus).__name__ == "SocketcanBus" and isinstance(sock, socket.socket):
-        return _SocketReader(sock)
-    return _BusReader(bus)
 
 
 def run_monitor(
@@ -188,7 +124,7 @@ def run_monitor(
     `on_status` gets every status frame, `on_batch` is called after each batch."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
-    reader = _reader(bus)
+    reader = raw_socket(bus) or _BusReader(bus)
     fr = Frames.empty(BATCH)
     if notifier is not None:
         notifier.notify("READY=1")

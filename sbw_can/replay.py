@@ -27,10 +27,11 @@ from pathlib import Path
 import numpy as np
 
 import firmware_model as fm
-from sbw_can import candump, wire
-from sbw_can.codec import frame_flags
+from sbw_can import candump
+from sbw_can.codec import message_flags
 from sbw_can.contract import Contract
-from sbw_can.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, Frames, MonitorEngine
+from sbw_can.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, MonitorEngine
+from sbw_can.wire import Frames
 
 CANDUMP_SUFFIXES = (".log", ".candump", ".txt")
 BLOCK_BYTES = 1 << 20
@@ -241,12 +242,7 @@ def logreader_blocks(
                 report.other_bus_frames += 1
                 continue
             report.frames += 1
-            data = bytes(msg.data)
-            fr.ts[k] = msg.timestamp
-            fr.ids[k] = msg.arbitration_id
-            fr.flags[k] = frame_flags(msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd)
-            fr.dlen[k] = len(data) if len(data) <= wire.MAX_DATA else -1
-            fr.data[k, : min(len(data), wire.MAX_DATA)] = np.frombuffer(data[: wire.MAX_DATA], dtype=np.uint8)
+            fr.put(k, msg.timestamp, msg.arbitration_id, message_flags(msg), bytes(msg.data))
             k += 1
             if k == BLOCK_FRAMES:
                 yield fr, k

@@ -70,6 +70,40 @@ RX_COUNTER, RX_BAD, RX_WANTED, RX_COUNTS = 0, 1, 2, 3
 RX_TS, RX_VALUES = 0, 1
 
 
+@dataclass
+class Frames:
+    """A block of received frames as arrays (what the candump parser and the receivers fill)."""
+
+    ts: np.ndarray  # float64 (n,)
+    ids: np.ndarray  # int64 (n,)
+    flags: np.ndarray  # int64 (n,), F_* bits
+    dlen: np.ndarray  # int64 (n,), data length (-1: longer than MAX_DATA)
+    data: np.ndarray  # uint8 (n, MAX_DATA)
+
+    @classmethod
+    def empty(cls, n: int) -> Frames:
+        return cls(
+            np.zeros(n),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64),
+            np.zeros(n, dtype=np.int64),
+            np.zeros((n, MAX_DATA), dtype=np.uint8),
+        )
+
+    def __post_init__(self) -> None:
+        self._flat = memoryview(self.data.reshape(-1))  # bytes in without numpy's per-call overhead
+
+    def put(self, k: int, ts: float, arbitration_id: int, flags: int, data: bytes) -> None:
+        """Frame row k from Python values (data longer than MAX_DATA: dlen -1)."""
+        n = len(data)
+        self.ts[k] = ts
+        self.ids[k] = arbitration_id
+        self.flags[k] = flags
+        self.dlen[k] = n if n <= MAX_DATA else -1
+        if n <= MAX_DATA:
+            self._flat[k * MAX_DATA : k * MAX_DATA + n] = data
+
+
 def _crc_table() -> np.ndarray:
     table = np.zeros(256, dtype=np.uint8)
     for b in range(256):
@@ -214,14 +248,20 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
 
 @kernel
 def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
-    """Pack physical values (DBC units; NaN packs as 0) of a message's signals, the alive
-    counter and the Profile 1 CRC into the 8 bytes `data`."""
+    """Pack physical values (DBC units) of a message's signals, the alive counter and the
+    Profile 1 CRC into the 8 bytes `data`."""
     w = np.uint64(0)
     for q in range(count):
         row = first + q
+        # Saturated at the signal's range (NaN bounds: none); a value that is not finite
+        # packs as 0, as there is no bit pattern for "unknown" in these signals.
         v = values[q]
-        if v != v:
-            v = sig_f[row, 1]
+        if not np.isfinite(v):
+            v = 0.0
+        if sig_f[row, 2] == sig_f[row, 2] and v < sig_f[row, 2]:
+            v = sig_f[row, 2]
+        if sig_f[row, 3] == sig_f[row, 3] and v > sig_f[row, 3]:
+            v = sig_f[row, 3]
         # cantools divides unless the value is an exact multiple of the scale, where its
         # divmod quotient is that same x / scale; then it rounds half to even, as round does.
         raw = round((v - sig_f[row, 1]) / sig_f[row, 0])

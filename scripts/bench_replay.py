@@ -30,10 +30,9 @@ import can
 import numpy as np
 
 import firmware_model as fm
-from sbw_can import candump
 from sbw_can.calibration import default_calibration
 from sbw_can.contract import load_contract
-from sbw_can.emulator import frame_arrays
+from sbw_can.emulator import frame_arrays, write_frames
 from sbw_can.simulate import Scenario, measurements
 
 FRAMES_PER_S = 450.0  # of the emulator's bus
@@ -72,18 +71,8 @@ def baseline(path: Path) -> tuple[int, float, str]:
 def write_copies(
     t: np.ndarray, ids: np.ndarray, data: np.ndarray, period_s: float, copies: int, path: Path
 ) -> int:
-    chan = np.frombuffer(b"vcan0", dtype=np.uint8)
-    block = 1 << 16
-    buf = np.zeros(block * 64, dtype=np.uint8)
     with open(path, "wb") as out:
-        for c in range(copies):
-            for a in range(0, t.shape[0], block):
-                n = min(block, t.shape[0] - a)
-                nb = candump.format_lines(
-                    t[a : a + n] + c * period_s, ids[a : a + n], data[a : a + n], n, chan, 5, buf
-                )
-                out.write(memoryview(buf)[:nb])
-    return copies * t.shape[0]
+        return sum(write_frames(out, t + c * period_s, ids, data) for c in range(copies))
 
 
 # `sbw-can replay` as the console script runs it, reporting its own peak memory at exit

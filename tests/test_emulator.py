@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sbw_can.contract import load_contract
-from sbw_can.emulator import EMULATED, frames_from, send_live, write_candump
+from sbw_can.emulator import EMULATED, frames_from, send_live, write_log
 from sbw_can.simulate import Scenario, measurements
 
 
@@ -33,8 +33,7 @@ def test_frames_follow_the_dbc_cycles(contract, cal):
 def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path):
     meas = measurements(Scenario(duration_s=0.5), cal.T_s_s)
     path = tmp_path / "a.log"
-    with open(path, "w") as out:
-        n = write_candump(frames_from(meas, contract, cal.T_s_s), out)
+    n = write_log(meas, contract, cal.T_s_s, path)
     first = path.read_text().splitlines()[0]
     assert first == "(0.000000) vcan0 0A0#" + first.split("#")[1] and len(first.split("#")[1]) == 16
     msgs = list(can.LogReader(str(path)))
