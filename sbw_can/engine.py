@@ -3,21 +3,30 @@
 Time is the input frames' own timestamps, never the wall clock, so a live session and a
 replay of its recording take the same steps with the same inputs. Only the monitor's
 input messages drive the clock: the daemon's kernel filter keeps the rest from it, and
-in a replay they are counted and passed over, so that both see the same frames. Steps
-sit on a grid t_k = t_0 + (k + 1/2) T_s anchored at the first input frame (half a step after it, so that
-frames sent on the cycle grid are never on a step boundary); step k uses the last good
-value of every message received at or before t_k, and runs once a frame later than
-t_k has been seen (or, live, once the bus has been silent past t_k: `advance_to`).
+in a replay they are counted and passed over, so that both see the same frames.
+
+Frames are sampled by their place in each message's sequence, not by when they came.
+Every input message has a lattice of send slots, t0 + n * cycle, which follows the
+earliest arrivals (a frame is never early, it can be late: a loaded sender or bus), and
+a frame takes the slot after its predecessor's by its E2E counter, within what its
+arrival time allows. Steps follow the actuator's lattice: step k sits half a step after
+the actuator's slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every message the
+receiver state after the frame of the latest slot at or before t_k. It runs as soon as
+those frames are in, or once a frame (live: the clock) is past t_k by the late-frame
+allowance: a frame late by a few ms is then still read in its own step. Sampling by
+arrival instead reads a late frame one step late, and a one-cycle-old yaw rate against
+a current steer angle is a residual spike that draws a false diagnosis (seen in a
+loaded CI guest; tests/test_replay.py::test_late_frames_...).
 
 Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
 at 10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
 re-initialises when they recover. The driver's command only scales the adaptive
 thresholds: without it the core assumes the worst case and goes on diagnosing.
 
-The per-frame work (E2E check, decode, step grid, core step, DIAG encode) is one
+The per-frame work (E2E check, decode, sampling, core step, DIAG encode) is one
 numba function, `_feed`, over preallocated arrays: the live daemon calls it with one
-frame, replay with a block of parsed frames, so both take the same steps with the
-same bits. `MonitorEngine` is the Python face of those arrays.
+batch of frames, replay with a block of parsed frames, so both take the same steps with
+the same bits. `MonitorEngine` is the Python face of those arrays.
 """
 
 from __future__ import annotations
@@ -43,11 +52,31 @@ SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 # gap as a fault (seen 22 ms after a stream stopped, on a virtual bus).
 STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
+# A step waits for a late frame as long as the frame would still be fresh: up to the
+# STALE limit of the actuator (20 ms). In a loaded CI guest frames come up to 7.5 ms
+# late (13 ms under a cangen flood); on a vehicle bus below 1 ms.
+LATE_CYCLES = STALE_CYCLES
+# A lattice follows its message's earliest arrivals down at once and up by at most this
+# fraction of a cycle per frame: a sender clock up to 1000 ppm slower than ours (crystals
+# are within 100 ppm), while a late frame barely moves it.
+LEAK = 1e-3
+RING = 8  # receiver states held per message, by slot (more than the STALE limit's 4)
 
-# ef: float64 engine state
-T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, N_EF = range(7)
+# The sampled inputs, q: the steps follow the first's lattice
+Q_ACT, Q_YAW, Q_SPD, Q_DRV, N_Q = range(5)
+Q_NAMES = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
+NO_SLOT = -(1 << 40)
+# lat_f columns: lattice origin t0, arrival of the latest frame; lat_i: highest slot
+# taken, slot of the latest frame with a counter
+L_T0, L_LAST = 0, 1
+L_SLOT, L_CSLOT = 0, 1
+# ring_i columns (ring_f rows are rx_f rows): slot, failing status (RX_BAD)
+R_SLOT, R_BAD = 0, 1
+
+# ef: float64 engine state; T0 is the actuator lattice's origin
+T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(8)
 # ei: int64 engine state; PHASE is where a frame stopped when the output filled:
-# 0 not started, 1 stepping up to it, 2 stepped (check it next)
+# 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes)
 (
     ANCHORED,
     K,
@@ -139,6 +168,100 @@ def _next_t(ef, ei):
 
 
 @kernel
+def _reset_lattices(lat_f, lat_i, ring_i, ts):
+    """Every lattice at the anchor time ts, no frame taken."""
+    for q in range(N_Q):
+        lat_f[q, L_T0] = ts
+        lat_f[q, L_LAST] = ts
+        lat_i[q, L_SLOT] = NO_SLOT
+        lat_i[q, L_CSLOT] = NO_SLOT
+        for h in range(RING):
+            ring_i[q, h, R_SLOT] = NO_SLOT
+
+
+@kernel
+def _place(lat_f, lat_i, ring_f, ring_i, per, late, rx_i, rx_f, q, m, status, prev_counter, counter, ts):
+    """Put the receiver state after a frame of input q (message m) in the frame's slot.
+
+    The slot is the one after the last counted frame's by the E2E counter (a repeat: the
+    same; a frame without a trusted counter: the one after the last), within what the
+    arrival allows (not sent after it came, not later than the allowance plus half a
+    cycle), and never before a slot already taken: frames of one identifier keep their
+    order on CAN. An OK frame moves the lattice to its arrival when early, and up by
+    LEAK of a cycle at most when late."""
+    P = per[q]
+    x = (ts - lat_f[q, L_T0]) / P
+    hi = math.floor(x + 0.5)
+    lo = math.ceil(x - late / P - 0.5)
+    counted = lat_i[q, L_CSLOT] != NO_SLOT and prev_counter >= 0
+    M = wire.COUNTER_MODULO
+    if status == wire.REPEATED and counted:
+        n = min(max(lat_i[q, L_CSLOT], lo), hi)
+    elif (status == wire.OK or status == wire.WRONG_SEQUENCE) and counter < M and counted:
+        # The counter gives the slot modulo 15; the arrival window (under 15 slots wide)
+        # picks the turn, so a gap longer than 15 cycles is not misread as a short one.
+        n = lat_i[q, L_CSLOT] + (counter - prev_counter) % M
+        if n < lo:
+            n += M * ((lo - n + M - 1) // M)
+        if n > hi:
+            n = hi  # the counter does not fit the arrival: the arrival wins
+    else:
+        n = min(max(lat_i[q, L_SLOT] + 1, lo), hi) if lat_i[q, L_SLOT] != NO_SLOT else hi
+    n = max(n, lat_i[q, L_SLOT])
+    if status == wire.OK or status == wire.REPEATED or (
+        status == wire.WRONG_SEQUENCE and counter < wire.COUNTER_MODULO
+    ):
+        lat_i[q, L_CSLOT] = n
+    lat_i[q, L_SLOT] = n
+    lat_f[q, L_LAST] = ts
+    if status == wire.OK:
+        lag = ts - (lat_f[q, L_T0] + n * P)
+        lat_f[q, L_T0] += lag if lag < 0.0 else min(lag, LEAK * P)
+    h = n % RING
+    ring_i[q, h, R_SLOT] = n
+    ring_i[q, h, R_BAD] = rx_i[m, wire.RX_BAD]
+    for c in range(rx_f.shape[1]):
+        ring_f[q, h, c] = rx_f[m, c]
+
+
+@kernel
+def _held(lat_f, ring_i, per, q, t):
+    """Ring row of input q's receiver state for a step at time t (its latest slot at or
+    before t), -1 when none is held."""
+    need = math.floor((t - lat_f[q, L_T0]) / per[q])
+    best = -1
+    best_slot = NO_SLOT
+    for h in range(RING):
+        slot = ring_i[q, h, R_SLOT]
+        if best_slot < slot <= need:
+            best = h
+            best_slot = slot
+    return best
+
+
+@kernel
+def _held_status(msg_f, lat_f, ring_f, ring_i, per, m, q, t, max_age_s):
+    """`wire.rx_fresh` of input q (message m) on the receiver state a step at t uses."""
+    h = _held(lat_f, ring_i, per, q, t)
+    if h < 0:
+        return wire.NO_NEW_DATA
+    return wire.fresh(ring_f[q, h, wire.RX_TS], ring_i[q, h, R_BAD], msg_f[m, 1], t, max_age_s)
+
+
+@kernel
+def _ready(ef, ei, lat_f, lat_i, per):
+    """The next step's frames are all in: every input has reached the slot the step
+    uses, but for inputs silent past their STALE limit (not waited for; the actuator,
+    whose slots are the steps, always is)."""
+    t = _next_t(ef, ei)
+    for q in range(N_Q):
+        if lat_i[q, L_SLOT] < math.floor((t - lat_f[q, L_T0]) / per[q]):
+            if q == Q_ACT or lat_f[q, L_LAST] >= t - STALE_CYCLES * per[q]:
+                return False
+    return True
+
+
+@kernel
 def _step(
     c,
     s,
@@ -146,8 +269,10 @@ def _step(
     msg_f,
     sig_i,
     sig_f,
-    rx_i,
-    rx_f,
+    lat_f,
+    ring_f,
+    ring_i,
+    per,
     ef,
     ei,
     inv,
@@ -165,22 +290,23 @@ def _step(
     """Step k of the grid into output row n and events from e; returns the new event count."""
     t = _next_t(ef, ei)
     cause = 0
-    for q in range(3):
+    for q in range(Q_DRV):
         m = sel[(ACT, YAW, SPD)[q]]
-        st = wire.rx_fresh(msg_f, rx_i, rx_f, m, t, stale[q])
+        st = _held_status(msg_f, lat_f, ring_f, ring_i, per, m, q, t, stale[q])
         if st != wire.OK:
             inv[m, st] += 1
             cause |= (st + 1) << (4 * q)
     if cause:
         i = r = d = v = math.nan
     else:
-        i = rx_f[sel[ACT], wire.RX_VALUES + sel[ACT_I]]
-        d = math.radians(rx_f[sel[ACT], wire.RX_VALUES + sel[ACT_D]])
-        r = math.radians(rx_f[sel[YAW], wire.RX_VALUES + sel[YAW_R]])
-        v = rx_f[sel[SPD], wire.RX_VALUES + sel[SPD_V]]
+        h = _held(lat_f, ring_i, per, Q_ACT, t)
+        i = ring_f[Q_ACT, h, wire.RX_VALUES + sel[ACT_I]]
+        d = math.radians(ring_f[Q_ACT, h, wire.RX_VALUES + sel[ACT_D]])
+        r = math.radians(ring_f[Q_YAW, _held(lat_f, ring_i, per, Q_YAW, t), wire.RX_VALUES + sel[YAW_R]])
+        v = ring_f[Q_SPD, _held(lat_f, ring_i, per, Q_SPD, t), wire.RX_VALUES + sel[SPD_V]]
     hw = math.nan
-    if wire.rx_fresh(msg_f, rx_i, rx_f, sel[DRV], t, math.inf) == wire.OK:
-        hw = math.radians(rx_f[sel[DRV], wire.RX_VALUES + sel[DRV_HW]])
+    if _held_status(msg_f, lat_f, ring_f, ring_i, per, sel[DRV], Q_DRV, t, math.inf) == wire.OK:
+        hw = math.radians(ring_f[Q_DRV, _held(lat_f, ring_i, per, Q_DRV, t), wire.RX_VALUES + sel[DRV_HW]])
     y1, y2, dg, status = _kernel(c, s, i, r, d, v, hw)
     rho1 = math.degrees(y1)
     rho2 = math.degrees(y2)
@@ -228,25 +354,43 @@ def _step(
 
 
 @kernel
-def _steps_before(t, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
-                  o_f, o_i, o_d, n, ev_f, ev_i, e):  # fmt: skip
-    """The grid's steps before time t into output rows n.., events e..; returns (rows, events,
+def _run_steps(t, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i, per, ef, ei, inv, sel,
+               stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e):  # fmt: skip
+    """The steps whose frames are in, and those whose time is before t by more than the
+    late-frame allowance, into output rows n.., events e..; returns (rows, events,
     complete), not complete when the outputs filled first."""
-    while _next_t(ef, ei) < t:
+    while _ready(ef, ei, lat_f, lat_i, per) or _next_t(ef, ei) + ef[LATE] < t:
         if n == o_f.shape[0] or e > ev_f.shape[0] - 3:  # room for one step's events
             return n, e, False
-        e = _step(c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel, stale, scratch,
-                  o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+        e = _step(c, s, msg_i, msg_f, sig_i, sig_f, lat_f, ring_f, ring_i, per, ef, ei, inv, sel, stale,
+                  scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
         n += 1
     return n, e, True
 
 
 @kernel
+def _input_of(sel, m):
+    """Sampled input q of message m, -1 for none."""
+    for q in range(N_Q):
+        if sel[(ACT, YAW, SPD, DRV)[q]] == m:
+            return q
+    return -1
+
+
+@kernel
+def _anchor(ef, ei, lat_f, lat_i, ring_i, ts):
+    ef[T0] = ts
+    ei[K] = 0
+    _reset_lattices(lat_f, lat_i, ring_i, ts)
+
+
+@kernel
 def _feed(
-    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, ef, ei, inv, sel, stale, scratch,
+    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, lat_f, lat_i, ring_f, ring_i, per,
+    ef, ei, inv, sel, stale, scratch,
     ts_in, ids, flags, dlen, data, start, stop, t_until, o_f, o_i, o_d, ev_f, ev_i,
 ):  # fmt: skip
-    """Frames start..stop-1 through the engine, then (t_until finite) the steps before
+    """Frames start..stop-1 through the engine, then (t_until finite) the steps due by
     t_until. Returns (next frame, rows written, events written, done); stops early (not
     done), to be called again from the frame it returns, when the outputs are full."""
     ev_cap = ev_f.shape[0] - 3  # room for one frame's events
@@ -271,17 +415,14 @@ def _feed(
                 ei[BAD_TS] += 1
                 j += 1
                 continue
-            ei[PHASE] = 1
+            ei[REANCHOR] = 0
             if ei[ANCHORED] == 0:
                 ei[ANCHORED] = 1
-                ef[T0] = ts
-                ei[K] = 0
-                ei[PHASE] = 2
+                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
             elif ts < ef[LAST_TS]:
                 # Out of order: take the frame into the current step, do not step backwards.
                 ei[BACKWARDS] += 1
                 ts = ef[LAST_TS]
-                ei[PHASE] = 2
             elif ts - _next_t(ef, ei) > ef[MAX_GAP]:
                 ei[JUMPS] += 1
                 ev_f[e, 0] = ts
@@ -290,33 +431,50 @@ def _feed(
                 ev_i[e, 0] = ei[STEPS]
                 ev_i[e, 1] = EV_TIMEBASE
                 e += 1
-                ef[T0] = ts
-                ei[K] = 0
-                ei[PHASE] = 2
+                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
             else:
                 # Inputs silent past every timeout (all NO_NEW_DATA): step through the
-                # silence, then put the grid half a step after this frame again, as at
-                # the start, so that a restarted sender's frames are not on step boundaries.
+                # silence, then anchor the lattices at this frame again, as at the start.
                 ei[REANCHOR] = ts - ef[LAST_TS] > ef[RESYNC]
             ef[PEND_TS] = ts
+            ei[PHASE] = 1
+        ts = ef[PEND_TS]
         if ei[PHASE] == 1:
-            ts = ef[PEND_TS]
-            n, e, complete = _steps_before(ts, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv, sel,
-                                           stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+            # Steps past waiting for late frames (after a silence: every step before this frame)
+            t_due = ts + ef[LATE] if ei[REANCHOR] else ts
+            n, e, complete = _run_steps(t_due, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
+                                        per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
+                                        e)  # fmt: skip
             if not complete:
                 return j, n, e, False
             if ei[REANCHOR]:
-                ef[T0] = ts
-                ei[K] = 0
+                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
                 ei[REANCHOR] = 0
-        ts = ef[PEND_TS]
-        ef[LAST_TS] = ts
-        wire.rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j])
+            ef[LAST_TS] = ts
+            m = wire.rx_wanted(id_map, rx_i, ids[j], flags[j])
+            prev_counter = rx_i[m, wire.RX_COUNTER]
+            m, status = wire.rx_check(
+                msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j]
+            )
+            q = _input_of(sel, m)
+            if q >= 0:
+                _place(lat_f, lat_i, ring_f, ring_i, per, ef[LATE], rx_i, rx_f, q, m, status, prev_counter,
+                       data[j, 1] & 0x0F, ts)  # fmt: skip
+                if q == Q_ACT:
+                    ef[T0] = lat_f[Q_ACT, L_T0]
+            ei[PHASE] = 2
+        # The steps this frame completes
+        n, e, complete = _run_steps(ts, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
+                                    per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
+                                    e)  # fmt: skip
+        if not complete:
+            return j, n, e, False
         ei[PHASE] = 0
         j += 1
     if ei[ANCHORED] and math.isfinite(t_until):
-        n, e, complete = _steps_before(t_until, c, s, msg_i, msg_f, sig_i, sig_f, rx_i, rx_f, ef, ei, inv,
-                                       sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+        n, e, complete = _run_steps(t_until, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
+                                    per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
+                                    e)  # fmt: skip
         return j, n, e, complete
     return j, n, e, True
 
@@ -336,6 +494,11 @@ class MonitorEngine:
         self.ef[T_S] = cal.T_s_s
         self.ef[MAX_GAP] = MAX_GAP_S
         self.ef[RESYNC] = max(contract.timeout_s(n) for n in SENSOR_INPUTS)
+        if not math.isclose(contract.cycle_s(Q_NAMES[Q_ACT]), cal.T_s_s):
+            raise ValueError(
+                f"the steps follow {Q_NAMES[Q_ACT]}'s frames: its cycle must be T_s = {cal.T_s_s * 1e3:g} ms"
+            )
+        self.ef[LATE] = LATE_CYCLES * cal.T_s_s
         self.ef[LAST_TS] = -math.inf
         self.ei = np.zeros(N_EI, dtype=np.int64)
         self.ei[PREV_STATUS] = -1
@@ -359,7 +522,12 @@ class MonitorEngine:
             ],
             dtype=np.int64,
         )
-        self.stale = np.array([STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS])
+        self.stale = np.array([*(STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS), math.inf])
+        self.per = np.array([contract.cycle_s(n) for n in Q_NAMES])
+        self.lat_f = np.zeros((N_Q, 2))
+        self.lat_i = np.zeros((N_Q, 2), dtype=np.int64)
+        self.ring_f = np.zeros((N_Q, RING, self.rx.rx_f.shape[1]))
+        self.ring_i = np.zeros((N_Q, RING, 2), dtype=np.int64)
         self.scratch = np.zeros(max(lay.max_signals, 1))
         self.out = Outputs.empty(capacity)
         self._one = Frames.empty(1)
@@ -367,7 +535,8 @@ class MonitorEngine:
         # The arrays are updated in place, so the argument lists are built once.
         self._state_args = (
             cal.buffer, self.state.s, lay.msg_i, lay.msg_f, lay.sig_i, lay.sig_f, lay.id_map, self.rx.rx_i,
-            self.rx.rx_f, self.rx.other, self.ef, self.ei, self.inv, self.sel, self.stale, self.scratch,
+            self.rx.rx_f, self.rx.other, self.lat_f, self.lat_i, self.ring_f, self.ring_i, self.per,
+            self.ef, self.ei, self.inv, self.sel, self.stale, self.scratch,
         )  # fmt: skip
         o = self.out
         self._out_args = (o.f, o.i, o.d, o.ev_f, o.ev_i)
@@ -490,7 +659,8 @@ class MonitorEngine:
         return self._frames(self._one, 1, math.nan)
 
     def advance_to(self, t: float) -> list[StatusFrame]:
-        """Run every step whose time is before t (the live monitor calls this when the bus is silent)."""
+        """Run every step due by t: its frames in, or its time before t by more than the
+        late-frame allowance (the live monitor calls this when the bus is silent)."""
         return self._frames(self._one, 0, t)
 
     def feed_block(self, fr: Frames, stop: int, t_until: float = math.nan) -> Iterator[int]:

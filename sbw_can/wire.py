@@ -340,9 +340,15 @@ def rx_fresh(msg_f, rx_i, rx_f, m, t, max_age_s):
     NO_NEW_DATA when it never came or timed out; else the status of the failing frame
     since the last good one (a repeat does not invalidate); STALE when good and within
     the timeout but older than max_age_s."""
-    last = rx_f[m, RX_TS]
-    if not last == last or t - last > msg_f[m, 1]:
+    return fresh(rx_f[m, RX_TS], rx_i[m, RX_BAD], msg_f[m, 1], t, max_age_s)
+
+
+@kernel
+def fresh(last_ts, bad, timeout_s, t, max_age_s):
+    """`rx_fresh` on a receiver state held apart: time of the last good frame (NaN:
+    none), the failing status since it (-1: none) and the message's timeout."""
+    if not last_ts == last_ts or t - last_ts > timeout_s:
         return NO_NEW_DATA
-    if rx_i[m, RX_BAD] >= 0:
-        return rx_i[m, RX_BAD]
-    return STALE if t - last > max_age_s else OK
+    if bad >= 0:
+        return bad
+    return STALE if t - last_ts > max_age_s else OK

@@ -3,6 +3,8 @@
 import gzip
 import itertools
 import json
+import math
+import random
 import subprocess
 import sys
 import threading
@@ -248,3 +250,68 @@ def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_
     during = [t for t in steps if 1.0 + 0.2 < t < back]
     assert len(during) == pytest.approx((gap - 0.2) / cal.T_s_s, abs=2)
     assert eng.stats.invalid_steps["SBW_Actuator.NO_NEW_DATA"] > 0
+
+
+def _restamp(path, out, stamp):
+    """Copy a candump log with each instant's frames moved to stamp(t, k) (k: the instant's
+    index), keeping their order; returns the new file."""
+    lines = path.read_text().splitlines(keepends=True)
+    t_of = [float(line[1 : line.index(")")]) for line in lines]
+    k, prev_t, prev_new, moved = -1, None, -math.inf, []
+    for t, line in zip(t_of, lines, strict=True):
+        if t != prev_t:
+            k, prev_t = k + 1, t
+        new = max(stamp(t, k), prev_new + 1e-6)  # a queue: a late frame delays the next ones
+        prev_new = new
+        moved.append(f"({new:.6f}){line[line.index(')') + 1 :]}")
+    out.write_text("".join(moved))
+    return out
+
+
+def _payloads(path):
+    return [line.split("#")[1] for line in path.read_text().splitlines()]
+
+
+@pytest.mark.parametrize("fault", ["none", "yaw-rate-bias", "steer-angle-bias"])
+def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
+    """A loaded sender: 5 % of the emulator's instants go out 2.5 to 15 ms late (the frames
+    after them queue behind), all others up to 0.5 ms late. Within the 20 ms allowance
+    every frame is still read in the step of its slot, so the status frames are the clean
+    log's, byte for byte: no false diagnosis, the same detection step. (Sampling by
+    arrival read 1 % of instants late by 2.5-7.5 ms as a yaw-rate fault in 4 of 5 logs.)"""
+    sc = Scenario(fault=fault, onset_s=3.0, duration_s=6.0, seed=21)
+    clean = tmp_path / "clean.log"
+    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    rng = random.Random(5)
+    late = {k: rng.uniform(2.5e-3, 15e-3) for k in range(int(6.0 / cal.T_s_s)) if rng.random() < 0.05}
+    jitter = [rng.uniform(0.0, 0.5e-3) for _ in range(int(6.0 / cal.T_s_s) + 1)]
+    loaded = _restamp(clean, tmp_path / "late.log", lambda t, k: t + late.get(k, jitter[k]))
+    e0, _, _ = replay(clean, cal, contract, tmp_path / "d0.log")
+    e1, _, _ = replay(loaded, cal, contract, tmp_path / "d1.log")
+    assert len(late) > 50
+    assert e1.stats.steps == e0.stats.steps == 6.0 / cal.T_s_s
+    assert _payloads(tmp_path / "d1.log") == _payloads(tmp_path / "d0.log")
+    want = "NONE" if fault == "none" else fault.removesuffix("-bias").replace("-", "_").upper() + "_SENSOR"
+    assert e1.state.diagnosis.name == want
+    if fault != "none":
+        assert e1.first_diagnosis.step == e0.first_diagnosis.step
+
+
+@pytest.mark.parametrize("ppm", [-500.0, 500.0])
+def test_sender_clock_drift_is_followed(cal, contract, tmp_path, ppm):
+    """The sender's clock runs 500 ppm off ours (five times a crystal's tolerance): over a
+    12 s log its frames drift 6 ms, more than a step, against the first one's grid. The
+    lattices follow: the steps keep the sender's period and the status frames are those
+    of the undrifted log, diagnosis included."""
+    path = tmp_path / "a.log"
+    sc = Scenario(fault="steer-angle-bias", onset_s=10.0, duration_s=12.0, seed=4)
+    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, path)
+    drifted = _restamp(path, tmp_path / "drift.log", lambda t, k: 50.0 + t * (1.0 + ppm * 1e-6))
+    e0, _, _ = replay(path, cal, contract, tmp_path / "d0.log")
+    e1, _, _ = replay(drifted, cal, contract, tmp_path / "d1.log")
+    assert _payloads(tmp_path / "d1.log") == _payloads(tmp_path / "d0.log")
+    assert e1.first_diagnosis.step == e0.first_diagnosis.step
+    assert e1.state.diagnosis.name == "STEER_ANGLE_SENSOR"
+    steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d1.log").read_text().splitlines()]
+    period = (steps[-1] - steps[0]) / (len(steps) - 1)
+    assert period == pytest.approx(cal.T_s_s * (1.0 + ppm * 1e-6), rel=2e-5)  # on the sender's clock
