@@ -52,10 +52,11 @@ SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
 # gap as a fault (seen 22 ms after a stream stopped, on a virtual bus).
 STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
-# A step waits for a late frame as long as the frame would still be fresh: up to the
-# STALE limit of the actuator (20 ms). In a loaded CI guest frames come up to 7.5 ms
-# late (13 ms under a cangen flood); on a vehicle bus below 1 ms.
-LATE_CYCLES = STALE_CYCLES
+# A step waits up to two steps (10 ms) for a late frame. In the loaded CI guest frames
+# came up to 7.5 ms late (p99.9 3.3 ms); on a vehicle bus they are late by well under
+# 1 ms. Waiting longer would hold back every status frame by the wait while an input
+# is missing, and the supervisor declares a monitor silent after 50 ms.
+LATE_CYCLES = 2.0
 # A lattice follows its message's earliest arrivals down at once and up by at most this
 # fraction of a cycle per frame: a sender clock up to 1000 ppm slower than ours (crystals
 # are within 100 ppm), while a late frame barely moves it.
@@ -66,12 +67,15 @@ RING = 8  # receiver states held per message, by slot (more than the STALE limit
 Q_ACT, Q_YAW, Q_SPD, Q_DRV, N_Q = range(5)
 Q_NAMES = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
 NO_SLOT = -(1 << 40)
-# lat_f columns: lattice origin t0, arrival of the latest frame; lat_i: highest slot
-# taken, slot of the latest frame with a counter
-L_T0, L_LAST = 0, 1
-L_SLOT, L_CSLOT = 0, 1
-# ring_i columns (ring_f rows are rx_f rows): slot, failing status (RX_BAD)
+# lat_f columns: lattice origin t0, arrival of the latest frame, cycle and its inverse;
+# lat_i: highest slot taken, slot of the latest frame with a counter, the rx_f columns
+# of the (up to two) signals the core reads
+L_T0, L_LAST, L_P, L_INV_P = range(4)
+L_SLOT, L_CSLOT, L_COL0, L_COL1 = range(4)
+# ring_i columns: slot, failing status (RX_BAD); ring_f: time of the last good frame
+# (RX_TS), the two signals' values
 R_SLOT, R_BAD = 0, 1
+R_TS, R_V0, R_V1 = 0, 1, 2
 
 # ef: float64 engine state; T0 is the actuator lattice's origin
 T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(8)
@@ -180,7 +184,7 @@ def _reset_lattices(lat_f, lat_i, ring_i, ts):
 
 
 @kernel
-def _place(lat_f, lat_i, ring_f, ring_i, per, late, rx_i, rx_f, q, m, status, prev_counter, counter, ts):
+def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_counter, counter, ts):
     """Put the receiver state after a frame of input q (message m) in the frame's slot.
 
     The slot is the one after the last counted frame's by the E2E counter (a repeat: the
@@ -189,10 +193,10 @@ def _place(lat_f, lat_i, ring_f, ring_i, per, late, rx_i, rx_f, q, m, status, pr
     cycle), and never before a slot already taken: frames of one identifier keep their
     order on CAN. An OK frame moves the lattice to its arrival when early, and up by
     LEAK of a cycle at most when late."""
-    P = per[q]
-    x = (ts - lat_f[q, L_T0]) / P
+    P = lat_f[q, L_P]
+    x = (ts - lat_f[q, L_T0]) * lat_f[q, L_INV_P]
     hi = math.floor(x + 0.5)
-    lo = math.ceil(x - late / P - 0.5)
+    lo = math.ceil(x - late * lat_f[q, L_INV_P] - 0.5)
     counted = lat_i[q, L_CSLOT] != NO_SLOT and prev_counter >= 0
     M = wire.COUNTER_MODULO
     if status == wire.REPEATED and counted:
@@ -208,9 +212,7 @@ def _place(lat_f, lat_i, ring_f, ring_i, per, late, rx_i, rx_f, q, m, status, pr
     else:
         n = min(max(lat_i[q, L_SLOT] + 1, lo), hi) if lat_i[q, L_SLOT] != NO_SLOT else hi
     n = max(n, lat_i[q, L_SLOT])
-    if status == wire.OK or status == wire.REPEATED or (
-        status == wire.WRONG_SEQUENCE and counter < wire.COUNTER_MODULO
-    ):
+    if status == wire.OK or status == wire.REPEATED or (status == wire.WRONG_SEQUENCE and counter < M):
         lat_i[q, L_CSLOT] = n
     lat_i[q, L_SLOT] = n
     lat_f[q, L_LAST] = ts
@@ -220,15 +222,20 @@ def _place(lat_f, lat_i, ring_f, ring_i, per, late, rx_i, rx_f, q, m, status, pr
     h = n % RING
     ring_i[q, h, R_SLOT] = n
     ring_i[q, h, R_BAD] = rx_i[m, wire.RX_BAD]
-    for c in range(rx_f.shape[1]):
-        ring_f[q, h, c] = rx_f[m, c]
+    # Only what a step reads: copying the whole rx_f row cost 70 ns a frame (measured)
+    ring_f[q, h, R_TS] = rx_f[m, wire.RX_TS]
+    ring_f[q, h, R_V0] = rx_f[m, lat_i[q, L_COL0]]
+    ring_f[q, h, R_V1] = rx_f[m, lat_i[q, L_COL1]]
 
 
 @kernel
-def _held(lat_f, ring_i, per, q, t):
+def _held(lat_f, ring_i, q, t):
     """Ring row of input q's receiver state for a step at time t (its latest slot at or
     before t), -1 when none is held."""
-    need = math.floor((t - lat_f[q, L_T0]) / per[q])
+    need = math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P])
+    h = need % RING
+    if ring_i[q, h, R_SLOT] == need:
+        return h  # the slot's own frame, the usual case
     best = -1
     best_slot = NO_SLOT
     for h in range(RING):
@@ -240,23 +247,32 @@ def _held(lat_f, ring_i, per, q, t):
 
 
 @kernel
-def _held_status(msg_f, lat_f, ring_f, ring_i, per, m, q, t, max_age_s):
-    """`wire.rx_fresh` of input q (message m) on the receiver state a step at t uses."""
-    h = _held(lat_f, ring_i, per, q, t)
+def _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s):
+    """`wire.rx_fresh` of input q (message m) on its held receiver state h at time t."""
     if h < 0:
         return wire.NO_NEW_DATA
-    return wire.fresh(ring_f[q, h, wire.RX_TS], ring_i[q, h, R_BAD], msg_f[m, 1], t, max_age_s)
+    return wire.fresh(ring_f[q, h, R_TS], ring_i[q, h, R_BAD], msg_f[m, 1], t, max_age_s)
 
 
 @kernel
-def _ready(ef, ei, lat_f, lat_i, per):
+def _cause(msg_f, ring_f, ring_i, inv, m, q, h, t, max_age_s):
+    """Sensor input q's part of the cause of an invalid step (0: its value is good)."""
+    st = _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s)
+    if st == wire.OK:
+        return 0
+    inv[m, st] += 1
+    return (st + 1) << (4 * q)
+
+
+@kernel
+def _ready(ef, ei, lat_f, lat_i):
     """The next step's frames are all in: every input has reached the slot the step
     uses, but for inputs silent past their STALE limit (not waited for; the actuator,
     whose slots are the steps, always is)."""
     t = _next_t(ef, ei)
     for q in range(N_Q):
-        if lat_i[q, L_SLOT] < math.floor((t - lat_f[q, L_T0]) / per[q]):
-            if q == Q_ACT or lat_f[q, L_LAST] >= t - STALE_CYCLES * per[q]:
+        if lat_i[q, L_SLOT] < math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P]):
+            if q == Q_ACT or lat_f[q, L_LAST] >= t - STALE_CYCLES * lat_f[q, L_P]:
                 return False
     return True
 
@@ -272,7 +288,6 @@ def _step(
     lat_f,
     ring_f,
     ring_i,
-    per,
     ef,
     ei,
     inv,
@@ -289,24 +304,25 @@ def _step(
 ):
     """Step k of the grid into output row n and events from e; returns the new event count."""
     t = _next_t(ef, ei)
-    cause = 0
-    for q in range(Q_DRV):
-        m = sel[(ACT, YAW, SPD)[q]]
-        st = _held_status(msg_f, lat_f, ring_f, ring_i, per, m, q, t, stale[q])
-        if st != wire.OK:
-            inv[m, st] += 1
-            cause |= (st + 1) << (4 * q)
+    ha = _held(lat_f, ring_i, Q_ACT, t)
+    hy = _held(lat_f, ring_i, Q_YAW, t)
+    hs = _held(lat_f, ring_i, Q_SPD, t)
+    hd = _held(lat_f, ring_i, Q_DRV, t)
+    cause = (
+        _cause(msg_f, ring_f, ring_i, inv, sel[ACT], Q_ACT, ha, t, stale[Q_ACT])
+        | _cause(msg_f, ring_f, ring_i, inv, sel[YAW], Q_YAW, hy, t, stale[Q_YAW])
+        | _cause(msg_f, ring_f, ring_i, inv, sel[SPD], Q_SPD, hs, t, stale[Q_SPD])
+    )
     if cause:
         i = r = d = v = math.nan
     else:
-        h = _held(lat_f, ring_i, per, Q_ACT, t)
-        i = ring_f[Q_ACT, h, wire.RX_VALUES + sel[ACT_I]]
-        d = math.radians(ring_f[Q_ACT, h, wire.RX_VALUES + sel[ACT_D]])
-        r = math.radians(ring_f[Q_YAW, _held(lat_f, ring_i, per, Q_YAW, t), wire.RX_VALUES + sel[YAW_R]])
-        v = ring_f[Q_SPD, _held(lat_f, ring_i, per, Q_SPD, t), wire.RX_VALUES + sel[SPD_V]]
+        i = ring_f[Q_ACT, ha, R_V0]
+        d = math.radians(ring_f[Q_ACT, ha, R_V1])
+        r = math.radians(ring_f[Q_YAW, hy, R_V0])
+        v = ring_f[Q_SPD, hs, R_V0]
     hw = math.nan
-    if _held_status(msg_f, lat_f, ring_f, ring_i, per, sel[DRV], Q_DRV, t, math.inf) == wire.OK:
-        hw = math.radians(ring_f[Q_DRV, _held(lat_f, ring_i, per, Q_DRV, t), wire.RX_VALUES + sel[DRV_HW]])
+    if _held_status(msg_f, ring_f, ring_i, sel[DRV], Q_DRV, hd, t, math.inf) == wire.OK:
+        hw = math.radians(ring_f[Q_DRV, hd, R_V0])
     y1, y2, dg, status = _kernel(c, s, i, r, d, v, hw)
     rho1 = math.degrees(y1)
     rho2 = math.degrees(y2)
@@ -354,27 +370,18 @@ def _step(
 
 
 @kernel
-def _run_steps(t, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i, per, ef, ei, inv, sel,
+def _run_steps(t, ready, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i, ef, ei, inv, sel,
                stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e):  # fmt: skip
-    """The steps whose frames are in, and those whose time is before t by more than the
-    late-frame allowance, into output rows n.., events e..; returns (rows, events,
+    """The steps whose time is before t by more than the late-frame allowance and (ready)
+    those whose frames are in, into output rows n.., events e..; returns (rows, events,
     complete), not complete when the outputs filled first."""
-    while _ready(ef, ei, lat_f, lat_i, per) or _next_t(ef, ei) + ef[LATE] < t:
+    while _next_t(ef, ei) + ef[LATE] < t or (ready and _ready(ef, ei, lat_f, lat_i)):
         if n == o_f.shape[0] or e > ev_f.shape[0] - 3:  # room for one step's events
             return n, e, False
-        e = _step(c, s, msg_i, msg_f, sig_i, sig_f, lat_f, ring_f, ring_i, per, ef, ei, inv, sel, stale,
+        e = _step(c, s, msg_i, msg_f, sig_i, sig_f, lat_f, ring_f, ring_i, ef, ei, inv, sel, stale,
                   scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
         n += 1
     return n, e, True
-
-
-@kernel
-def _input_of(sel, m):
-    """Sampled input q of message m, -1 for none."""
-    for q in range(N_Q):
-        if sel[(ACT, YAW, SPD, DRV)[q]] == m:
-            return q
-    return -1
 
 
 @kernel
@@ -386,7 +393,7 @@ def _anchor(ef, ei, lat_f, lat_i, ring_i, ts):
 
 @kernel
 def _feed(
-    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, lat_f, lat_i, ring_f, ring_i, per,
+    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, lat_f, lat_i, ring_f, ring_i, q_of,
     ef, ei, inv, sel, stale, scratch,
     ts_in, ids, flags, dlen, data, start, stop, t_until, o_f, o_i, o_d, ev_f, ev_i,
 ):  # fmt: skip
@@ -442,11 +449,12 @@ def _feed(
         if ei[PHASE] == 1:
             # Steps past waiting for late frames (after a silence: every step before this frame)
             t_due = ts + ef[LATE] if ei[REANCHOR] else ts
-            n, e, complete = _run_steps(t_due, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
-                                        per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
-                                        e)  # fmt: skip
-            if not complete:
-                return j, n, e, False
+            if _next_t(ef, ei) + ef[LATE] < t_due:  # (the test first: a call with all these arrays costs)
+                n, e, complete = _run_steps(t_due, False, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i,
+                    ring_f, ring_i, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
+                    e)  # fmt: skip
+                if not complete:
+                    return j, n, e, False
             if ei[REANCHOR]:
                 _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
                 ei[REANCHOR] = 0
@@ -456,25 +464,24 @@ def _feed(
             m, status = wire.rx_check(
                 msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j]
             )
-            q = _input_of(sel, m)
+            q = q_of[m]
             if q >= 0:
-                _place(lat_f, lat_i, ring_f, ring_i, per, ef[LATE], rx_i, rx_f, q, m, status, prev_counter,
+                _place(lat_f, lat_i, ring_f, ring_i, ef[LATE], rx_i, rx_f, q, m, status, prev_counter,
                        data[j, 1] & 0x0F, ts)  # fmt: skip
                 if q == Q_ACT:
                     ef[T0] = lat_f[Q_ACT, L_T0]
             ei[PHASE] = 2
         # The steps this frame completes
-        n, e, complete = _run_steps(ts, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
-                                    per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
-                                    e)  # fmt: skip
-        if not complete:
-            return j, n, e, False
+        if _ready(ef, ei, lat_f, lat_i):
+            n, e, complete = _run_steps(ts, True, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f,
+                ring_i, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
+            if not complete:
+                return j, n, e, False
         ei[PHASE] = 0
         j += 1
     if ei[ANCHORED] and math.isfinite(t_until):
-        n, e, complete = _run_steps(t_until, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f, ring_i,
-                                    per, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
-                                    e)  # fmt: skip
+        n, e, complete = _run_steps(t_until, True, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f,
+            ring_i, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
         return j, n, e, complete
     return j, n, e, True
 
@@ -523,10 +530,16 @@ class MonitorEngine:
             dtype=np.int64,
         )
         self.stale = np.array([*(STALE_CYCLES * contract.cycle_s(n) for n in SENSOR_INPUTS), math.inf])
-        self.per = np.array([contract.cycle_s(n) for n in Q_NAMES])
-        self.lat_f = np.zeros((N_Q, 2))
-        self.lat_i = np.zeros((N_Q, 2), dtype=np.int64)
-        self.ring_f = np.zeros((N_Q, RING, self.rx.rx_f.shape[1]))
+        self.q_of = np.full(len(lay.names), -1, dtype=np.int64)
+        for q, name in enumerate(Q_NAMES):
+            self.q_of[lay.index(name)] = q
+        self.lat_i = np.zeros((N_Q, 4), dtype=np.int64)
+        reads = ((ACT_I, ACT_D), (YAW_R, YAW_R), (SPD_V, SPD_V), (DRV_HW, DRV_HW))
+        self.lat_i[:, L_COL0 : L_COL1 + 1] = wire.RX_VALUES + self.sel[np.array(reads)]
+        self.lat_f = np.zeros((N_Q, 4))
+        self.lat_f[:, L_P] = [contract.cycle_s(n) for n in Q_NAMES]
+        self.lat_f[:, L_INV_P] = 1.0 / self.lat_f[:, L_P]
+        self.ring_f = np.zeros((N_Q, RING, 3))
         self.ring_i = np.zeros((N_Q, RING, 2), dtype=np.int64)
         self.scratch = np.zeros(max(lay.max_signals, 1))
         self.out = Outputs.empty(capacity)
@@ -535,7 +548,7 @@ class MonitorEngine:
         # The arrays are updated in place, so the argument lists are built once.
         self._state_args = (
             cal.buffer, self.state.s, lay.msg_i, lay.msg_f, lay.sig_i, lay.sig_f, lay.id_map, self.rx.rx_i,
-            self.rx.rx_f, self.rx.other, self.lat_f, self.lat_i, self.ring_f, self.ring_i, self.per,
+            self.rx.rx_f, self.rx.other, self.lat_f, self.lat_i, self.ring_f, self.ring_i, self.q_of,
             self.ef, self.ei, self.inv, self.sel, self.stale, self.scratch,
         )  # fmt: skip
         o = self.out
