@@ -13,10 +13,11 @@ arrival time allows. Steps follow the actuator's lattice: step k sits half a ste
 the actuator's slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every message the
 receiver state after the frame of the latest slot at or before t_k. It runs as soon as
 those frames are in, or once a frame (live: the clock) is past t_k by the late-frame
-allowance: a frame late by a few ms is then still read in its own step. Sampling by
-arrival instead reads a late frame one step late, and a one-cycle-old yaw rate against
-a current steer angle is a residual spike that draws a false diagnosis (seen in a
-loaded CI guest; tests/test_replay.py::test_late_frames_...).
+allowance (10 ms): a frame late by up to that is still read in its own step. Sampled by
+arrival, a frame late by more than the half step was read a step late, and the
+residuals took that for a fault: false yaw-rate diagnoses in the CI guest, and in 4 of
+5 logs with 1 % of instants 2.5-7.5 ms late (tests/test_replay.py::
+test_late_frames_are_read_in_their_own_step holds the status frames to the clean log's).
 
 Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
 at 10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
