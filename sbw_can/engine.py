@@ -190,10 +190,11 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
 
     The slot is the one after the last counted frame's by the E2E counter (a repeat: the
     same; a frame without a trusted counter: the one after the last), within what the
-    arrival allows (not sent after it came, not later than the allowance plus half a
-    cycle), and never before a slot already taken: frames of one identifier keep their
-    order on CAN. An OK frame moves the lattice to its arrival when early, and up by
-    LEAK of a cycle at most when late."""
+    arrival allows (not later than the allowance plus half a cycle; not sent after it
+    came, but for an OK frame, which takes its slot however early), and never before a
+    slot already taken: frames of one identifier keep their order on CAN. An OK frame
+    moves the lattice to its arrival when early, and up by LEAK of a cycle at most when
+    late."""
     P = lat_f[q, L_P]
     x = (ts - lat_f[q, L_T0]) * lat_f[q, L_INV_P]
     hi = math.floor(x + 0.5)
@@ -208,8 +209,11 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
         n = lat_i[q, L_CSLOT] + (counter - prev_counter) % M
         if n < lo:
             n += M * ((lo - n + M - 1) // M)
-        if n > hi:
-            n = hi  # the counter does not fit the arrival: the arrival wins
+        # A frame in sequence takes its slot however early it comes (a sender catching up
+        # on a backlog sends its frames back to back), and the lattice follows it down;
+        # out of sequence, the arrival bounds it.
+        if n > hi and status != wire.OK:
+            n = hi
     else:
         n = min(max(lat_i[q, L_SLOT] + 1, lo), hi) if lat_i[q, L_SLOT] != NO_SLOT else hi
     n = max(n, lat_i[q, L_SLOT])
@@ -217,12 +221,19 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
         lat_i[q, L_CSLOT] = n
     lat_i[q, L_SLOT] = n
     lat_f[q, L_LAST] = ts
+    bad = rx_i[m, wire.RX_BAD]
     if status == wire.OK:
         lag = ts - (lat_f[q, L_T0] + n * P)
         lat_f[q, L_T0] += lag if lag < 0.0 else min(lag, LEAK * P)
+        if lag < -0.5 * P:
+            # Over half a cycle before its slot: a sender catching up on a backlog, whose
+            # messages' lattices move down one after the other, so that for a while a step
+            # cannot tell which frames belong together. Its steps are flagged (STALE: the
+            # values are not of their time), not diagnosed.
+            bad = wire.STALE
     h = n % RING
     ring_i[q, h, R_SLOT] = n
-    ring_i[q, h, R_BAD] = rx_i[m, wire.RX_BAD]
+    ring_i[q, h, R_BAD] = bad
     # Only what a step reads: copying the whole rx_f row cost 70 ns a frame (measured)
     ring_f[q, h, R_TS] = rx_f[m, wire.RX_TS]
     ring_f[q, h, R_V0] = rx_f[m, lat_i[q, L_COL0]]

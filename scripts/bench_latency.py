@@ -1,17 +1,16 @@
 """Latency of the monitor on SocketCAN: frame in -> DIAG_FaultStatus out, and its CPU share.
-
 Starts `sbw-can monitor -i socketcan -c vcan0` as a process, plays the emulator's frames
-onto vcan0 from this process for --seconds, records every frame with kernel timestamps,
-and reports, per status frame:
+onto vcan0 from this process for --seconds, records the bus with `candump -L` (kernel
+timestamps; a Python recorder loses frames in the emulated guest), and reports, per
+status frame:
   processing latency: the status frame's timestamp minus that of the last input frame
                       before it (the frame that let the step run: receive, step, send);
-  data age:           minus the SBW_Actuator frame whose values the step used.
+  data age:           minus the SBW_Actuator frame whose values the step used (step k
+                      uses the k-th actuator frame: the steps follow its slots).
 CPU share: the monitor's user+system time over the wall time of the run (/proc).
-
 Inside ../shared/tools/vcan-vm the guest is emulated in software (~16x slower than the
 host), so these are not hardware figures; they are printed as such.
 Last line: {"p50_ms": ..., "p99_ms": ..., "p999_ms": ..., "cpu_share": ..., ...}
-
 Usage: python scripts/bench_latency.py [--seconds 20] [--channel vcan0]
 """
 
@@ -21,10 +20,11 @@ import argparse
 import bisect
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
-import threading
+import tempfile
 import time
 from pathlib import Path
 
@@ -66,56 +66,59 @@ def main() -> None:
     while sock.recv(64) != b"READY=1":
         pass
     tx = can.Bus(interface="socketcan", channel=args.channel)
-    rx = can.Bus(interface="socketcan", channel=args.channel)
-    seen: list[tuple[float, int]] = []
-    stop = threading.Event()
-
-    def record() -> None:
-        while not stop.is_set():
-            m = rx.recv(timeout=0.1)
-            if m is not None:
-                seen.append((m.timestamp, m.arbitration_id))
-
-    th = threading.Thread(target=record)
-    th.start()
-    cpu0, wall0 = cpu_seconds(mon.pid), time.monotonic()
-    send_live(tx, frames_from(meas, contract, T_s))
-    cpu1, wall1 = cpu_seconds(mon.pid), time.monotonic()
-    time.sleep(0.3)
-    stop.set()
-    th.join()
+    # Encoded before the clock starts: the first encode loads compiled code (seconds in
+    # the guest), and the drift-free sender would then dump that backlog back to back.
+    frames = list(frames_from(meas, contract, T_s))
+    # tmpfs: the guest's /tmp is 9p, where candump's writes fall behind the bus
+    tmp = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(tempfile.gettempdir())
+    rec = tmp / f"{name}.log"
+    with rec.open("w") as out:
+        dump = subprocess.Popen(["candump", "-L", args.channel], stdout=out, stderr=subprocess.DEVNULL)
+        time.sleep(0.5)  # candump up before the first frame
+        cpu0, wall0 = cpu_seconds(mon.pid), time.monotonic()
+        send_live(tx, frames)
+        cpu1, wall1 = cpu_seconds(mon.pid), time.monotonic()
+        time.sleep(0.3)
+        dump.send_signal(signal.SIGINT)
+        dump.wait(timeout=10)
     mon.terminate()
     mon.wait(timeout=10)
     tx.shutdown()
-    rx.shutdown()
-
+    seen = []
+    for line in rec.read_text().splitlines():
+        parts = line.split()
+        if len(parts) >= 3 and "#" in parts[2]:
+            seen.append((float(parts[0].strip("()")), int(parts[2].split("#")[0], 16)))
+    rec.unlink()
     inputs = sorted(t for t, i in seen if i in (0xA0, 0xB0, 0xC0, 0xD0))
     actuator = sorted(t for t, i in seen if i == 0xA0)
     diag = sorted(t for t, i in seen if i == 0x90)
     t_last_input = inputs[-1]
     proc, age = [], []
-    for t in diag:
-        if t > t_last_input:
+    for k, t in enumerate(diag):
+        if t > t_last_input or k >= len(actuator):
             break  # after the traffic the monitor steps on the silence timer: not frame-driven
-        k = bisect.bisect_left(inputs, t) - 1
-        a = bisect.bisect_left(actuator, t) - 2  # the step holds the actuator frame before its trigger
-        if k >= 0 and a >= 0:
-            proc.append(1000 * (t - inputs[k]))
-            age.append(1000 * (t - actuator[a]))
+        j = bisect.bisect_left(inputs, t) - 1
+        if j >= 0:
+            proc.append(1000 * (t - inputs[j]))
+            age.append(1000 * (t - actuator[k]))
     share = (cpu1 - cpu0) / (wall1 - wall0)
     vm = (
         "software-emulated VM: not hardware figures"
         if not Path("/dev/kvm").exists() or os.environ.get("VCANVM")
         else "this machine"
     )
-    print(f"{len(diag)} status frames, {len(inputs)} input frames over {wall1 - wall0:.1f} s ({vm})")
+    print(
+        f"{len(diag)} status frames, {len(inputs)} input frames ({len(actuator)} actuator) over"
+        f" {wall1 - wall0:.1f} s ({vm})"
+    )
     print(
         f"processing latency (last input frame -> status frame): p50 {percentile(proc, 0.5):.3f} ms, "
         f"p99 {percentile(proc, 0.99):.3f} ms, p99.9 {percentile(proc, 0.999):.3f} ms"
     )
     print(
         f"data age (actuator frame used -> status frame): p50 {percentile(age, 0.5):.3f} ms, "
-        f"p99 {percentile(age, 0.99):.3f} ms"
+        f"p99 {percentile(age, 0.99):.3f} ms, p99.9 {percentile(age, 0.999):.3f} ms"
     )
     print(f"monitor CPU share: {100 * share:.1f} % of one core")
     print(
@@ -125,8 +128,10 @@ def main() -> None:
                 "p99_ms": round(percentile(proc, 0.99), 3),
                 "p999_ms": round(percentile(proc, 0.999), 3),
                 "data_age_p50_ms": round(percentile(age, 0.5), 3),
+                "data_age_p99_ms": round(percentile(age, 0.99), 3),
                 "cpu_share": round(share, 4),
                 "status_frames": len(diag),
+                "actuator_frames": len(actuator),
                 "note": vm,
             }
         )

@@ -315,3 +315,29 @@ def test_sender_clock_drift_is_followed(cal, contract, tmp_path, ppm):
     steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d1.log").read_text().splitlines()]
     period = (steps[-1] - steps[0]) / (len(steps) - 1)
     assert period == pytest.approx(cal.T_s_s * (1.0 + ppm * 1e-6), rel=2e-5)  # on the sender's clock
+
+
+@pytest.mark.parametrize("fault", ["none", "steer-angle-bias"])
+def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contract, tmp_path, fault):
+    """The sender stalls for the first 2 s and then sends its backlog 4 times as fast (the
+    frames of one instant still together, counters running on): the frames come up to 2 s
+    before their slots. Those steps are INPUT_INVALID (STALE), none diagnoses; once the
+    sender is back on time the monitor re-initialises and diagnoses at the clean log's step.
+    (Taken as they came, the compressed data drew a false yaw-rate diagnosis.)"""
+    sc = Scenario(fault=fault, onset_s=5.0, duration_s=8.0, seed=8)
+    clean = tmp_path / "clean.log"
+    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    late = _restamp(clean, tmp_path / "backlog.log", lambda t, k: max(t, 2.0 + 0.25 * t))
+    e0, _, _ = replay(clean, cal, contract, None)
+    e1, _, _ = replay(late, cal, contract, None)
+    assert e1.stats.steps == e0.stats.steps == 8.0 / cal.T_s_s  # one step per actuator frame
+    caught_up = 2.0 / 0.75  # 2 + t/4 = t
+    flagged = [t for t in e1.transitions if t.what == "status" and t.new == "INPUT_INVALID"]
+    assert flagged and "STALE" in flagged[0].cause
+    back = [t for t in e1.transitions if t.what == "status" and t.new == "INIT" and t.step > 0]
+    assert back[-1].step == pytest.approx(caught_up / cal.T_s_s, abs=5)  # within 25 ms of it
+    if fault == "none":
+        assert e1.first_diagnosis is None
+    else:
+        assert e1.first_diagnosis.step == e0.first_diagnosis.step
+        assert e1.state.diagnosis == e0.state.diagnosis
