@@ -46,7 +46,11 @@ from sbw_can.codec import STATUSES, Receiver, frame_flags
 from sbw_can.contract import INPUTS, Contract
 from sbw_can.wire import Frames, kernel
 
-SENSOR_INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")
+# The sampled inputs, q: the steps follow the first's lattice; the core's values come
+# from the first three (the sensors), the driver's command only scales its thresholds.
+Q_ACT, Q_YAW, Q_SPD, Q_DRV, N_Q = range(5)
+Q_NAMES = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
+SENSOR_INPUTS = Q_NAMES[:Q_DRV]
 # A sensor value older than four of its cycles is not used, long before the receiver's
 # 10-cycle NO_NEW_DATA timeout: a frame late by up to three cycles (jitter) is tolerated,
 # but the core run on a value held through a gap drifts from the plant and reads the
@@ -64,9 +68,6 @@ LATE_CYCLES = 2.0
 LEAK = 1e-3
 RING = 8  # receiver states held per message, by slot (more than the STALE limit's 4)
 
-# The sampled inputs, q: the steps follow the first's lattice
-Q_ACT, Q_YAW, Q_SPD, Q_DRV, N_Q = range(5)
-Q_NAMES = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
 NO_SLOT = -(1 << 40)
 # lat_f columns: lattice origin t0, arrival of the latest frame, cycle and its inverse;
 # lat_i: highest slot taken, slot of the latest frame with a counter, the rx_f columns
