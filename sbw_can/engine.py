@@ -51,10 +51,11 @@ from sbw_can.wire import Frames, kernel
 Q_ACT, Q_YAW, Q_SPD, Q_DRV, N_Q = range(5)
 Q_NAMES = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
 SENSOR_INPUTS = Q_NAMES[:Q_DRV]
-# A sensor value older than four of its cycles is not used, long before the receiver's
-# 10-cycle NO_NEW_DATA timeout: a frame late by up to three cycles (jitter) is tolerated,
-# but the core run on a value held through a gap drifts from the plant and reads the
-# gap as a fault (seen 22 ms after a stream stopped, on a virtual bus).
+# A step uses a sensor's frame of its own slot or none (STALE): the core run on a value
+# held through a gap drifts from the plant and reads the gap as a fault (seen 22 ms
+# after a stream stopped, on a virtual bus; and after the CI guest stalled a sender).
+# A good frame older than four cycles is STALE too, long before the receiver's 10-cycle
+# NO_NEW_DATA, and a stream silent that long is not waited for.
 STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
 # A step waits up to two steps (10 ms) for a late frame. In the loaded CI guest frames
@@ -205,11 +206,17 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
     if status == wire.REPEATED and counted:
         n = min(max(lat_i[q, L_CSLOT], lo), hi)
     elif (status == wire.OK or status == wire.WRONG_SEQUENCE) and counter < M and counted:
-        # The counter gives the slot modulo 15; the arrival window (under 15 slots wide)
-        # picks the turn, so a gap longer than 15 cycles is not misread as a short one.
-        n = lat_i[q, L_CSLOT] + (counter - prev_counter) % M
-        if n < lo:
-            n += M * ((lo - n + M - 1) // M)
+        # The counter gives the slot modulo 15. The time since the message's last frame
+        # picks the turn: cycles elapsed beyond what the counter counts, within two of a
+        # multiple of 15, are frames the counter cannot see (a stream out for 15 cycles
+        # or more). Not the lattice: a stalled sender's frames come late by any amount,
+        # their counters in sequence.
+        delta = (counter - prev_counter) % M
+        n = lat_i[q, L_CSLOT] + delta
+        unseen = round((ts - lat_f[q, L_LAST]) * lat_f[q, L_INV_P]) - delta
+        turns = (unseen + 2) // M
+        if turns > 0 and unseen - turns * M <= 2:
+            n += turns * M
         # A frame in sequence takes its slot however early it comes (a sender catching up
         # on a backlog sends its frames back to back), and the lattice follows it down;
         # out of sequence, the arrival bounds it.
@@ -268,9 +275,14 @@ def _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s):
 
 
 @kernel
-def _cause(msg_f, ring_f, ring_i, inv, m, q, h, t, max_age_s):
+def _cause(msg_f, lat_f, ring_f, ring_i, inv, m, q, h, t, max_age_s):
     """Sensor input q's part of the cause of an invalid step (0: its value is good)."""
     st = _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s)
+    if st == wire.OK and ring_i[q, h, R_SLOT] < math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P]):
+        # The step's own frame is not in (later than the allowance, or lost): a held
+        # older value would be a sample out of its time, which the residuals read as a
+        # fault (seen after stalls of the sender), so the step has no value from it.
+        st = wire.STALE
     if st == wire.OK:
         return 0
     inv[m, st] += 1
@@ -322,9 +334,9 @@ def _step(
     hs = _held(lat_f, ring_i, Q_SPD, t)
     hd = _held(lat_f, ring_i, Q_DRV, t)
     cause = (
-        _cause(msg_f, ring_f, ring_i, inv, sel[ACT], Q_ACT, ha, t, stale[Q_ACT])
-        | _cause(msg_f, ring_f, ring_i, inv, sel[YAW], Q_YAW, hy, t, stale[Q_YAW])
-        | _cause(msg_f, ring_f, ring_i, inv, sel[SPD], Q_SPD, hs, t, stale[Q_SPD])
+        _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[ACT], Q_ACT, ha, t, stale[Q_ACT])
+        | _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[YAW], Q_YAW, hy, t, stale[Q_YAW])
+        | _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[SPD], Q_SPD, hs, t, stale[Q_SPD])
     )
     if cause:
         i = r = d = v = math.nan

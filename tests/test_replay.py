@@ -341,3 +341,32 @@ def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contrac
     else:
         assert e1.first_diagnosis.step == e0.first_diagnosis.step
         assert e1.state.diagnosis == e0.state.diagnosis
+
+
+@pytest.mark.parametrize("fault", ["none", "yaw-rate-bias"])
+def test_a_stalling_sender_flags_the_steps_it_misses(cal, contract, tmp_path, fault):
+    """The sender stalls four times for 15 to 60 ms (longer than the 10 ms a step waits)
+    and then sends what it owes back to back. The steps whose own frames did not come in
+    time are INPUT_INVALID (STALE): a held older value would be a sample out of its time.
+    One step per actuator frame all the same, no false diagnosis, and a fault after the
+    stalls (and the 1 s warm-up that follows them) is found at the clean log's step."""
+    sc = Scenario(fault=fault, onset_s=6.5, duration_s=8.0, seed=11)
+    clean = tmp_path / "clean.log"
+    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    stalls = [(1.3013, 0.025), (2.1027, 0.060), (3.7031, 0.015), (4.6042, 0.040)]
+
+    def stamp(t, k):
+        return next((s + d for s, d in stalls if s <= t < s + d), t)
+
+    stalled = _restamp(clean, tmp_path / "stalled.log", stamp)
+    e0, _, _ = replay(clean, cal, contract, None)
+    e1, _, _ = replay(stalled, cal, contract, None)
+    assert e1.stats.steps == e0.stats.steps == 8.0 / cal.T_s_s
+    assert e1.stats.invalid_steps["SBW_Actuator.STALE"] > 0
+    flagged = [t.step for t in e1.transitions if t.what == "status" and t.new == "INPUT_INVALID"]
+    assert len(flagged) == len(stalls)
+    if fault == "none":
+        assert e1.first_diagnosis is None
+    else:
+        assert e1.first_diagnosis.step == e0.first_diagnosis.step
+        assert e1.state.diagnosis.name == "YAW_RATE_SENSOR"
