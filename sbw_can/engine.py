@@ -13,7 +13,7 @@ arrival time allows. Steps follow the actuator's lattice: step k sits half a ste
 the actuator's slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every message the
 receiver state after the frame of the latest slot at or before t_k. It runs as soon as
 those frames are in, or once a frame (live: the clock) is past t_k by the late-frame
-allowance (10 ms): a frame late by up to that is still read in its own step. Sampled by
+allowance (20 ms): a frame late by up to that is still read in its own step. Sampled by
 arrival, a frame late by more than the half step was read a step late, and the
 residuals took that for a fault: false yaw-rate diagnoses in the CI guest, and in 4 of
 5 logs with 1 % of instants 2.5-7.5 ms late (tests/test_replay.py::
@@ -58,11 +58,12 @@ SENSOR_INPUTS = Q_NAMES[:Q_DRV]
 # NO_NEW_DATA, and a stream silent that long is not waited for.
 STALE_CYCLES = 4.0
 MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
-# A step waits up to two steps (10 ms) for a late frame. In the loaded CI guest frames
-# came up to 7.5 ms late (p99.9 3.3 ms); on a vehicle bus they are late by well under
-# 1 ms. Waiting longer would hold back every status frame by the wait while an input
-# is missing, and the supervisor declares a monitor silent after 50 ms.
-LATE_CYCLES = 2.0
+# A step waits up to four steps (20 ms) for a late frame, and goes without it after
+# that (STALE). In the CI guest frames came up to 18 ms late in a quiet run (p99.9 6 ms),
+# over 100 ms in a loaded one; on a vehicle bus they are late by well under 1 ms. The
+# wait holds back the status frames while an input is missing, and the supervisor
+# declares a monitor silent after 50 ms.
+LATE_CYCLES = 4.0
 # A lattice follows its message's earliest arrivals down at once and up by at most this
 # fraction of a cycle per frame: a sender clock up to 1000 ppm slower than ours (crystals
 # are within 100 ppm), while a late frame barely moves it.

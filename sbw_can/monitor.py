@@ -124,22 +124,25 @@ def run_monitor(
     `on_status` gets every status frame, `on_batch` is called after each batch."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
-    reader = raw_socket(bus) or _BusReader(bus)
+    raw = raw_socket(bus)
+    reader = raw or _BusReader(bus)
+    # After a wait of one step with no frame, the kernel has handed over every frame
+    # queued before the wait ended, so the steps due by then can run; python-can's other
+    # interfaces stamp frames with clocks of their own: two steps of slack there.
+    slack = 0.0 if raw is not None else 2 * T
     fr = Frames.empty(BATCH)
     if notifier is not None:
         notifier.notify("READY=1")
     while not stop.is_set():
+        t_wait = time.time()
         try:
             n = reader.read(fr, T)
         except (OSError, can.CanError) as exc:
             log.warning("receive failed: %s", exc)  # e.g. the interface went down: keep trying
             stop.wait(T)
             n = 0
-        # With no frame, the steps still run (inputs go stale, the status says so), two
-        # steps behind the wall clock so a frame in flight is not overtaken.
-        rows = (
-            engine.feed_block(fr, n) if n else engine.feed_block(engine.empty_block, 0, time.time() - 2 * T)
-        )
+        # With no frame, the steps still run (inputs go stale, the status says so).
+        rows = engine.feed_block(fr, n) if n else engine.feed_block(engine.empty_block, 0, t_wait + T - slack)
         for count in rows:
             out = engine.out
             for k in range(count):

@@ -274,8 +274,8 @@ def _payloads(path):
 
 @pytest.mark.parametrize("fault", ["none", "yaw-rate-bias", "steer-angle-bias"])
 def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
-    """A loaded sender: 5 % of the emulator's instants go out 2.5 to 9.5 ms late (the frames
-    after them queue behind), all others up to 0.5 ms late. Within the 10 ms allowance
+    """A loaded sender: 5 % of the emulator's instants go out 2.5 to 19.5 ms late (the frames
+    after them queue behind), all others up to 0.5 ms late. Within the 20 ms allowance
     every frame is still read in the step of its slot, so the status frames are the clean
     log's, byte for byte: no false diagnosis, the same detection step. (Sampling by
     arrival read 1 % of instants late by 2.5-7.5 ms as a yaw-rate fault in 4 of 5 logs.)"""
@@ -283,7 +283,7 @@ def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
     clean = tmp_path / "clean.log"
     write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
     rng = random.Random(5)
-    late = {k: rng.uniform(2.5e-3, 9.5e-3) for k in range(int(6.0 / cal.T_s_s)) if rng.random() < 0.05}
+    late = {k: rng.uniform(2.5e-3, 19.5e-3) for k in range(int(6.0 / cal.T_s_s)) if rng.random() < 0.05}
     jitter = [rng.uniform(0.0, 0.5e-3) for _ in range(int(6.0 / cal.T_s_s) + 1)]
     loaded = _restamp(clean, tmp_path / "late.log", lambda t, k: t + late.get(k, jitter[k]))
     e0, _, _ = replay(clean, cal, contract, tmp_path / "d0.log")
@@ -345,7 +345,7 @@ def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contrac
 
 @pytest.mark.parametrize("fault", ["none", "yaw-rate-bias"])
 def test_a_stalling_sender_flags_the_steps_it_misses(cal, contract, tmp_path, fault):
-    """The sender stalls four times for 15 to 60 ms (longer than the 10 ms a step waits)
+    """The sender stalls four times for 25 to 60 ms (longer than the 20 ms a step waits)
     and then sends what it owes back to back. The steps whose own frames did not come in
     time are INPUT_INVALID (STALE): a held older value would be a sample out of its time.
     One step per actuator frame all the same, no false diagnosis, and a fault after the
@@ -353,7 +353,7 @@ def test_a_stalling_sender_flags_the_steps_it_misses(cal, contract, tmp_path, fa
     sc = Scenario(fault=fault, onset_s=6.5, duration_s=8.0, seed=11)
     clean = tmp_path / "clean.log"
     write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
-    stalls = [(1.3013, 0.025), (2.1027, 0.060), (3.7031, 0.015), (4.6042, 0.040)]
+    stalls = [(1.3013, 0.030), (2.1027, 0.060), (3.7031, 0.025), (4.6042, 0.040)]
 
     def stamp(t, k):
         return next((s + d for s, d in stalls if s <= t < s + d), t)
