@@ -93,13 +93,13 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
 
     seen = [0]
 
-    diag_wall: list[float] = []
+    diag_t: list[float] = []
 
     def on_status(frame: StatusFrame) -> None:
         counts["frames"] += 1
-        if not diag_wall and frame.diagnosis is not fm.Diagnosis.NONE:
+        if not diag_t and frame.diagnosis is not fm.Diagnosis.NONE:
             # On the bus right after the frame that completed its step came in
-            diag_wall.append(engine.last_frame_t or math.nan)
+            diag_t.append(engine.last_frame_t or math.nan)
         for tr in engine.transitions[seen[0] :]:
             if tr.what == "diagnosis":
                 say(f"[monitor]    step {tr.step} diagnosis {tr.old} -> {tr.new} ({tr.cause})")
@@ -137,7 +137,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
     onset = onset_wall[0] if onset_wall else None
     # Bus time (frame timestamps), onset to the first diagnosing status frame. Not the
     # step's own time: a step runs as soon as its frames are in, before its sampling instant.
-    det = (diag_wall[0] - onset) if (diag_wall and onset is not None) else None
+    det = (diag_t[0] - onset) if (diag_t and onset is not None) else None
     change = next((c for c in supervisor.logic.changes if c.new is not Mode.NORMAL), None)
     switch = (change.t_s - onset) if (change is not None and onset is not None) else None
     counts["frames"] += supervisor.sent
