@@ -191,13 +191,14 @@ def _reset_lattices(lat_f, lat_i, ring_i, ts):
 def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_counter, counter, ts):
     """Put the receiver state after a frame of input q (message m) in the frame's slot.
 
-    The slot is the one after the last counted frame's by the E2E counter (a repeat: the
-    same; a frame without a trusted counter: the one after the last), within what the
-    arrival allows (not later than the allowance plus half a cycle; not sent after it
-    came, but for an OK frame, which takes its slot however early), and never before a
-    slot already taken: frames of one identifier keep their order on CAN. An OK frame
-    moves the lattice to its arrival when early, and up by LEAK of a cycle at most when
-    late."""
+    A frame with a counter (OK, WRONG_SEQUENCE) takes the last counted slot plus the
+    counter's step, the turn after a long gap told by the time elapsed; a repeat, the
+    last counted slot; a frame without a trusted counter, the one after the last taken,
+    within its arrival's window (not sent after it came, not later than the allowance
+    plus half a cycle). Only an OK frame may come any time before its slot. None goes
+    before a slot already taken: frames of one identifier keep their order on CAN. An
+    OK frame moves the lattice to its arrival when early, and up by LEAK of a cycle at
+    most when late."""
     P = lat_f[q, L_P]
     x = (ts - lat_f[q, L_T0]) * lat_f[q, L_INV_P]
     hi = math.floor(x + 0.5)
@@ -243,7 +244,7 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
     h = n % RING
     ring_i[q, h, R_SLOT] = n
     ring_i[q, h, R_BAD] = bad
-    # Only what a step reads: copying the whole rx_f row cost 70 ns a frame (measured)
+    # Only what a step reads, not the whole rx_f row
     ring_f[q, h, R_TS] = rx_f[m, wire.RX_TS]
     ring_f[q, h, R_V0] = rx_f[m, lat_i[q, L_COL0]]
     ring_f[q, h, R_V1] = rx_f[m, lat_i[q, L_COL1]]
