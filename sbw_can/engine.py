@@ -81,10 +81,11 @@ L_SLOT, L_CSLOT, L_COL0, L_COL1 = range(4)
 R_SLOT, R_BAD = 0, 1
 R_TS, R_V0, R_V1 = 0, 1, 2
 
-# ef: float64 engine state; T0 is the actuator lattice's origin
-T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(8)
+# ef: float64 engine state (the grid's origin is the actuator lattice's, lat_f[Q_ACT, L_T0])
+LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
 # ei: int64 engine state; PHASE is where a frame stopped when the output filled:
-# 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes)
+# 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes);
+# PEND_M is the message index of the frame in hand
 (
     ANCHORED,
     K,
@@ -98,8 +99,9 @@ T0, LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(8)
     TX_COUNTER,
     PHASE,
     REANCHOR,
+    PEND_M,
     N_EI,
-) = range(13)
+) = range(14)
 # sel: message indices and value columns the engine reads and writes
 (ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
     range(15)
@@ -170,14 +172,15 @@ class Outputs:
 
 
 @kernel
-def _next_t(ef, ei):
+def _next_t(ef, ei, lat_f):
     """Time of the next step on the grid, t_0 + (k + 1/2) T_s."""
-    return ef[T0] + (ei[K] + 0.5) * ef[T_S]
+    return lat_f[Q_ACT, L_T0] + (ei[K] + 0.5) * ef[T_S]
 
 
 @kernel
-def _reset_lattices(lat_f, lat_i, ring_i, ts):
-    """Every lattice at the anchor time ts, no frame taken."""
+def _anchor(ei, lat_f, lat_i, ring_i, ts):
+    """The grid and every lattice anchored at time ts, no frame taken."""
+    ei[K] = 0
     for q in range(N_Q):
         lat_f[q, L_T0] = ts
         lat_f[q, L_LAST] = ts
@@ -205,9 +208,10 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
     lo = math.ceil(x - late * lat_f[q, L_INV_P] - 0.5)
     counted = lat_i[q, L_CSLOT] != NO_SLOT and prev_counter >= 0
     M = wire.COUNTER_MODULO
+    has_counter = (status == wire.OK or status == wire.WRONG_SEQUENCE) and counter < M
     if status == wire.REPEATED and counted:
         n = min(max(lat_i[q, L_CSLOT], lo), hi)
-    elif (status == wire.OK or status == wire.WRONG_SEQUENCE) and counter < M and counted:
+    elif has_counter and counted:
         # The counter gives the slot modulo 15. The time since the message's last frame
         # picks the turn: cycles elapsed beyond what the counter counts, within two of a
         # multiple of 15, are frames the counter cannot see (a stream out for 15 cycles
@@ -227,7 +231,7 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
     else:
         n = min(max(lat_i[q, L_SLOT] + 1, lo), hi) if lat_i[q, L_SLOT] != NO_SLOT else hi
     n = max(n, lat_i[q, L_SLOT])
-    if status == wire.OK or status == wire.REPEATED or (status == wire.WRONG_SEQUENCE and counter < M):
+    if has_counter or status == wire.REPEATED:
         lat_i[q, L_CSLOT] = n
     lat_i[q, L_SLOT] = n
     lat_f[q, L_LAST] = ts
@@ -251,10 +255,15 @@ def _place(lat_f, lat_i, ring_f, ring_i, late, rx_i, rx_f, q, m, status, prev_co
 
 
 @kernel
-def _held(lat_f, ring_i, q, t):
-    """Ring row of input q's receiver state for a step at time t (its latest slot at or
-    before t), -1 when none is held."""
-    need = math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P])
+def _slot_at(lat_f, q, t):
+    """Input q's latest slot at or before time t."""
+    return math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P])
+
+
+@kernel
+def _held(ring_i, q, need):
+    """Ring row of input q's receiver state of its latest slot at or before `need`, -1
+    when none is held."""
     h = need % RING
     if ring_i[q, h, R_SLOT] == need:
         return h  # the slot's own frame, the usual case
@@ -277,18 +286,20 @@ def _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s):
 
 
 @kernel
-def _cause(msg_f, lat_f, ring_f, ring_i, inv, m, q, h, t, max_age_s):
-    """Sensor input q's part of the cause of an invalid step (0: its value is good)."""
+def _cause(msg_f, ring_f, ring_i, inv, m, q, need, t, max_age_s):
+    """Sensor input q's part of the cause of an invalid step at t, whose slot of q is
+    `need` (0: its value is good); returns (cause bits, ring row)."""
+    h = _held(ring_i, q, need)
     st = _held_status(msg_f, ring_f, ring_i, m, q, h, t, max_age_s)
-    if st == wire.OK and ring_i[q, h, R_SLOT] < math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P]):
+    if st == wire.OK and ring_i[q, h, R_SLOT] < need:
         # The step's own frame is not in (later than the allowance, or lost): a held
         # older value would be a sample out of its time, which the residuals read as a
         # fault (seen after stalls of the sender), so the step has no value from it.
         st = wire.STALE
     if st == wire.OK:
-        return 0
+        return 0, h
     inv[m, st] += 1
-    return (st + 1) << (4 * q)
+    return (st + 1) << (4 * q), h
 
 
 @kernel
@@ -296,9 +307,9 @@ def _ready(ef, ei, lat_f, lat_i):
     """The next step's frames are all in: every input has reached the slot the step
     uses, but for inputs silent past their STALE limit (not waited for; the actuator,
     whose slots are the steps, always is)."""
-    t = _next_t(ef, ei)
+    t = _next_t(ef, ei, lat_f)
     for q in range(N_Q):
-        if lat_i[q, L_SLOT] < math.floor((t - lat_f[q, L_T0]) * lat_f[q, L_INV_P]):
+        if lat_i[q, L_SLOT] < _slot_at(lat_f, q, t):
             if q == Q_ACT or lat_f[q, L_LAST] >= t - STALE_CYCLES * lat_f[q, L_P]:
                 return False
     return True
@@ -330,16 +341,12 @@ def _step(
     e,
 ):
     """Step k of the grid into output row n and events from e; returns the new event count."""
-    t = _next_t(ef, ei)
-    ha = _held(lat_f, ring_i, Q_ACT, t)
-    hy = _held(lat_f, ring_i, Q_YAW, t)
-    hs = _held(lat_f, ring_i, Q_SPD, t)
-    hd = _held(lat_f, ring_i, Q_DRV, t)
-    cause = (
-        _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[ACT], Q_ACT, ha, t, stale[Q_ACT])
-        | _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[YAW], Q_YAW, hy, t, stale[Q_YAW])
-        | _cause(msg_f, lat_f, ring_f, ring_i, inv, sel[SPD], Q_SPD, hs, t, stale[Q_SPD])
-    )
+    t = _next_t(ef, ei, lat_f)
+    ca, ha = _cause(msg_f, ring_f, ring_i, inv, sel[ACT], Q_ACT, ei[K], t, stale[Q_ACT])
+    cy, hy = _cause(msg_f, ring_f, ring_i, inv, sel[YAW], Q_YAW, _slot_at(lat_f, Q_YAW, t), t, stale[Q_YAW])
+    cs, hs = _cause(msg_f, ring_f, ring_i, inv, sel[SPD], Q_SPD, _slot_at(lat_f, Q_SPD, t), t, stale[Q_SPD])
+    hd = _held(ring_i, Q_DRV, _slot_at(lat_f, Q_DRV, t))
+    cause = ca | cy | cs
     if cause:
         i = r = d = v = math.nan
     else:
@@ -355,9 +362,8 @@ def _step(
     rho2 = math.degrees(y2)
     dm = sel[DIAG]
     first = msg_i[dm, 2]
-    scratch[sel[DG_R1]] = (
-        rho1  # encode_into saturates at the signal's range (a residual beyond 32 deg is "large")
-    )
+    # encode_into saturates at the signal's range (a residual beyond 32 deg is "large")
+    scratch[sel[DG_R1]] = rho1
     scratch[sel[DG_R2]] = rho2
     scratch[sel[DG_DIAG]] = dg
     scratch[sel[DG_STATE]] = status
@@ -402,20 +408,13 @@ def _run_steps(t, ready, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i, ring_f,
     """The steps whose time is before t by more than the late-frame allowance and (ready)
     those whose frames are in, into output rows n.., events e..; returns (rows, events,
     complete), not complete when the outputs filled first."""
-    while _next_t(ef, ei) + ef[LATE] < t or (ready and _ready(ef, ei, lat_f, lat_i)):
+    while _next_t(ef, ei, lat_f) + ef[LATE] < t or (ready and _ready(ef, ei, lat_f, lat_i)):
         if n == o_f.shape[0] or e > ev_f.shape[0] - 3:  # room for one step's events
             return n, e, False
         e = _step(c, s, msg_i, msg_f, sig_i, sig_f, lat_f, ring_f, ring_i, ef, ei, inv, sel, stale,
                   scratch, o_f, o_i, o_d, n, ev_f, ev_i, e)  # fmt: skip
         n += 1
     return n, e, True
-
-
-@kernel
-def _anchor(ef, ei, lat_f, lat_i, ring_i, ts):
-    ef[T0] = ts
-    ei[K] = 0
-    _reset_lattices(lat_f, lat_i, ring_i, ts)
 
 
 @kernel
@@ -436,7 +435,8 @@ def _feed(
             if e > ev_cap:
                 return j, n, e, False
             ei[FRAMES] += 1
-            if wire.rx_wanted(id_map, rx_i, ids[j], flags[j]) < 0:
+            ei[PEND_M] = wire.rx_wanted(id_map, rx_i, ids[j], flags[j])
+            if ei[PEND_M] < 0:
                 # Not an input: counted, and it does not move the step clock either, as
                 # the live daemon's kernel filter keeps it from the engine altogether.
                 wire.rx_check(
@@ -452,12 +452,12 @@ def _feed(
             ei[REANCHOR] = 0
             if ei[ANCHORED] == 0:
                 ei[ANCHORED] = 1
-                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
+                _anchor(ei, lat_f, lat_i, ring_i, ts)
             elif ts < ef[LAST_TS]:
                 # Out of order: take the frame into the current step, do not step backwards.
                 ei[BACKWARDS] += 1
                 ts = ef[LAST_TS]
-            elif ts - _next_t(ef, ei) > ef[MAX_GAP]:
+            elif ts - _next_t(ef, ei, lat_f) > ef[MAX_GAP]:
                 ei[JUMPS] += 1
                 ev_f[e, 0] = ts
                 ev_f[e, 1] = ef[LAST_TS]
@@ -465,7 +465,7 @@ def _feed(
                 ev_i[e, 0] = ei[STEPS]
                 ev_i[e, 1] = EV_TIMEBASE
                 e += 1
-                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
+                _anchor(ei, lat_f, lat_i, ring_i, ts)
             else:
                 # Inputs silent past every timeout (all NO_NEW_DATA): step through the
                 # silence, then anchor the lattices at this frame again, as at the start.
@@ -474,20 +474,20 @@ def _feed(
             ei[PHASE] = 1
         ts = ef[PEND_TS]
         if ei[PHASE] == 1:
-            # Steps past waiting for late frames (after a silence: every step before this frame)
+            # Steps past waiting for late frames (after a silence: every step before this
+            # frame); the test first, as a call with all these arrays costs.
             t_due = ts + ef[LATE] if ei[REANCHOR] else ts
-            if _next_t(ef, ei) + ef[LATE] < t_due:  # (the test first: a call with all these arrays costs)
+            if _next_t(ef, ei, lat_f) + ef[LATE] < t_due:
                 n, e, complete = _run_steps(t_due, False, c, s, msg_i, msg_f, sig_i, sig_f, lat_f, lat_i,
                     ring_f, ring_i, ef, ei, inv, sel, stale, scratch, o_f, o_i, o_d, n, ev_f, ev_i,
                     e)  # fmt: skip
                 if not complete:
                     return j, n, e, False
             if ei[REANCHOR]:
-                _anchor(ef, ei, lat_f, lat_i, ring_i, ts)
+                _anchor(ei, lat_f, lat_i, ring_i, ts)
                 ei[REANCHOR] = 0
             ef[LAST_TS] = ts
-            m = wire.rx_wanted(id_map, rx_i, ids[j], flags[j])
-            prev_counter = rx_i[m, wire.RX_COUNTER]
+            prev_counter = rx_i[ei[PEND_M], wire.RX_COUNTER]
             m, status = wire.rx_check(
                 msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j]
             )
@@ -495,8 +495,6 @@ def _feed(
             if q >= 0:
                 _place(lat_f, lat_i, ring_f, ring_i, ef[LATE], rx_i, rx_f, q, m, status, prev_counter,
                        data[j, 1] & 0x0F, ts)  # fmt: skip
-                if q == Q_ACT:
-                    ef[T0] = lat_f[Q_ACT, L_T0]
             ei[PHASE] = 2
         # The steps this frame completes
         if _ready(ef, ei, lat_f, lat_i):
@@ -588,7 +586,7 @@ class MonitorEngine:
     def next_step_t(self) -> float | None:
         if not self.ei[ANCHORED]:
             return None
-        return float(self.ef[T0] + (self.ei[K] + 0.5) * self.ef[T_S])
+        return float(self.lat_f[Q_ACT, L_T0] + (self.ei[K] + 0.5) * self.ef[T_S])
 
     @property
     def last_frame_t(self) -> float | None:
