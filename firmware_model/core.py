@@ -47,7 +47,7 @@ N_ROW = N_STATE * N_STATE + 2 * N_STATE  # Phi (row major), Gamma_i, Gamma_r
 
 @dataclass(frozen=True)
 class Calibration:
-    """Calibration constants produced at design time (`sbw_can.design`).
+    """Calibration constants produced at design time (`sbw_can.sim.design`).
 
     Plain floats, ints and tuples only, so that it can be serialised, compared and
     frozen. Rows of `obs1`/`obs2` are the ZOH-discretised observers of eq. (5) at the

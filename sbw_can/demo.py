@@ -17,12 +17,12 @@ from dataclasses import dataclass, field
 import can
 
 import firmware_model as fm
-from sbw_can.contract import Contract
-from sbw_can.emulator import Frame, frames_from, send_live
-from sbw_can.engine import MonitorEngine, StatusFrame
-from sbw_can.monitor import run_monitor
-from sbw_can.simulate import Scenario, measurements
-from sbw_can.supervisor import MODE_FOR, Mode, Supervisor
+from sbw_can.bus.contract import Contract
+from sbw_can.diag.daemon import run_monitor
+from sbw_can.diag.engine import MonitorEngine, StatusFrame
+from sbw_can.diag.supervisor import MODE_FOR, Mode, Supervisor
+from sbw_can.sim.emulator import Frame, frames_from, send_live
+from sbw_can.sim.simulate import Scenario, measurements
 
 EXPECTED_MODE = {
     "none": Mode.NORMAL,
@@ -109,7 +109,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
         def emit(self, record: logging.LogRecord) -> None:
             say(f"[supervisor] {record.getMessage()}")
 
-    sup_log = logging.getLogger("sbw_can.supervisor")
+    sup_log = logging.getLogger("sbw_can.diag.supervisor")
     handler = Echo()
     sup_log.addHandler(handler)
     saved = sup_log.level, sup_log.propagate

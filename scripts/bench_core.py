@@ -22,8 +22,8 @@ import tracemalloc
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.calibration import default_calibration
-from sbw_can.simulate import Scenario, run_scenario
+from sbw_can.sim.calibration import default_calibration
+from sbw_can.sim.simulate import Scenario, run_scenario
 
 N = 200_000
 
@@ -80,7 +80,7 @@ def baseline_factory(cal: fm.Calibration):
 def startup_cost_s() -> tuple[float, float]:
     code = (
         "import time; t=time.perf_counter(); import firmware_model.core as fm; t1=time.perf_counter();"
-        "from sbw_can.calibration import default_calibration; cal=default_calibration(); s=fm.State();"
+        "from sbw_can.sim.calibration import default_calibration; cal=default_calibration(); s=fm.State();"
         "t2=time.perf_counter(); fm.step(cal, s, 0.0, 0.0, 0.0, 10.0, 0.0); t3=time.perf_counter();"
         "print(t1-t, t3-t2)"
     )

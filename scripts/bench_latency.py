@@ -30,10 +30,10 @@ from pathlib import Path
 
 import can
 
-from sbw_can.contract import load_contract
-from sbw_can.emulator import frames_from, send_live
-from sbw_can.params import load_settings
-from sbw_can.simulate import Scenario, measurements
+from sbw_can.bus.contract import load_contract
+from sbw_can.sim.emulator import frames_from, send_live
+from sbw_can.sim.params import load_settings
+from sbw_can.sim.simulate import Scenario, measurements
 
 
 def cpu_seconds(pid: int) -> float:
@@ -59,7 +59,7 @@ def main() -> None:
     sock.bind("\0" + name)  # abstract namespace: the VM's 9p file systems take no sockets
     sock.settimeout(600)
     mon = subprocess.Popen(
-        [sys.executable, "-m", "sbw_can.cli", "monitor", "-i", "socketcan", "-c", args.channel],
+        [sys.executable, "-m", "sbw_can", "monitor", "-i", "socketcan", "-c", args.channel],
         env={**os.environ, "NOTIFY_SOCKET": "@" + name},
         stderr=subprocess.DEVNULL,
     )

@@ -30,10 +30,10 @@ import can
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.calibration import default_calibration
-from sbw_can.contract import load_contract
-from sbw_can.emulator import frame_arrays, write_frames
-from sbw_can.simulate import Scenario, measurements
+from sbw_can.bus.contract import load_contract
+from sbw_can.sim.calibration import default_calibration
+from sbw_can.sim.emulator import frame_arrays, write_frames
+from sbw_can.sim.simulate import Scenario, measurements
 
 FRAMES_PER_S = 450.0  # of the emulator's bus
 SEAMLESS_S = 3.0  # 15 counter values of the slowest message (20 ms): copies join without a gap

@@ -14,8 +14,8 @@ import argparse
 import json
 import math
 
-from sbw_can.campaign import EXPECTED, VAL_SEEDS, shipped_choice, smallest_detectable
-from sbw_can.plant import DEFAULT_MAGNITUDE, FAULT_UNITS
+from sbw_can.sim.campaign import EXPECTED, VAL_SEEDS, shipped_choice, smallest_detectable
+from sbw_can.sim.plant import DEFAULT_MAGNITUDE, FAULT_UNITS
 
 SPEEDS = (6.5, 15.0, 30.0)
 

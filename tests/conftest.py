@@ -1,7 +1,7 @@
 import pytest
 
-from sbw_can.calibration import default_calibration
-from sbw_can.params import load_vehicle
+from sbw_can.sim.calibration import default_calibration
+from sbw_can.sim.params import load_vehicle
 
 
 @pytest.fixture(scope="session")

@@ -7,9 +7,9 @@ import struct
 import numpy as np
 import pytest
 
-from sbw_can import candump
-from sbw_can.emulator import candump_line
-from sbw_can.replay import ReplayReport, candump_blocks
+from sbw_can.bus import candump
+from sbw_can.diag.replay import ReplayReport, candump_blocks
+from sbw_can.sim.emulator import candump_line
 
 # The reference: candump -l's line as a regular expression, Python's float for the time.
 LINE = re.compile(

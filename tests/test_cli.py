@@ -25,7 +25,7 @@ KEYS = {
 
 def sbw(*args):
     return subprocess.run(
-        [sys.executable, "-m", "sbw_can.cli", *args], capture_output=True, text=True, timeout=300
+        [sys.executable, "-m", "sbw_can", *args], capture_output=True, text=True, timeout=300
     )
 
 

@@ -3,8 +3,8 @@
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 
-from sbw_can.codec import E2EStatus, Receiver, Transmitter
-from sbw_can.contract import load_contract
+from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.bus.contract import load_contract
 
 
 @pytest.fixture

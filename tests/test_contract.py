@@ -6,9 +6,9 @@ import cantools
 import pytest
 
 import firmware_model as fm
-from sbw_can.contract import REQUIRED, bus_load, frame_bits, load_contract
-from sbw_can.emulator import EMULATED, emulator_load
-from sbw_can.supervisor import Mode
+from sbw_can.bus.contract import REQUIRED, bus_load, frame_bits, load_contract
+from sbw_can.diag.supervisor import Mode
+from sbw_can.sim.emulator import EMULATED, emulator_load
 
 DBC = Path(__file__).parent.parent / "dbc" / "sbw.dbc"
 

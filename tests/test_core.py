@@ -10,7 +10,7 @@ import pytest
 
 import firmware_model as fm
 from firmware_model import Diagnosis, Status
-from sbw_can.simulate import Scenario, run_scenario
+from sbw_can.sim.simulate import Scenario, run_scenario
 
 
 def probe_calibration(window=2, warmup=0, thr=0.01, n=2):

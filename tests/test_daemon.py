@@ -9,13 +9,13 @@ import time
 
 import pytest
 
-from sbw_can.monitor import SystemdNotifier
+from sbw_can.diag.daemon import SystemdNotifier
 
 
 def start_monitor(tmp_path, env_extra=None):
     env = {**os.environ, **(env_extra or {})}
     return subprocess.Popen(
-        [sys.executable, "-m", "sbw_can.cli", "monitor", "-i", "virtual", "-c", "daemon-test"],
+        [sys.executable, "-m", "sbw_can", "monitor", "-i", "virtual", "-c", "daemon-test"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
@@ -54,7 +54,7 @@ def test_no_interface_is_a_clear_error(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["HOME"] = str(tmp_path)  # no python-can config file either
     out = subprocess.run(
-        [sys.executable, "-m", "sbw_can.cli", "monitor"],
+        [sys.executable, "-m", "sbw_can", "monitor"],
         capture_output=True,
         text=True,
         env=env,
@@ -92,7 +92,7 @@ def test_python_can_environment_configures_the_bus(tmp_path):
         "NOTIFY_SOCKET": str(sock_path),
     }
     proc = subprocess.Popen(
-        [sys.executable, "-m", "sbw_can.cli", "monitor"],
+        [sys.executable, "-m", "sbw_can", "monitor"],
         stderr=subprocess.PIPE,
         text=True,
         env=env,
@@ -115,7 +115,7 @@ def test_emulate_output_writes_a_log_without_a_bus(tmp_path):
         [
             sys.executable,
             "-m",
-            "sbw_can.cli",
+            "sbw_can",
             "emulate",
             "--fault",
             "steer-angle-bias",
@@ -136,7 +136,7 @@ def test_emulate_output_writes_a_log_without_a_bus(tmp_path):
     lines = log.read_text().splitlines()
     assert len(lines) == 2 / 0.005 * 2.25 and lines[0].startswith("(0.000000) vcan0 0A0#")
     bad = subprocess.run(
-        [sys.executable, "-m", "sbw_can.cli", "emulate", "--output", str(tmp_path / "no" / "x.log")],
+        [sys.executable, "-m", "sbw_can", "emulate", "--output", str(tmp_path / "no" / "x.log")],
         capture_output=True,
         text=True,
         timeout=120,

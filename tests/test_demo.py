@@ -6,9 +6,9 @@ import sys
 
 import pytest
 
-from sbw_can.contract import load_contract
+from sbw_can.bus.contract import load_contract
 from sbw_can.demo import run_demo
-from sbw_can.simulate import Scenario
+from sbw_can.sim.simulate import Scenario
 
 
 @pytest.mark.parametrize(
@@ -36,7 +36,7 @@ def test_demo_cli_json_and_exit_code():
         [
             sys.executable,
             "-m",
-            "sbw_can.cli",
+            "sbw_can",
             "demo",
             "--fault",
             "yaw-rate-bias",

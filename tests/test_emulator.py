@@ -8,9 +8,9 @@ import can
 import numpy as np
 import pytest
 
-from sbw_can.contract import load_contract
-from sbw_can.emulator import EMULATED, frames_from, send_live, write_log
-from sbw_can.simulate import Scenario, measurements
+from sbw_can.bus.contract import load_contract
+from sbw_can.sim.emulator import EMULATED, frames_from, send_live, write_log
+from sbw_can.sim.simulate import Scenario, measurements
 
 
 @pytest.fixture(scope="module")
@@ -75,7 +75,7 @@ def test_live_schedule_is_drift_free(contract, cal):
 
 
 def test_info_prints_load(contract):
-    from sbw_can.emulator import info
+    from sbw_can.sim.emulator import info
 
     text = info(contract)
     assert "emulator total" in text and "12.15" in text

@@ -9,10 +9,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import firmware_model as fm
-from sbw_can.contract import load_contract
-from sbw_can.emulator import Frame, frames_from
-from sbw_can.engine import MonitorEngine
-from sbw_can.simulate import Scenario, measurements, run_scenario
+from sbw_can.bus.contract import load_contract
+from sbw_can.diag.engine import MonitorEngine
+from sbw_can.sim.emulator import Frame, frames_from
+from sbw_can.sim.simulate import Scenario, measurements, run_scenario
 
 
 @pytest.fixture(scope="module")
@@ -198,9 +198,9 @@ def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, contract):
 
     import can
 
-    from sbw_can.codec import Transmitter
-    from sbw_can.emulator import send_live
-    from sbw_can.monitor import run_monitor
+    from sbw_can.bus.codec import Transmitter
+    from sbw_can.diag.daemon import run_monitor
+    from sbw_can.sim.emulator import send_live
 
     channel = f"bad-{uuid.uuid4().hex[:6]}"
     emu, mon, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(3))

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from sbw_can.design import residual_filter
+from sbw_can.sim.design import residual_filter
 
 T_S = 0.005
 

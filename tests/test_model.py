@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sbw_can.design import A_matrix, B_matrix, speed_grid
+from sbw_can.sim.design import A_matrix, B_matrix, speed_grid
 
 
 def composed(p, V):

@@ -4,7 +4,15 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from sbw_can.design import A_matrix, B_matrix, C, discretise_observer, kalman_L, observer_poles, speed_grid
+from sbw_can.sim.design import (
+    A_matrix,
+    B_matrix,
+    C,
+    discretise_observer,
+    kalman_L,
+    observer_poles,
+    speed_grid,
+)
 
 
 def yaw_tracking(A, L, w):

@@ -4,8 +4,8 @@ import math
 
 import pytest
 
-from sbw_can.design import DesignChoice, choice_from_settings, design
-from sbw_can.params import load_settings, load_vehicle
+from sbw_can.sim.design import DesignChoice, choice_from_settings, design
+from sbw_can.sim.params import load_settings, load_vehicle
 
 
 def test_bundled_vehicle_is_plausible(vehicle):

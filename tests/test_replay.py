@@ -14,13 +14,13 @@ import uuid
 import can
 import pytest
 
-from sbw_can.calibration import default_calibration
-from sbw_can.contract import load_contract
-from sbw_can.emulator import candump_line, frames_from, send_live, write_log
-from sbw_can.engine import MonitorEngine
-from sbw_can.monitor import run_monitor
-from sbw_can.replay import ReplayError, replay, summary
-from sbw_can.simulate import Scenario, measurements, run_scenario
+from sbw_can.bus.contract import load_contract
+from sbw_can.diag.daemon import run_monitor
+from sbw_can.diag.engine import MonitorEngine
+from sbw_can.diag.replay import ReplayError, replay, summary
+from sbw_can.sim.calibration import default_calibration
+from sbw_can.sim.emulator import candump_line, frames_from, send_live, write_log
+from sbw_can.sim.simulate import Scenario, measurements, run_scenario
 
 
 @pytest.fixture(scope="module")
@@ -145,7 +145,7 @@ def test_unreadable_input_exits_nonzero_with_message(tmp_path, content):
     if content is not None:
         path.write_bytes(content)
     out = subprocess.run(
-        [sys.executable, "-m", "sbw_can.cli", "replay", str(path), "--json"],
+        [sys.executable, "-m", "sbw_can", "replay", str(path), "--json"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -161,7 +161,7 @@ def test_cli_acceptance(tmp_path):
 
     def run(*args):
         return subprocess.run(
-            [sys.executable, "-m", "sbw_can.cli", *args],
+            [sys.executable, "-m", "sbw_can", *args],
             capture_output=True,
             text=True,
             timeout=300,

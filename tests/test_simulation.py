@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import firmware_model as fm
-from sbw_can import plant
-from sbw_can.campaign import VAL_SEEDS, onset_for
-from sbw_can.simulate import Scenario, run_scenario
+from sbw_can.sim import plant
+from sbw_can.sim.campaign import VAL_SEEDS, onset_for
+from sbw_can.sim.simulate import Scenario, run_scenario
 
 SEEDS = tuple(VAL_SEEDS)[:5]
 
@@ -84,7 +84,7 @@ def test_yaw_rate_bias_2_8deg_s_isolated_within_50ms_rho1_quiet(cal, speed):
 
 @pytest.mark.parametrize("fault", ["current-sensor-bias", "motor-constant-drop"])
 def test_motor_side_faults_isolated_within_60ms_at_15m_s(cal, fault):
-    from sbw_can.campaign import fault_runs, shipped_choice
+    from sbw_can.sim.campaign import fault_runs, shipped_choice
 
     for r in fault_runs(shipped_choice(), fault, [15.0], SEEDS):
         assert r.diagnosis == "MOTOR_OR_CURRENT_SENSOR" and not r.false_alarm

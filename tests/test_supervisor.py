@@ -9,9 +9,9 @@ import can
 import pytest
 
 import firmware_model as fm
-from sbw_can.codec import Transmitter
-from sbw_can.contract import load_contract
-from sbw_can.supervisor import Mode, Supervisor, SupervisorLogic
+from sbw_can.bus.codec import Transmitter
+from sbw_can.bus.contract import load_contract
+from sbw_can.diag.supervisor import Mode, Supervisor, SupervisorLogic
 
 D, S = fm.Diagnosis, fm.Status
 

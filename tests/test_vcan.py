@@ -55,7 +55,7 @@ if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
     # CI runs these inside the VM and must not pass by skipping them.
     raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
-SBW = [sys.executable, "-m", "sbw_can.cli"]
+SBW = [sys.executable, "-m", "sbw_can"]
 BUS = ["-i", "socketcan", "-c", IFACE]
 
 
@@ -160,7 +160,7 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> t
 
 @pytest.fixture(scope="module")
 def contract():
-    from sbw_can.contract import load_contract
+    from sbw_can.bus.contract import load_contract
 
     return load_contract()
 
@@ -311,7 +311,7 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     """cansend: a bad CRC, a repeated counter, a wrong DLC; cangen floods random frames.
     (Random frames on our ids pass Profile 1 about once in 2000; over this flood that
     leaves a ~0.3 % chance of a value being accepted, the protocol's residual risk.)"""
-    from sbw_can.codec import Transmitter
+    from sbw_can.bus.codec import Transmitter
 
     tmp_path = workdir()
     rec = tmp_path / "flood.log"

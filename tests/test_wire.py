@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
 
-from sbw_can import wire
-from sbw_can.codec import E2EStatus, Receiver, Transmitter
-from sbw_can.contract import Contract, load_contract
+from sbw_can.bus import wire
+from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.bus.contract import Contract, load_contract
 
 # Intel and Motorola signals, signed and unsigned, offsets, odd lengths, a byte-crossing
 # Motorola signal, and a signal in the high nibble of the counter's byte.

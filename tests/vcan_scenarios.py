@@ -26,14 +26,14 @@ def warm() -> None:
     from pathlib import Path
 
     import firmware_model as fm
-    from sbw_can.calibration import default_calibration
+    from sbw_can.bus.codec import Receiver, Transmitter
+    from sbw_can.bus.contract import load_contract
     from sbw_can.cli import _scenario, build_parser
-    from sbw_can.codec import Receiver, Transmitter
-    from sbw_can.contract import load_contract
-    from sbw_can.emulator import write_log
-    from sbw_can.params import load_settings
-    from sbw_can.replay import replay
-    from sbw_can.simulate import measurements, run_scenario
+    from sbw_can.diag.replay import replay
+    from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.emulator import write_log
+    from sbw_can.sim.params import load_settings
+    from sbw_can.sim.simulate import measurements, run_scenario
 
     cal = default_calibration()
     contract = load_contract()

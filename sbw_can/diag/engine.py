@@ -41,10 +41,10 @@ import numpy as np
 
 import firmware_model as fm
 from firmware_model.core import THR1, THR2, _kernel
-from sbw_can import wire
-from sbw_can.codec import STATUSES, Receiver, frame_flags
-from sbw_can.contract import INPUTS, Contract
-from sbw_can.wire import Frames, kernel
+from sbw_can.bus import wire
+from sbw_can.bus.codec import STATUSES, Receiver, frame_flags
+from sbw_can.bus.contract import INPUTS, Contract
+from sbw_can.bus.wire import Frames, kernel
 
 # The sampled inputs, q: the steps follow the first's lattice; the core's values come
 # from the first three (the sensors), the driver's command only scales its thresholds.

@@ -26,8 +26,8 @@ from functools import lru_cache
 import numpy as np
 from numba import njit
 
-from sbw_can.params import G_M_S2, VehicleParams
-from sbw_can.scenario import DEFAULT_MAGNITUDE, FAULT_UNITS, FAULTS, Measurements  # noqa: F401 (re-exported)
+from sbw_can.sim.params import G_M_S2, VehicleParams
+from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, FAULT_UNITS, FAULTS, Measurements  # noqa: F401 (re-exported)
 
 MISMATCHED = (
     "m_kg",
@@ -77,7 +77,7 @@ class Sensors:
 @lru_cache(maxsize=1)
 def default_sensors() -> Sensors:
     """Sensors with the resolutions and cycle times of the bundled DBC."""
-    from sbw_can.contract import load_contract
+    from sbw_can.bus.contract import load_contract
 
     c = load_contract()
     return Sensors(

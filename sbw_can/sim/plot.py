@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.simulate import Result, grid_index
+from sbw_can.sim.simulate import Result, grid_index
 
 
 def plot_result(res: Result, path: Path) -> None:

@@ -2,7 +2,7 @@
 
 Frames are taken in batches: the first with a timeout of one step, then all that are
 already queued, and the batch goes through the compiled engine in one call. On SocketCAN
-the frames go straight through the socket python-can opened (`sbw_can.socketcan`);
+the frames go straight through the socket python-can opened (`sbw_can.bus.frames`);
 other interfaces go through `bus.recv` and `bus.send`.
 
 systemd: with NOTIFY_SOCKET set it sends READY=1 once the bus is open, WATCHDOG=1 at
@@ -21,12 +21,12 @@ from collections.abc import Callable
 
 import can
 
-from sbw_can.codec import message_flags
-from sbw_can.engine import MonitorEngine, StatusFrame
-from sbw_can.socketcan import raw_socket
-from sbw_can.wire import Frames
+from sbw_can.bus.codec import message_flags
+from sbw_can.bus.frames import raw_socket
+from sbw_can.bus.wire import Frames
+from sbw_can.diag.engine import MonitorEngine, StatusFrame
 
-log = logging.getLogger("sbw_can.monitor")
+log = logging.getLogger("sbw_can.diag.daemon")
 
 
 class SystemdNotifier:

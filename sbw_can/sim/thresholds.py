@@ -13,7 +13,7 @@ import re
 from importlib import resources
 from pathlib import Path
 
-from sbw_can.campaign import (
+from sbw_can.sim.campaign import (
     CAL_SEEDS,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
@@ -21,8 +21,8 @@ from sbw_can.campaign import (
     fit_thresholds,
     no_fault_stats,
 )
-from sbw_can.design import DesignChoice, choice_from_settings
-from sbw_can.params import load_settings
+from sbw_can.sim.design import DesignChoice, choice_from_settings
+from sbw_can.sim.params import load_settings
 
 
 def recompute(

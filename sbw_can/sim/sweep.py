@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sbw_can.campaign import (
+from sbw_can.sim.campaign import (
     EXPECTED,
     DesignChoice,
     fault_runs,

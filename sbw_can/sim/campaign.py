@@ -20,10 +20,10 @@ from multiprocessing import get_context
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.design import DesignChoice, choice_from_settings, design
-from sbw_can.maneuvers import NO_FAULT_SET
-from sbw_can.params import load_settings, load_vehicle
-from sbw_can.simulate import Scenario, run_scenario
+from sbw_can.sim.design import DesignChoice, choice_from_settings, design
+from sbw_can.sim.maneuvers import NO_FAULT_SET
+from sbw_can.sim.params import load_settings, load_vehicle
+from sbw_can.sim.simulate import Scenario, run_scenario
 
 # Breakpoints sit inside the calibrated 3-40 m/s so that speed noise does not suspend the
 # core during the runs; the schedule is held constant beyond the end points.

@@ -14,8 +14,8 @@ import scipy.linalg
 import scipy.signal
 
 from firmware_model import Calibration
-from sbw_can.model import A_matrix, B_matrix, C
-from sbw_can.params import VehicleParams
+from sbw_can.sim.model import A_matrix, B_matrix, C
+from sbw_can.sim.params import VehicleParams
 
 
 def kalman_L(A: np.ndarray, B: np.ndarray, ratio: float) -> np.ndarray:

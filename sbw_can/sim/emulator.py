@@ -19,11 +19,11 @@ from typing import BinaryIO
 import can
 import numpy as np
 
-from sbw_can import candump, wire
-from sbw_can.contract import Contract, bus_load
-from sbw_can.scenario import Measurements
-from sbw_can.socketcan import raw_socket
-from sbw_can.wire import kernel
+from sbw_can.bus import candump, wire
+from sbw_can.bus.contract import Contract, bus_load
+from sbw_can.bus.frames import raw_socket
+from sbw_can.bus.wire import kernel
+from sbw_can.sim.scenario import Measurements
 
 EMULATED = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")
 
@@ -93,7 +93,7 @@ def candump_line(t_s: float, channel: str, arbitration_id: int, data: bytes) -> 
 
 
 def _sender(bus: can.BusABC) -> Callable[[Frame], None]:
-    """Send one frame: on SocketCAN straight on python-can's socket (`sbw_can.socketcan`:
+    """Send one frame: on SocketCAN straight on python-can's socket (`sbw_can.bus.frames`:
     an instant's frames go out back to back), elsewhere through `bus.send`."""
     raw = raw_socket(bus)
     if raw is not None:

@@ -9,7 +9,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from sbw_can.scenario import FAULTS, MANEUVERS
+from sbw_can.sim.scenario import FAULTS, MANEUVERS
 
 
 def _positive(kind: type) -> callable:
@@ -52,7 +52,7 @@ def _add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> 
 
 
 def _scenario(args: argparse.Namespace):
-    from sbw_can.scenario import Scenario
+    from sbw_can.sim.scenario import Scenario
 
     return Scenario(
         fault=args.fault,
@@ -149,13 +149,13 @@ def _add_simulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from sbw_can.calibration import default_calibration
-    from sbw_can.simulate import run_scenario
+    from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.simulate import run_scenario
 
     res = run_scenario(_scenario(args), default_calibration(args.variant))
     summary = res.summary()
     if args.plot:
-        from sbw_can.plot import plot_result
+        from sbw_can.sim.plot import plot_result
 
         plot_result(res, args.plot)
         summary["plot"] = str(args.plot)
@@ -183,13 +183,13 @@ def _add_design(sub: argparse._SubParsersAction) -> None:
 def _cmd_design(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sbw_can import design
-    from sbw_can.params import load_settings, load_vehicle
+    from sbw_can.sim import design
+    from sbw_can.sim.params import load_settings, load_vehicle
 
     p = load_vehicle()
     choice = design.choice_from_settings(load_settings(), args.variant)
     if args.sweep:
-        from sbw_can.sweep import format_rows, plot_rows, sweep
+        from sbw_can.sim.sweep import format_rows, plot_rows, sweep
 
         rows = sweep(choice, args.ratios, args.speeds, n_seeds=args.seeds)
         print(format_rows(rows))
@@ -224,8 +224,8 @@ def _add_thresholds(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_thresholds(args: argparse.Namespace) -> int:
-    from sbw_can.params import load_settings
-    from sbw_can.thresholds import bundled_settings_path, format_table, recompute, write_section
+    from sbw_can.sim.params import load_settings
+    from sbw_can.sim.thresholds import bundled_settings_path, format_table, recompute, write_section
 
     choice, stats, fixed, adaptive = recompute(
         args.variant, seeds=range(args.seeds), duration_s=args.duration
@@ -257,10 +257,10 @@ def _add_emulate(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
-    from sbw_can import emulator
-    from sbw_can.contract import load_contract
-    from sbw_can.params import load_settings
-    from sbw_can.simulate import measurements
+    from sbw_can.bus.contract import load_contract
+    from sbw_can.sim import emulator
+    from sbw_can.sim.params import load_settings
+    from sbw_can.sim.simulate import measurements
 
     contract = load_contract(args.dbc)
     if args.info:
@@ -300,13 +300,13 @@ def _add_monitor(sub: argparse._SubParsersAction) -> None:
 def _cmd_monitor(args: argparse.Namespace) -> int:
     import logging
 
-    from sbw_can.calibration import default_calibration
-    from sbw_can.contract import INPUTS, load_contract
-    from sbw_can.engine import MonitorEngine
-    from sbw_can.monitor import SystemdNotifier, run_monitor
+    from sbw_can.bus.contract import INPUTS, load_contract
+    from sbw_can.diag.daemon import SystemdNotifier, run_monitor
+    from sbw_can.diag.engine import MonitorEngine
+    from sbw_can.sim.calibration import default_calibration
 
     _logging(args)
-    log = logging.getLogger("sbw_can.monitor")
+    log = logging.getLogger("sbw_can.diag.daemon")
     contract = load_contract(args.dbc)
     engine = MonitorEngine(default_calibration(args.variant), contract)
     stop = _stop_on_signals()
@@ -345,8 +345,8 @@ def _add_supervise(sub: argparse._SubParsersAction) -> None:
 def _cmd_supervise(args: argparse.Namespace) -> int:
     import logging
 
-    from sbw_can.contract import load_contract
-    from sbw_can.supervisor import Supervisor
+    from sbw_can.bus.contract import load_contract
+    from sbw_can.diag.supervisor import Supervisor
 
     _logging(args)
     contract = load_contract(args.dbc)
@@ -357,7 +357,7 @@ def _cmd_supervise(args: argparse.Namespace) -> int:
         supervisor.run(bus, stop)
     finally:
         bus.shutdown()
-    logging.getLogger("sbw_can.supervisor").info("stopped in mode %s", supervisor.logic.mode.name)
+    logging.getLogger("sbw_can.diag.supervisor").info("stopped in mode %s", supervisor.logic.mode.name)
     return 0
 
 
@@ -371,9 +371,9 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
-    from sbw_can.calibration import default_calibration
-    from sbw_can.contract import load_contract
+    from sbw_can.bus.contract import load_contract
     from sbw_can.demo import run_demo
+    from sbw_can.sim.calibration import default_calibration
 
     result = run_demo(
         _scenario(args), default_calibration(args.variant), load_contract(args.dbc), echo=not args.json
@@ -415,9 +415,9 @@ def _add_replay(sub: argparse._SubParsersAction) -> None:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from sbw_can.calibration import default_calibration
-    from sbw_can.contract import load_contract
-    from sbw_can.replay import ReplayError, replay, summary
+    from sbw_can.bus.contract import load_contract
+    from sbw_can.diag.replay import ReplayError, replay, summary
+    from sbw_can.sim.calibration import default_calibration
 
     try:
         engine, report, trace = replay(
@@ -433,7 +433,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise ValueError(str(exc)) from exc
     s = summary(engine, report)
     if args.plot:
-        from sbw_can.plot import plot_status_frames
+        from sbw_can.sim.plot import plot_status_frames
 
         plot_status_frames(trace, args.plot, f"replay of {args.input.name}")
         s["plot"] = str(args.plot)

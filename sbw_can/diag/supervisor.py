@@ -27,10 +27,10 @@ from enum import IntEnum
 import can
 
 import firmware_model as fm
-from sbw_can.codec import E2EStatus, Receiver, Transmitter, frame_of
-from sbw_can.contract import Contract
+from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter, frame_of
+from sbw_can.bus.contract import Contract
 
-log = logging.getLogger("sbw_can.supervisor")
+log = logging.getLogger("sbw_can.diag.supervisor")
 
 
 class Mode(IntEnum):

@@ -59,9 +59,9 @@ class Contract:
         return {m.frame_id: m for m in self.db.messages}
 
     @cached_property
-    def layout(self):  # -> sbw_can.wire.Layout (imported late: wire needs this module)
+    def layout(self):  # -> sbw_can.bus.wire.Layout (imported late: wire needs this module)
         """The messages as arrays for the compiled codec."""
-        from sbw_can.wire import compile_layout
+        from sbw_can.bus.wire import compile_layout
 
         return compile_layout(self)
 

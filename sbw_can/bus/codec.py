@@ -7,7 +7,7 @@ WRONG_SEQUENCE, WRONG_CRC) and the decoded signals of good frames; `Receiver.fre
 says NO_NEW_DATA once a message is older than 10 cycle times. Unknown identifiers and
 wrong DLCs are counted, never raised: input never stops the receiver.
 
-Both run the compiled codec of `sbw_can.wire`, the one the monitor engine runs.
+Both run the compiled codec of `sbw_can.bus.wire`, the one the monitor engine runs.
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sbw_can import wire
-from sbw_can.contract import Contract
+from sbw_can.bus import wire
+from sbw_can.bus.contract import Contract
 
 if TYPE_CHECKING:
     import can
@@ -31,7 +31,7 @@ MAX_DELTA_COUNTER = wire.MAX_DELTA_COUNTER
 
 
 class E2EStatus(Enum):
-    """Receiver statuses, in the order of the codes of `sbw_can.wire`."""
+    """Receiver statuses, in the order of the codes of `sbw_can.bus.wire`."""
 
     OK = "OK"
     REPEATED = "REPEATED"
@@ -106,7 +106,7 @@ class Received:
 
 class Receiver:
     """Checks and decodes frames of the messages it is told to receive. Its state is
-    the arrays of `sbw_can.wire` (`rx_i`, `rx_f`, `other`), which the compiled monitor
+    the arrays of `sbw_can.bus.wire` (`rx_i`, `rx_f`, `other`), which the compiled monitor
     engine updates in place."""
 
     def __init__(self, contract: Contract, names: tuple[str, ...]) -> None:

@@ -1,7 +1,7 @@
 """candump replay: a recorded bus log through the monitor's own engine.
 
 `candump -l` logs (plain or .gz) are read in blocks of bytes, parsed by compiled code
-(`sbw_can.candump`) into frame arrays and fed block by block to the same compiled
+(`sbw_can.bus.candump`) into frame arrays and fed block by block to the same compiled
 engine the live monitor runs, so a recorded session replays to the same fault-status
 frames, and memory does not grow with the log. python-can's other formats (.asc, .blf,
 .trc, ...) go through `can.LogReader` into the same blocks.
@@ -27,11 +27,11 @@ from pathlib import Path
 import numpy as np
 
 import firmware_model as fm
-from sbw_can import candump
-from sbw_can.codec import message_flags
-from sbw_can.contract import Contract
-from sbw_can.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, MonitorEngine
-from sbw_can.wire import Frames
+from sbw_can.bus import candump
+from sbw_can.bus.codec import message_flags
+from sbw_can.bus.contract import Contract
+from sbw_can.bus.wire import Frames
+from sbw_can.diag.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, MonitorEngine
 
 CANDUMP_SUFFIXES = (".log", ".candump", ".txt")
 BLOCK_BYTES = 1 << 20

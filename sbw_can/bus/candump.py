@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbw_can import wire
-from sbw_can.wire import kernel
+from sbw_can.bus import wire
+from sbw_can.bus.wire import kernel
 
 # ci: counters and state kept across blocks
 CHAN_LEN, LINENO, FRAMES, OTHER_BUS, MALFORMED, SKIP, N_CI = range(7)

@@ -11,12 +11,12 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.calibration import cache_dir, default_calibration, source_hash
-from sbw_can.params import VehicleParams, load_vehicle
-from sbw_can.scenario import FAULT_UNITS, FAULTS, Measurements, Scenario
+from sbw_can.sim.calibration import cache_dir, default_calibration, source_hash
+from sbw_can.sim.params import VehicleParams, load_vehicle
+from sbw_can.sim.scenario import FAULT_UNITS, FAULTS, Measurements, Scenario
 
 if TYPE_CHECKING:
-    from sbw_can import plant
+    from sbw_can.sim import plant
 
 
 @dataclass(frozen=True)
@@ -51,10 +51,10 @@ def measurements(
     path = None
     if cache and nominal is None and extras is None and sensors is None:
         code = source_hash(
-            "sbw_can.plant",
-            "sbw_can.maneuvers",
-            "sbw_can.simulate",
-            "sbw_can.model",
+            "sbw_can.sim.plant",
+            "sbw_can.sim.maneuvers",
+            "sbw_can.sim.simulate",
+            "sbw_can.sim.model",
             data=("corvette_c5.toml", "sbw.dbc"),
         )
         which = hashlib.sha256(repr((sc, T_s)).encode()).hexdigest()[:16]
@@ -64,8 +64,8 @@ def measurements(
                 return Measurements(**{f.name: z[f.name] for f in fields(Measurements)})
         except (OSError, KeyError, ValueError):
             pass
-    from sbw_can import plant
-    from sbw_can.maneuvers import road_wheel_command
+    from sbw_can.sim import plant
+    from sbw_can.sim.maneuvers import road_wheel_command
 
     extras = extras or plant.DEFAULT_EXTRAS
     nominal = nominal or load_vehicle()

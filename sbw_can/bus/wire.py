@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from sbw_can.contract import TIMEOUT_CYCLES, Contract
+from sbw_can.bus.contract import TIMEOUT_CYCLES, Contract
 
 
 def _load_numba_numpy_support() -> None:

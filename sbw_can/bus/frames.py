@@ -17,8 +17,8 @@ import struct
 
 import can
 
-from sbw_can.codec import frame_flags
-from sbw_can.wire import Frames
+from sbw_can.bus.codec import frame_flags
+from sbw_can.bus.wire import Frames
 
 CAN_EFF_FLAG, CAN_RTR_FLAG, CAN_ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
 CANFD_MTU = 72

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from firmware_model.core import Calibration
 
-log = logging.getLogger("sbw_can.calibration")
+log = logging.getLogger("sbw_can.sim.calibration")
 _MEMO: dict[str | None, Calibration] = {}
 
 
@@ -33,7 +33,7 @@ def source_hash(*modules: str, data: tuple[str, ...] = ()) -> str:
     """sha256 of package files: modules of sbw_can/firmware_model and files of sbw_can/data."""
     h = hashlib.sha256()
     for mod in modules:
-        pkg, name = mod.split(".")
+        pkg, name = mod.rsplit(".", 1)
         h.update(resources.files(pkg).joinpath(f"{name}.py").read_bytes())
     for name in data:
         h.update(resources.files("sbw_can").joinpath("data", name).read_bytes())
@@ -42,9 +42,9 @@ def source_hash(*modules: str, data: tuple[str, ...] = ()) -> str:
 
 def _key(variant: str | None) -> str:
     files = source_hash(
-        "sbw_can.design",
-        "sbw_can.model",
-        "sbw_can.params",
+        "sbw_can.sim.design",
+        "sbw_can.sim.model",
+        "sbw_can.sim.params",
         "firmware_model.core",
         data=("corvette_c5.toml", "calibration.toml"),
     )
@@ -74,8 +74,8 @@ def default_calibration(variant: str | None = None) -> Calibration:
     except (OSError, ValueError, KeyError, TypeError):
         pass
     if cal is None:
-        from sbw_can.design import choice_from_settings, design
-        from sbw_can.params import load_settings, load_vehicle
+        from sbw_can.sim.design import choice_from_settings, design
+        from sbw_can.sim.params import load_settings, load_vehicle
 
         cal = design(load_vehicle(), choice_from_settings(load_settings(), variant))
         try:

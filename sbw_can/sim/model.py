@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbw_can.params import VehicleParams
+from sbw_can.sim.params import VehicleParams
 
 C = np.array([[0.0, 1.0, 0.0, 0.0]])  # measured output: yaw rate r
 
