@@ -244,7 +244,7 @@ def _not_running(s, status):
 
 
 @njit(cache=True, nogil=True)
-def _kernel(c, s, i, r, d, v, hw):
+def step_kernel(c, s, i, r, d, v, hw):
     """One fixed step of the core. Returns (rho1', rho2', diagnosis, status)."""
     s[S_STEPS] += 1.0
     if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
@@ -337,7 +337,7 @@ def _kernel(c, s, i, r, d, v, hw):
 @njit(cache=True, nogil=True)
 def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status):
     for n in range(i.shape[0]):
-        y1, y2, dg, st = _kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
+        y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
         out_f[n, 0] = y1
         out_f[n, 1] = y2
         out_raw[n, 0] = s[RAW1]
@@ -371,7 +371,7 @@ def step(
     flags `SUSPENDED`; in both cases no diagnosis is drawn and the observers are
     re-initialised from the next valid sample.
     """
-    y1, y2, dg, st = _kernel(
+    y1, y2, dg, st = step_kernel(
         cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad
     )
     return y1, y2, _DIAGNOSES[dg], _STATUSES[st]

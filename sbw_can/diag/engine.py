@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 import firmware_model as fm
-from firmware_model.core import THR1, THR2, _kernel
+from firmware_model.core import THR1, THR2, step_kernel
 from sbw_can.bus import wire
 from sbw_can.bus.codec import STATUSES, Receiver, frame_flags
 from sbw_can.bus.contract import INPUTS, Contract
@@ -357,7 +357,7 @@ def _step(
     hw = math.nan
     if _held_status(msg_f, ring_f, ring_i, sel[DRV], Q_DRV, hd, t, math.inf) == wire.OK:
         hw = math.radians(ring_f[Q_DRV, hd, R_V0])
-    y1, y2, dg, status = _kernel(c, s, i, r, d, v, hw)
+    y1, y2, dg, status = step_kernel(c, s, i, r, d, v, hw)
     rho1 = math.degrees(y1)
     rho2 = math.degrees(y2)
     dm = sel[DIAG]
