@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import can
 
 import firmware_model as fm
-from sbw_can.bus.contract import Contract
+from sbw_can.bus.wire import Layout
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 from sbw_can.diag.supervisor import MODE_FOR, Mode, Supervisor
@@ -66,14 +66,14 @@ class DemoResult:
         }
 
 
-def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool = True) -> DemoResult:
+def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = True) -> DemoResult:
     channel = f"sbw-demo-{uuid.uuid4().hex[:8]}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     emu_bus, mon_bus, sup_bus = buses
     stop = threading.Event()
-    engine = MonitorEngine(cal, contract)
+    engine = MonitorEngine(cal, layout)
     meas = measurements(sc, cal.T_s_s)
-    supervisor = Supervisor(contract)  # its start-up grace runs from here
+    supervisor = Supervisor(layout)  # its start-up grace runs from here
     onset_wall: list[float] = []
     counts = {"frames": 0}
     lock = threading.Lock()
@@ -119,7 +119,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, contract: Contract, echo: bool =
         threading.Thread(target=run_monitor, args=(mon_bus, engine, stop, None, on_status), daemon=True),
         threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
     ]
-    frames = list(frames_from(meas, contract, cal.T_s_s))  # encoded before the clock starts
+    frames = list(frames_from(meas, layout, cal.T_s_s))  # encoded before the clock starts
     try:
         for t in threads:
             t.start()

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from sbw_can.bus import candump
-from sbw_can.diag.replay import ReplayReport, candump_blocks
-from sbw_can.sim.emulator import candump_line
+from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, Frames
+from sbw_can.bus.logs import CandumpReader, candump_line
 
 # The reference: candump -l's line as a regular expression, Python's float for the time.
 LINE = re.compile(
@@ -80,10 +80,12 @@ def random_line(rng) -> bytes:
     return line.encode()
 
 
-def parsed(path, **kw):
-    report = ReplayReport()
+def parsed(path, channel=None, block_bytes=None, block_frames=1 << 15):
+    """Every frame of a log through CandumpReader, in blocks of the given sizes."""
+    reader = CandumpReader(path, channel, **({"block_bytes": block_bytes} if block_bytes else {}))
+    fr = Frames.empty(block_frames)
     frames = []
-    for fr, k in candump_blocks(path, report, **kw):
+    while k := reader.read(fr):
         for j in range(k):
             n = int(fr.dlen[j])
             fl = int(fr.flags[j])
@@ -92,12 +94,13 @@ def parsed(path, **kw):
                     float(fr.ts[j]),
                     int(fr.ids[j]),
                     fr.data[j, :n].tobytes(),
-                    bool(fl & 1),
-                    bool(fl & 2),
-                    bool(fl & 8),
+                    bool(fl & F_EXTENDED),
+                    bool(fl & F_REMOTE),
+                    bool(fl & F_FD),
                 )
             )
-    return frames, report
+    reader.close()
+    return frames, reader.report
 
 
 # Blocks longer than the longest line (~180 bytes) but short enough to cut lines often.

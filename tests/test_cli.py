@@ -1,10 +1,14 @@
 """The command line, run as a user runs it."""
 
+import argparse
 import json
 import subprocess
 import sys
 
 import pytest
+
+import sbw_can
+from sbw_can.cli import COMMANDS, build_parser
 
 KEYS = {
     "fault",
@@ -72,3 +76,68 @@ def test_design_prints_stable_eigenvalues():
     out = sbw("design", "--speed", "6.5")
     assert out.returncode == 0, out.stderr
     assert "open-loop eigenvalues" in out.stdout and "observer 2" in out.stdout
+
+
+def subparsers(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    (action,) = (a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+def _dests(p: argparse.ArgumentParser) -> set[str]:
+    return {a.dest for a in p._actions}
+
+
+def test_version():
+    out = sbw("--version")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == f"sbw-can {sbw_can.__version__}"
+
+
+def test_help_lists_every_command():
+    out = sbw("--help")
+    assert out.returncode == 0, out.stderr
+    for command in COMMANDS:
+        assert command in out.stdout
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_command_help_exits_0(command):
+    out = sbw(command, "--help")
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(f"usage: sbw-can {command}")
+
+
+def test_every_option_has_help():
+    parsers = subparsers(build_parser())
+    assert set(parsers) == set(COMMANDS)
+    missing = [
+        f"{name} {'/'.join(a.option_strings) or a.dest}"
+        for name, p in parsers.items()
+        for a in p._actions
+        if not a.help or a.help == argparse.SUPPRESS
+    ]
+    assert not missing
+
+
+def test_only_the_command_run_gets_the_bus_options():
+    assert {name for name, p in subparsers(build_parser()).items() if "interface" in _dests(p)} == {
+        "emulate",
+        "monitor",
+        "supervise",
+    }
+    for command in ("emulate", "monitor", "supervise", "replay"):
+        with_bus = {name for name, p in subparsers(build_parser(command)).items() if "interface" in _dests(p)}
+        assert with_bus == ({command} & {"emulate", "monitor", "supervise"})
+
+
+def test_replay_parser_imports_nothing_heavy():
+    code = (
+        "import sys\n"
+        "from sbw_can.cli import build_parser\n"
+        "build_parser('replay').parse_args(['replay', 'x.log', '--json'])\n"
+        "heavy = ('can', 'cantools', 'numba', 'llvmlite', 'scipy', 'matplotlib', 'firmware_model')\n"
+        "print(' '.join(m for m in heavy if m in sys.modules))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == []

@@ -4,16 +4,10 @@ import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 
 from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
-from sbw_can.bus.contract import load_contract
 
 
-@pytest.fixture
-def contract():
-    return load_contract()
-
-
-def test_frames_pass_profile1_check_and_carry_the_counter(contract):
-    tx = Transmitter(contract)
+def test_frames_pass_profile1_check_and_carry_the_counter(contract, layout):
+    tx = Transmitter(layout)
     for n in range(40):
         arb, data = tx.encode("SBW_Actuator", {"SteerAngle": 1.25, "MotorCurrent": -3.5})
         assert arb == 0xA0 and len(data) == 8
@@ -25,8 +19,8 @@ def test_frames_pass_profile1_check_and_carry_the_counter(contract):
     assert decoded["SteerAngle"] == pytest.approx(1.25) and decoded["MotorCurrent"] == pytest.approx(-3.5)
 
 
-def test_every_bit_flip_is_caught(contract):
-    _, data = Transmitter(contract).encode("ESC_Yaw", {"YawRate": 12.3, "LatAccel": 2.0})
+def test_every_bit_flip_is_caught(layout):
+    _, data = Transmitter(layout).encode("ESC_Yaw", {"YawRate": 12.3, "LatAccel": 2.0})
     for byte in range(8):
         for bit in range(8):
             bad = bytearray(data)
@@ -34,14 +28,14 @@ def test_every_bit_flip_is_caught(contract):
             assert not e2e_p01_check(bad, 0xC0, data_id_mode=E2E_P01_DATAID_BOTH), (byte, bit)
 
 
-def frames(contract, name, n, **signals):
-    tx = Transmitter(contract)
+def frames(layout, name, n, **signals):
+    tx = Transmitter(layout)
     return [tx.encode(name, signals)[1] for _ in range(n)]
 
 
-def test_receiver_statuses(contract):
-    rx = Receiver(contract, ("SBW_Actuator",))
-    f = frames(contract, "SBW_Actuator", 8, SteerAngle=2.0, MotorCurrent=1.0)
+def test_receiver_statuses(contract, layout):
+    rx = Receiver(layout, ("SBW_Actuator",))
+    f = frames(layout, "SBW_Actuator", 8, SteerAngle=2.0, MotorCurrent=1.0)
     assert rx.check(0.000, 0xA0, f[0]).status is E2EStatus.OK
     assert rx.check(0.005, 0xA0, f[1]).status is E2EStatus.OK
     assert rx.check(0.006, 0xA0, f[1]).status is E2EStatus.REPEATED
@@ -51,13 +45,13 @@ def test_receiver_statuses(contract):
     assert rx.check(0.016, 0xA0, f[5]).status is E2EStatus.OK  # re-synchronised on 4
     assert rx.check(0.017, 0xA0, f[7]).status is E2EStatus.WRONG_SEQUENCE
     assert rx.fresh("SBW_Actuator", 0.016) is E2EStatus.WRONG_SEQUENCE
-    bad = bytearray(frames(contract, "SBW_Actuator", 1, SteerAngle=2.0, MotorCurrent=1.0)[0])
+    bad = bytearray(frames(layout, "SBW_Actuator", 1, SteerAngle=2.0, MotorCurrent=1.0)[0])
     bad[3] ^= 0x10
     assert rx.check(0.020, 0xA0, bytes(bad)).status is E2EStatus.WRONG_CRC
     assert rx.check(0.025, 0xA0, f[0][:7]).status is E2EStatus.WRONG_DLC
     assert rx.fresh("SBW_Actuator", 0.026) is E2EStatus.WRONG_DLC
     # the wrong sequence re-synchronised the receiver on counter 7, so counter 8 is in sequence
-    counter8 = frames(contract, "SBW_Actuator", 9, SteerAngle=2.0, MotorCurrent=1.0)[8]
+    counter8 = frames(layout, "SBW_Actuator", 9, SteerAngle=2.0, MotorCurrent=1.0)[8]
     assert rx.check(0.030, 0xA0, counter8).status is E2EStatus.OK
     assert rx.fresh("SBW_Actuator", 0.031) is E2EStatus.OK
     assert rx.value("SBW_Actuator", "SteerAngle") == pytest.approx(2.0)
@@ -74,8 +68,8 @@ def test_receiver_statuses(contract):
     ) == (5, 1, 2, 1, 1)
 
 
-def test_foreign_frames_are_counted_never_raised(contract):
-    rx = Receiver(contract, ("SBW_Actuator",))
+def test_foreign_frames_are_counted_never_raised(layout):
+    rx = Receiver(layout, ("SBW_Actuator",))
     assert rx.check(0.0, 0x7FF, b"\x00" * 8).name is None
     assert rx.check(0.0, 0xA0, b"\x00" * 8, is_extended=True).name is None
     assert rx.check(0.0, 0x90, b"\x00" * 8).name is None  # DIAG_FaultStatus: not for this receiver

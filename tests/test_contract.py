@@ -8,7 +8,7 @@ import pytest
 import firmware_model as fm
 from sbw_can.bus.contract import REQUIRED, bus_load, frame_bits, load_contract
 from sbw_can.diag.supervisor import Mode
-from sbw_can.sim.emulator import EMULATED, emulator_load
+from sbw_can.sim.emulator import INPUTS, emulator_load
 
 DBC = Path(__file__).parent.parent / "dbc" / "sbw.dbc"
 
@@ -60,7 +60,7 @@ def test_frame_bits_from_first_principles():
 
 def test_emulator_bus_load_under_40_percent():
     c = load_contract()
-    rows = bus_load(c, EMULATED)
+    rows = bus_load(c, INPUTS)
     assert sum(r[1] for r in rows) == pytest.approx(450.0)  # frames/s: 200 + 100 + 100 + 50
     assert emulator_load(c) == pytest.approx(450 * 135 / 500_000)
     assert emulator_load(c) <= 0.40

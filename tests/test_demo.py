@@ -6,7 +6,6 @@ import sys
 
 import pytest
 
-from sbw_can.bus.contract import load_contract
 from sbw_can.demo import run_demo
 from sbw_can.sim.simulate import Scenario
 
@@ -19,8 +18,8 @@ from sbw_can.sim.simulate import Scenario
         ("none", "NORMAL"),
     ],
 )
-def test_demo_reaches_the_matching_mode_within_50ms(cal, fault, mode):
-    res = run_demo(Scenario(fault=fault, onset_s=1.6, duration_s=2.0), cal, load_contract(), echo=False)
+def test_demo_reaches_the_matching_mode_within_50ms(cal, layout, fault, mode):
+    res = run_demo(Scenario(fault=fault, onset_s=1.6, duration_s=2.0), cal, layout, echo=False)
     s = res.summary()
     assert s["final_mode"] == mode and res.ok
     assert s["e2e_errors"] == 0

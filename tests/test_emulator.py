@@ -8,20 +8,14 @@ import can
 import numpy as np
 import pytest
 
-from sbw_can.bus.contract import load_contract
-from sbw_can.sim.emulator import EMULATED, frames_from, send_live, write_log
+from sbw_can.sim.emulator import INPUTS, frames_from, send_live, write_log
 from sbw_can.sim.simulate import Scenario, measurements
 
 
-@pytest.fixture(scope="module")
-def contract():
-    return load_contract()
-
-
-def test_frames_follow_the_dbc_cycles(contract, cal):
+def test_frames_follow_the_dbc_cycles(contract, cal, layout):
     meas = measurements(Scenario(duration_s=1.0), cal.T_s_s)
-    frames = list(frames_from(meas, contract, cal.T_s_s))
-    for name in EMULATED:
+    frames = list(frames_from(meas, layout, cal.T_s_s))
+    for name in INPUTS:
         msg = contract.message(name)
         ts = np.array([f.t_s for f in frames if f.arbitration_id == msg.frame_id])
         assert np.allclose(np.diff(ts), contract.cycle_s(name))
@@ -30,10 +24,10 @@ def test_frames_follow_the_dbc_cycles(contract, cal):
     assert same == sorted(same) == [0xA0, 0xB0, 0xC0, 0xD0]
 
 
-def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path):
+def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path, layout):
     meas = measurements(Scenario(duration_s=0.5), cal.T_s_s)
     path = tmp_path / "a.log"
-    n = write_log(meas, contract, cal.T_s_s, path)
+    n = write_log(meas, layout, cal.T_s_s, path)
     first = path.read_text().splitlines()[0]
     assert first == "(0.000000) vcan0 0A0#" + first.split("#")[1] and len(first.split("#")[1]) == 16
     msgs = list(can.LogReader(str(path)))
@@ -42,7 +36,7 @@ def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path):
     assert decoded["SteerAngle"] == pytest.approx(np.degrees(meas.steer_angle_rad[0]), abs=0.005)
 
 
-def test_live_schedule_is_drift_free(contract, cal):
+def test_live_schedule_is_drift_free(layout, cal):
     """2 s live on a virtual bus: the Actuator period within 2 % of 5 ms and no drift."""
     meas = measurements(Scenario(duration_s=2.0), cal.T_s_s)
     channel = f"emu-{uuid.uuid4().hex[:6]}"
@@ -59,7 +53,7 @@ def test_live_schedule_is_drift_free(contract, cal):
     th = threading.Thread(target=listen)
     th.start()
     t0 = time.monotonic()
-    sent = send_live(tx, frames_from(meas, contract, cal.T_s_s))
+    sent = send_live(tx, frames_from(meas, layout, cal.T_s_s))
     elapsed = time.monotonic() - t0
     time.sleep(0.1)
     stop.set()

@@ -9,24 +9,18 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import firmware_model as fm
-from sbw_can.bus.contract import load_contract
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.sim.emulator import Frame, frames_from
 from sbw_can.sim.simulate import Scenario, measurements, run_scenario
 
 
 @pytest.fixture(scope="module")
-def contract():
-    return load_contract()
+def clean_frames(layout, cal):
+    return list(frames_from(measurements(Scenario(duration_s=4.0, seed=2), cal.T_s_s), layout, cal.T_s_s))
 
 
-@pytest.fixture(scope="module")
-def clean_frames(contract, cal):
-    return list(frames_from(measurements(Scenario(duration_s=4.0, seed=2), cal.T_s_s), contract, cal.T_s_s))
-
-
-def run(cal, contract, frames):
-    eng = MonitorEngine(cal, contract)
+def run(cal, layout, frames):
+    eng = MonitorEngine(cal, layout)
     out = []
     for f in frames:
         out += eng.feed(f.t_s, f.arbitration_id, f.data)
@@ -35,19 +29,19 @@ def run(cal, contract, frames):
 
 
 @pytest.mark.parametrize("fault", ["steer-angle-bias", "yaw-rate-bias"])
-def test_bus_path_diagnoses_like_the_simulation(cal, contract, fault):
+def test_bus_path_diagnoses_like_the_simulation(cal, contract, fault, layout):
     sc = Scenario(fault=fault, onset_s=2.5, duration_s=3.5, seed=7)
     sim = run_scenario(sc, cal)
     k_sim = int(np.flatnonzero(sim.trace.diagnosis != 0)[0])
-    eng, out = run(cal, contract, list(frames_from(sim.meas, contract, cal.T_s_s)))
+    eng, out = run(cal, layout, list(frames_from(sim.meas, layout, cal.T_s_s)))
     first = eng.first_diagnosis
     assert first is not None and first.diagnosis.name == sim.summary()["diagnosis"]
     assert abs(first.step - k_sim) <= 1
     assert [f.step for f in out] == list(range(len(out)))  # one status frame per step, none skipped
 
 
-def test_clean_stream_is_all_ok(cal, contract, clean_frames):
-    eng, out = run(cal, contract, clean_frames)
+def test_clean_stream_is_all_ok(cal, layout, clean_frames):
+    eng, out = run(cal, layout, clean_frames)
     assert eng.rx.counts["OK"] == len(clean_frames) and eng.rx.e2e_errors == 0
     assert {f.status for f in out[200:]} == {fm.Status.ACTIVE}
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
@@ -64,40 +58,40 @@ def status_after(out, t, n=3):
     return [f.status for f in out if f.t_s > t][:n]
 
 
-def test_corrupted_crc_flags_the_step_and_no_diagnosis(cal, contract, clean_frames):
+def test_corrupted_crc_flags_the_step_and_no_diagnosis(cal, layout, clean_frames):
     victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xA0)
     bad = bytearray(victim.data)
     bad[2] ^= 0x40
     frames = [Frame(f.t_s, f.arbitration_id, bytes(bad)) if f is victim else f for f in clean_frames]
-    eng, out = run(cal, contract, frames)
+    eng, out = run(cal, layout, frames)
     assert eng.rx.counts["WRONG_CRC"] == 1
     assert status_after(out, victim.t_s, 1) == [fm.Status.INPUT_INVALID]
     assert eng.stats.invalid_steps["SBW_Actuator.WRONG_CRC"] == 1
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
 
 
-def test_repeated_counter_is_ignored_not_invalid(cal, contract, clean_frames):
+def test_repeated_counter_is_ignored_not_invalid(cal, layout, clean_frames):
     victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xC0)
     frames = inject(clean_frames, victim.t_s, Frame(victim.t_s + 1e-4, victim.arbitration_id, victim.data))
-    eng, out = run(cal, contract, frames)
+    eng, out = run(cal, layout, frames)
     assert eng.rx.counts["REPEATED"] == 1
     assert fm.Status.INPUT_INVALID not in {f.status for f in out}
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
 
 
-def test_wrong_dlc_and_unknown_id_are_counted(cal, contract, clean_frames):
+def test_wrong_dlc_and_unknown_id_are_counted(cal, layout, clean_frames):
     victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xA0)
     frames = [Frame(f.t_s, f.arbitration_id, f.data[:6]) if f is victim else f for f in clean_frames]
     frames = inject(frames, 2.5, Frame(2.5001, 0x321, b"\x01\x02"))
-    eng, out = run(cal, contract, frames)
+    eng, out = run(cal, layout, frames)
     assert eng.rx.counts["WRONG_DLC"] == 1 and eng.rx.counts["unknown_id"] == 1
     assert status_after(out, victim.t_s, 1) == [fm.Status.INPUT_INVALID]
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
 
 
-def test_100ms_gap_times_out_inputs_then_recovers(cal, contract, clean_frames):
+def test_100ms_gap_times_out_inputs_then_recovers(cal, layout, clean_frames):
     frames = [f for f in clean_frames if not (2.0 <= f.t_s < 2.1)]
-    eng, out = run(cal, contract, frames)
+    eng, out = run(cal, layout, frames)
     during = [f for f in out if 2.06 < f.t_s < 2.1]
     assert during and all(f.status is fm.Status.INPUT_INVALID for f in during)
     assert eng.stats.invalid_steps["SBW_Actuator.NO_NEW_DATA"] > 0
@@ -107,19 +101,19 @@ def test_100ms_gap_times_out_inputs_then_recovers(cal, contract, clean_frames):
     assert len(out) == pytest.approx(4.0 / cal.T_s_s, abs=1)  # steps kept running through the gap
 
 
-def test_timestamps_backwards_and_jumps(cal, contract, clean_frames):
+def test_timestamps_backwards_and_jumps(cal, layout, clean_frames):
     frames = list(clean_frames)
     frames.insert(300, Frame(frames[300].t_s - 0.5, frames[300].arbitration_id, frames[300].data))
     late = [Frame(f.t_s + 3600.0, f.arbitration_id, f.data) for f in clean_frames[:400]]
-    eng, out = run(cal, contract, frames + late)
+    eng, out = run(cal, layout, frames + late)
     assert eng.stats.time_backwards == 1 and eng.stats.time_jumps == 1
     assert len(out) < 2 * 4.0 / cal.T_s_s  # the hour was not stepped through
     ts = [f.t_s for f in out]
     assert all(b > a for a, b in itertools.pairwise(ts))
 
 
-def test_non_finite_timestamp_is_counted(cal, contract, clean_frames):
-    eng = MonitorEngine(cal, contract)
+def test_non_finite_timestamp_is_counted(cal, layout, clean_frames):
+    eng = MonitorEngine(cal, layout)
     assert eng.feed(math.nan, 0xA0, clean_frames[0].data) == []
     assert eng.stats.bad_timestamps == 1
 
@@ -141,8 +135,8 @@ def random_frames(rng: np.random.Generator, n: int, t0: float, t1: float) -> lis
     return out
 
 
-def merge_and_run(cal, contract, clean, extra):
-    eng = MonitorEngine(cal, contract)
+def merge_and_run(cal, layout, clean, extra):
+    eng = MonitorEngine(cal, layout)
     out = []
     i = 0
     for f in clean:
@@ -165,10 +159,10 @@ def check_survived(eng, out, clean):
 
 @settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.integers(0, 2**32 - 1))
-def test_survives_10000_random_frames_among_real_traffic(cal, contract, clean_frames, seed):
+def test_survives_10000_random_frames_among_real_traffic(cal, layout, clean_frames, seed):
     """5 x 2000 random frames merged into a real 4 s stream."""
     extra = random_frames(np.random.default_rng(seed), 2000, 0.5, 3.9)
-    eng, out = merge_and_run(cal, contract, clean_frames, extra)
+    eng, out = merge_and_run(cal, layout, clean_frames, extra)
     check_survived(eng, out, clean_frames)
     assert eng.rx.counts["unknown_id"] + eng.rx.counts["other_contract_id"] > 0
 
@@ -186,12 +180,12 @@ def test_survives_10000_random_frames_among_real_traffic(cal, contract, clean_fr
         max_size=60,
     )
 )
-def test_survives_crafted_frames(cal, contract, clean_frames, extra):
-    eng, out = merge_and_run(cal, contract, clean_frames, sorted(extra))
+def test_survives_crafted_frames(cal, layout, clean_frames, extra):
+    eng, out = merge_and_run(cal, layout, clean_frames, sorted(extra))
     check_survived(eng, out, clean_frames)
 
 
-def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, contract):
+def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, layout):
     """The same bad frames sent on a python-can virtual bus to the running monitor loop."""
     import threading
     import uuid
@@ -204,14 +198,14 @@ def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, contract):
 
     channel = f"bad-{uuid.uuid4().hex[:6]}"
     emu, mon, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
-    engine = MonitorEngine(cal, contract)
+    engine = MonitorEngine(cal, layout)
     stop = threading.Event()
     th = threading.Thread(target=run_monitor, args=(mon, engine, stop))
     th.start()
-    frames = list(frames_from(measurements(Scenario(duration_s=2.5, seed=4), cal.T_s_s), contract, cal.T_s_s))
+    frames = list(frames_from(measurements(Scenario(duration_s=2.5, seed=4), cal.T_s_s), layout, cal.T_s_s))
     # A rogue frame with a good CRC and an in-sequence counter is accepted (that is what
     # E2E Profile 1 can and cannot tell), so the repeated one carries the true speed.
-    _, speed = Transmitter(contract).encode("ESC_Speed", {"VehicleSpeed": 6.5})
+    _, speed = Transmitter(layout).encode("ESC_Speed", {"VehicleSpeed": 6.5})
 
     def inject(frame: Frame, sent_at: float) -> None:
         if frame.t_s == 1.5 and frame.arbitration_id == 0xA0:

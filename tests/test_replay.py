@@ -15,42 +15,38 @@ import can
 import pytest
 
 from sbw_can.bus.contract import load_contract
+from sbw_can.bus.logs import LogError, candump_line
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine
-from sbw_can.diag.replay import ReplayError, replay, summary
+from sbw_can.diag.replay import replay, summary
 from sbw_can.sim.calibration import default_calibration
-from sbw_can.sim.emulator import candump_line, frames_from, send_live, write_log
+from sbw_can.sim.emulator import frames_from, send_live, write_log
 from sbw_can.sim.simulate import Scenario, measurements, run_scenario
 
 
 @pytest.fixture(scope="module")
-def contract():
-    return load_contract()
-
-
-@pytest.fixture(scope="module")
-def fault_log(tmp_path_factory, cal, contract):
+def fault_log(tmp_path_factory, cal, layout):
     path = tmp_path_factory.mktemp("logs") / "a.log"
     sc = Scenario(fault="steer-angle-bias", onset_s=2.5, duration_s=4.0, seed=3)
-    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, path)
+    write_log(measurements(sc, cal.T_s_s), layout, cal.T_s_s, path)
     return sc, path
 
 
-def test_replay_equals_simulate_and_is_repeatable(cal, contract, fault_log, tmp_path):
+def test_replay_equals_simulate_and_is_repeatable(cal, layout, fault_log, tmp_path):
     sc, path = fault_log
-    eng, rep, _ = replay(path, cal, contract, tmp_path / "d1.log")
+    eng, rep, _ = replay(path, cal, layout, tmp_path / "d1.log")
     s = summary(eng, rep)
     sim = run_scenario(sc, cal).summary()
     assert s["diagnosis"] == sim["diagnosis"] == "STEER_ANGLE_SENSOR"
     assert abs(s["detection_time_s"] - sim["detection_time_s"]) <= cal.T_s_s
     assert s["steps"] == 4.0 / cal.T_s_s and s["frames"] == 4.0 / cal.T_s_s * 2.25
-    replay(path, cal, contract, tmp_path / "d2.log")
+    replay(path, cal, layout, tmp_path / "d2.log")
     assert (tmp_path / "d1.log").read_bytes() == (tmp_path / "d2.log").read_bytes()
     lines = (tmp_path / "d1.log").read_text().splitlines()
     assert len(lines) == s["steps"] and lines[0].startswith("(0.002500) vcan0 090#")
 
 
-def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path):
+def test_live_session_replays_to_the_same_status_frames(cal, layout, tmp_path):
     """Emulator and monitor live on a virtual bus, everything recorded; the replay of the
     recording emits the live monitor's DIAG_FaultStatus frames, byte for byte."""
     channel = f"rec-{uuid.uuid4().hex[:6]}"
@@ -64,7 +60,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path)
             if m is not None:
                 recorded.append(m)
 
-    engine = MonitorEngine(cal, contract)
+    engine = MonitorEngine(cal, layout)
     threads = [
         threading.Thread(target=run_monitor, args=(mon, engine, stop)),
         threading.Thread(target=record),
@@ -72,7 +68,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path)
     for t in threads:
         t.start()
     sc = Scenario(fault="yaw-rate-bias", onset_s=1.5, duration_s=2.0, seed=5)
-    send_live(emu, frames_from(measurements(sc, cal.T_s_s), contract, cal.T_s_s))
+    send_live(emu, frames_from(measurements(sc, cal.T_s_s), layout, cal.T_s_s))
     time.sleep(0.2)
     stop.set()
     for t in threads:
@@ -85,7 +81,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path)
     with open(path, "w") as f:
         for m in recorded:
             f.write(candump_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)))
-    eng2, _, _ = replay(path, cal, contract, tmp_path / "replayed.log")
+    eng2, _, _ = replay(path, cal, layout, tmp_path / "replayed.log")
     replayed = [
         bytes.fromhex(line.split("#")[1]) for line in (tmp_path / "replayed.log").read_text().splitlines()
     ]
@@ -97,7 +93,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, contract, tmp_path)
     assert eng2.first_diagnosis.step == engine.first_diagnosis.step
 
 
-def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, tmp_path):
+def test_malformed_lines_other_buses_and_time_faults(cal, layout, fault_log, tmp_path):
     _, path = fault_log
     lines = path.read_text().splitlines(keepends=True)
     lines.insert(10, "garbage that is no frame\n")
@@ -109,7 +105,7 @@ def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, t
     )  # a jump (an input frame: only inputs drive the clock)
     bad = tmp_path / "bad.log"
     bad.write_text("".join(lines))
-    eng, rep, _ = replay(bad, cal, contract)
+    eng, rep, _ = replay(bad, cal, layout)
     s = summary(eng, rep)
     assert s["malformed_lines"] == 2
     assert [e["line"] for e in s["malformed_examples"]] == [11, 21]
@@ -117,25 +113,25 @@ def test_malformed_lines_other_buses_and_time_faults(cal, contract, fault_log, t
     assert s["diagnosis"] == "STEER_ANGLE_SENSOR"  # the good frames still diagnose
 
 
-def test_gzip_and_truncated_gzip(cal, contract, fault_log, tmp_path):
+def test_gzip_and_truncated_gzip(cal, layout, fault_log, tmp_path):
     _, path = fault_log
     gz = tmp_path / "a.log.gz"
     gz.write_bytes(gzip.compress(path.read_bytes()))
-    full = summary(*replay(gz, cal, contract)[:2])
+    full = summary(*replay(gz, cal, layout)[:2])
     assert full["frames"] == 4.0 / cal.T_s_s * 2.25 and not full["truncated"]
     cut = tmp_path / "cut.log.gz"
     cut.write_bytes(gz.read_bytes()[: len(gz.read_bytes()) // 2])
-    part = summary(*replay(cut, cal, contract)[:2])
+    part = summary(*replay(cut, cal, layout)[:2])
     assert part["truncated"] and 0 < part["frames"] < full["frames"]
 
 
-def test_other_formats_through_logreader(cal, contract, fault_log, tmp_path):
+def test_other_formats_through_logreader(cal, layout, fault_log, tmp_path):
     _, path = fault_log
     asc = tmp_path / "a.asc"
     with can.ASCWriter(str(asc)) as w:
         for m in can.LogReader(str(path)):
             w.on_message_received(m)
-    s = summary(*replay(asc, cal, contract)[:2])
+    s = summary(*replay(asc, cal, layout)[:2])
     assert s["diagnosis"] == "STEER_ANGLE_SENSOR"
 
 
@@ -152,8 +148,8 @@ def test_unreadable_input_exits_nonzero_with_message(tmp_path, content):
     )
     assert out.returncode == 2
     assert "cannot open" in out.stderr or "not a candump log" in out.stderr
-    with pytest.raises(ReplayError):
-        replay(path, default_calibration(), load_contract())
+    with pytest.raises(LogError):
+        replay(path, default_calibration(), load_contract().layout)
 
 
 def test_cli_acceptance(tmp_path):
@@ -199,7 +195,7 @@ def test_cli_acceptance(tmp_path):
     assert d1.read_bytes() == d2.read_bytes()
 
 
-def test_only_input_frames_drive_the_step_clock(cal, contract, fault_log, tmp_path):
+def test_only_input_frames_drive_the_step_clock(cal, layout, fault_log, tmp_path):
     """Frames of other messages (here the supervisor's SUP_State for 30 s before the
     emulator starts) are counted but do not anchor or advance the steps: the live
     daemon's kernel filter keeps them from its engine, and replay must match it."""
@@ -212,8 +208,8 @@ def test_only_input_frames_drive_the_step_clock(cal, contract, fault_log, tmp_pa
     ]
     mixed = tmp_path / "mixed.log"
     mixed.write_text("".join(sorted(sup + shifted, key=lambda line: float(line[1 : line.index(")")]))))
-    eng, _, _ = replay(mixed, cal, contract, tmp_path / "d.log")
-    plain, _, _ = replay(path, cal, contract, tmp_path / "d0.log")
+    eng, _, _ = replay(mixed, cal, layout, tmp_path / "d.log")
+    plain, _, _ = replay(path, cal, layout, tmp_path / "d0.log")
     assert eng.rx.counts["other_contract_id"] == 3000
     assert eng.stats.steps == plain.stats.steps  # no steps for the 30 s before the first input
     first = (tmp_path / "d.log").read_text().splitlines()[0]
@@ -225,7 +221,7 @@ def test_only_input_frames_drive_the_step_clock(cal, contract, fault_log, tmp_pa
 
 
 def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_it(
-    cal, contract, fault_log, tmp_path
+    cal, layout, fault_log, tmp_path
 ):
     """Inputs silent past every timeout, then back at another phase of the step grid (a
     restarted sender): the grid is re-anchored half a step after the first frame back, so
@@ -240,7 +236,7 @@ def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_
     ]
     restarted = tmp_path / "restart.log"
     restarted.write_text("".join(moved))
-    eng, _, _ = replay(restarted, cal, contract, tmp_path / "d.log")
+    eng, _, _ = replay(restarted, cal, layout, tmp_path / "d.log")
     steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d.log").read_text().splitlines()]
     back = 1.0 + gap
     after = [t for t in steps if t > back]
@@ -273,7 +269,7 @@ def _payloads(path):
 
 
 @pytest.mark.parametrize("fault", ["none", "yaw-rate-bias", "steer-angle-bias"])
-def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
+def test_late_frames_are_read_in_their_own_step(cal, layout, tmp_path, fault):
     """A loaded sender: 5 % of the emulator's instants go out 2.5 to 19.5 ms late (the frames
     after them queue behind), all others up to 0.5 ms late. Within the 20 ms allowance
     every frame is still read in the step of its slot, so the status frames are the clean
@@ -281,13 +277,13 @@ def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
     arrival read 1 % of instants late by 2.5-7.5 ms as a yaw-rate fault in 4 of 5 logs.)"""
     sc = Scenario(fault=fault, onset_s=3.0, duration_s=6.0, seed=21)
     clean = tmp_path / "clean.log"
-    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    write_log(measurements(sc, cal.T_s_s), layout, cal.T_s_s, clean)
     rng = random.Random(5)
     late = {k: rng.uniform(2.5e-3, 19.5e-3) for k in range(int(6.0 / cal.T_s_s)) if rng.random() < 0.05}
     jitter = [rng.uniform(0.0, 0.5e-3) for _ in range(int(6.0 / cal.T_s_s) + 1)]
     loaded = _restamp(clean, tmp_path / "late.log", lambda t, k: t + late.get(k, jitter[k]))
-    e0, _, _ = replay(clean, cal, contract, tmp_path / "d0.log")
-    e1, _, _ = replay(loaded, cal, contract, tmp_path / "d1.log")
+    e0, _, _ = replay(clean, cal, layout, tmp_path / "d0.log")
+    e1, _, _ = replay(loaded, cal, layout, tmp_path / "d1.log")
     assert len(late) > 50
     assert e1.stats.steps == e0.stats.steps == 6.0 / cal.T_s_s
     assert _payloads(tmp_path / "d1.log") == _payloads(tmp_path / "d0.log")
@@ -298,17 +294,17 @@ def test_late_frames_are_read_in_their_own_step(cal, contract, tmp_path, fault):
 
 
 @pytest.mark.parametrize("ppm", [-500.0, 500.0])
-def test_sender_clock_drift_is_followed(cal, contract, tmp_path, ppm):
+def test_sender_clock_drift_is_followed(cal, layout, tmp_path, ppm):
     """The sender's clock runs 500 ppm off ours (five times a crystal's tolerance): over a
     12 s log its frames drift 6 ms, more than a step, against the first one's grid. The
     lattices follow: the steps keep the sender's period and the status frames are those
     of the undrifted log, diagnosis included."""
     path = tmp_path / "a.log"
     sc = Scenario(fault="steer-angle-bias", onset_s=10.0, duration_s=12.0, seed=4)
-    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, path)
+    write_log(measurements(sc, cal.T_s_s), layout, cal.T_s_s, path)
     drifted = _restamp(path, tmp_path / "drift.log", lambda t, k: 50.0 + t * (1.0 + ppm * 1e-6))
-    e0, _, _ = replay(path, cal, contract, tmp_path / "d0.log")
-    e1, _, _ = replay(drifted, cal, contract, tmp_path / "d1.log")
+    e0, _, _ = replay(path, cal, layout, tmp_path / "d0.log")
+    e1, _, _ = replay(drifted, cal, layout, tmp_path / "d1.log")
     assert _payloads(tmp_path / "d1.log") == _payloads(tmp_path / "d0.log")
     assert e1.first_diagnosis.step == e0.first_diagnosis.step
     assert e1.state.diagnosis.name == "STEER_ANGLE_SENSOR"
@@ -318,7 +314,7 @@ def test_sender_clock_drift_is_followed(cal, contract, tmp_path, ppm):
 
 
 @pytest.mark.parametrize("fault", ["none", "steer-angle-bias"])
-def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contract, tmp_path, fault):
+def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, layout, tmp_path, fault):
     """The sender stalls for the first 2 s and then sends its backlog 4 times as fast (the
     frames of one instant still together, counters running on): the frames come up to 2 s
     before their slots. Those steps are INPUT_INVALID (STALE), none diagnoses; once the
@@ -326,10 +322,10 @@ def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contrac
     (Taken as they came, the compressed data drew a false yaw-rate diagnosis.)"""
     sc = Scenario(fault=fault, onset_s=5.0, duration_s=8.0, seed=8)
     clean = tmp_path / "clean.log"
-    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    write_log(measurements(sc, cal.T_s_s), layout, cal.T_s_s, clean)
     late = _restamp(clean, tmp_path / "backlog.log", lambda t, k: max(t, 2.0 + 0.25 * t))
-    e0, _, _ = replay(clean, cal, contract, None)
-    e1, _, _ = replay(late, cal, contract, None)
+    e0, _, _ = replay(clean, cal, layout, None)
+    e1, _, _ = replay(late, cal, layout, None)
     assert e1.stats.steps == e0.stats.steps == 8.0 / cal.T_s_s  # one step per actuator frame
     caught_up = 2.0 / 0.75  # 2 + t/4 = t
     flagged = [t for t in e1.transitions if t.what == "status" and t.new == "INPUT_INVALID"]
@@ -344,7 +340,7 @@ def test_a_sender_catching_up_on_a_backlog_is_flagged_not_diagnosed(cal, contrac
 
 
 @pytest.mark.parametrize("fault", ["none", "yaw-rate-bias"])
-def test_a_stalling_sender_flags_the_steps_it_misses(cal, contract, tmp_path, fault):
+def test_a_stalling_sender_flags_the_steps_it_misses(cal, layout, tmp_path, fault):
     """The sender stalls four times for 25 to 60 ms (longer than the 20 ms a step waits)
     and then sends what it owes back to back. The steps whose own frames did not come in
     time are INPUT_INVALID (STALE): a held older value would be a sample out of its time.
@@ -352,15 +348,15 @@ def test_a_stalling_sender_flags_the_steps_it_misses(cal, contract, tmp_path, fa
     stalls (and the 1 s warm-up that follows them) is found at the clean log's step."""
     sc = Scenario(fault=fault, onset_s=6.5, duration_s=8.0, seed=11)
     clean = tmp_path / "clean.log"
-    write_log(measurements(sc, cal.T_s_s), contract, cal.T_s_s, clean)
+    write_log(measurements(sc, cal.T_s_s), layout, cal.T_s_s, clean)
     stalls = [(1.3013, 0.030), (2.1027, 0.060), (3.7031, 0.025), (4.6042, 0.040)]
 
     def stamp(t, k):
         return next((s + d for s, d in stalls if s <= t < s + d), t)
 
     stalled = _restamp(clean, tmp_path / "stalled.log", stamp)
-    e0, _, _ = replay(clean, cal, contract, None)
-    e1, _, _ = replay(stalled, cal, contract, None)
+    e0, _, _ = replay(clean, cal, layout, None)
+    e1, _, _ = replay(stalled, cal, layout, None)
     assert e1.stats.steps == e0.stats.steps == 8.0 / cal.T_s_s
     assert e1.stats.invalid_steps["SBW_Actuator.STALE"] > 0
     flagged = [t.step for t in e1.transitions if t.what == "status" and t.new == "INPUT_INVALID"]

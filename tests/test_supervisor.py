@@ -90,10 +90,9 @@ def test_undefined_values_are_safe_stop():
     assert lg.mode is Mode.SAFE_STOP
 
 
-def test_frames_failing_e2e_count_as_silence():
-    contract = load_contract()
-    sup = Supervisor(contract, start_s=0.0)
-    tx = Transmitter(contract)
+def test_frames_failing_e2e_count_as_silence(layout):
+    sup = Supervisor(layout, start_s=0.0)
+    tx = Transmitter(layout)
     arb, good = tx.encode(
         "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1}
     )
@@ -111,13 +110,13 @@ def test_frames_failing_e2e_count_as_silence():
     assert sup.logic.mode is Mode.SAFE_STOP and "silent or failing E2E" in sup.logic.changes[0].cause
 
 
-def test_sup_state_every_10ms_on_a_virtual_bus():
+def test_sup_state_every_10ms_on_a_virtual_bus(layout):
     contract = load_contract()
     channel = f"sup-{uuid.uuid4().hex[:6]}"
     sup_bus = can.Bus(interface="virtual", channel=channel)
     listener = can.Bus(interface="virtual", channel=channel)
     stop = threading.Event()
-    sup = Supervisor(contract)
+    sup = Supervisor(layout)
     th = threading.Thread(target=sup.run, args=(sup_bus, stop))
     th.start()
     stamps = []

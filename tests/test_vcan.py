@@ -159,13 +159,6 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> t
 
 
 @pytest.fixture(scope="module")
-def contract():
-    from sbw_can.bus.contract import load_contract
-
-    return load_contract()
-
-
-@pytest.fixture(scope="module")
 def session():
     """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
     yaw-rate fault; SIGTERM ends the monitor before the emulator stops."""
@@ -307,7 +300,7 @@ def test_canplayer_log_is_diagnosed_live_like_replay(contract):
     assert abs(n_live - n_replay) <= 2
 
 
-def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
+def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout):
     """cansend: a bad CRC, a repeated counter, a wrong DLC; cangen floods random frames.
     (Random frames on our ids pass Profile 1 about once in 2000; over this flood that
     leaves a ~0.3 % chance of a value being accepted, the protocol's residual risk.)"""
@@ -324,8 +317,8 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract):
     # longer than the 20 ms cycle in the guest).
     # A frame with a good CRC and an in-sequence counter is accepted (E2E Profile 1 cannot
     # tell a masquerade from the sender), so the repeated frame carries a true speed.
-    _, speed = Transmitter(contract).encode("ESC_Speed", {"VehicleSpeed": 6.5})
-    _, actuator = Transmitter(contract).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
+    _, speed = Transmitter(layout).encode("ESC_Speed", {"VehicleSpeed": 6.5})
+    _, actuator = Transmitter(layout).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
     bad_crc = bytes([actuator[0] ^ 0x5A]) + actuator[1:]
     for frame in (f"0A0#{bad_crc.hex()}", f"0D0#{speed.hex()}", f"0D0#{speed.hex()}", "0A0#0011"):
         subprocess.run(["cansend", IFACE, frame], check=True)

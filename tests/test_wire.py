@@ -9,7 +9,7 @@ from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
 
 from sbw_can.bus import wire
 from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
-from sbw_can.bus.contract import Contract, load_contract
+from sbw_can.bus.contract import Contract
 
 # Intel and Motorola signals, signed and unsigned, offsets, odd lengths, a byte-crossing
 # Motorola signal, and a signal in the high nibble of the counter's byte.
@@ -26,11 +26,6 @@ BO_ 291 MIXED: 8 A
  SG_ IntelOdd : 45|13@1- (0.02,0) [-81.92|81.9] "" B
  SG_ Flag : 58|1@1+ (1,0) [0|1] "" B
 """
-
-
-@pytest.fixture(scope="module")
-def contract():
-    return load_contract()
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +65,7 @@ def test_encode_equals_cantools_and_e2e(contract, mixed, which):
     c = contract if which == "bundled" else mixed
     rng = np.random.default_rng(7)
     for msg in c.db.messages:
-        tx = Transmitter(c)
+        tx = Transmitter(c.layout)
         for n, values in enumerate(random_values(msg, rng, 400)):
             arb, data = tx.encode(msg.name, values)
             ref = bytearray(msg.encode({**values, "CRC": 0, "Counter": n % 15}, scaling=True, strict=False))
@@ -93,7 +88,7 @@ def test_decode_equals_cantools_on_random_payloads(contract, mixed, which):
             assert out.tolist() == [ref[s] for s in lay.signal_names[m]], msg.name
 
 
-def test_crc_and_check_equal_profile1(contract):
+def test_crc_and_check_equal_profile1(layout):
     rng = np.random.default_rng(3)
     for frame_id in (0x000, 0x0A0, 0x123, 0x7FF):
         for payload in rng.integers(0, 256, size=(300, 8), dtype=np.uint8):
@@ -101,8 +96,8 @@ def test_crc_and_check_equal_profile1(contract):
             e2e_p01_protect(ref, frame_id, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
             assert wire.crc_p01(payload, frame_id) == ref[0]
     # the receiver's verdict on corrupted frames is the library's verdict
-    rx = Receiver(contract, ("ESC_Yaw",))
-    _, good = Transmitter(contract).encode("ESC_Yaw", {"YawRate": 3.0, "LatAccel": -1.0})
+    rx = Receiver(layout, ("ESC_Yaw",))
+    _, good = Transmitter(layout).encode("ESC_Yaw", {"YawRate": 3.0, "LatAccel": -1.0})
     for k in range(2000):
         bad = bytearray(good)
         for _ in range(1 + k % 3):

@@ -28,7 +28,7 @@ def warm() -> None:
     import firmware_model as fm
     from sbw_can.bus.codec import Receiver, Transmitter
     from sbw_can.bus.contract import load_contract
-    from sbw_can.cli import _scenario, build_parser
+    from sbw_can.cli import build_parser, scenario_of
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import default_calibration
     from sbw_can.sim.emulator import write_log
@@ -41,9 +41,9 @@ def warm() -> None:
     meas = None
     for sc in (SESSION, CANPLAYER, FLOOD):
         args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
-        meas = measurements(_scenario(args), T_s, cache=True)
+        meas = measurements(scenario_of(args), T_s, cache=True)
     fm.step(cal, fm.State(), 0.0, 0.0, 0.0, 10.0, 0.0)
-    run_scenario(_scenario(build_parser("simulate").parse_args(["simulate", "--duration", "1"])), cal)
+    run_scenario(scenario_of(build_parser("simulate").parse_args(["simulate", "--duration", "1"])), cal)
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "warm.log"
         write_log(meas, contract, T_s, log)  # emulator encode, candump writer

@@ -3,8 +3,8 @@
 A line is `(1700000000.123456) can0 123#DEADBEEF`, optionally followed by ` T` or ` R`
 (direction); 4..8-digit identifiers are extended, `123#R` (`R5`) is a remote frame,
 `123##1DEAD` a CAN FD frame (flags nibble, then data). `parse_block` turns a block of
-bytes into the arrays of `engine.Frames` at a few tens of nanoseconds a line; Python
-only reads the file into the block and reports.
+bytes into the arrays of a `frames.Frames` block at a few tens of nanoseconds a line;
+`sbw_can.bus.logs` reads the file into the block and reports.
 
 Timestamps are exactly Python's `float(text)`: with at most 15 digits the decimal is an
 integer N < 2^53 over 10^d, both exact in binary, so one IEEE division rounds it
@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbw_can.bus import wire
-from sbw_can.bus.wire import kernel
+from sbw_can._jit import kernel
+from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, MAX_DATA
 
 # ci: counters and state kept across blocks
 CHAN_LEN, LINENO, FRAMES, OTHER_BUS, MALFORMED, SKIP, N_CI = range(7)
@@ -102,18 +102,18 @@ def _line(buf, a, b):
     if n_id == 0 or n_id > 8 or p >= b or buf[p] != 35:  # "#"
         return LINE_MALFORMED, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
     p += 1
-    fl = wire.F_EXTENDED if n_id > 3 else 0
+    fl = F_EXTENDED if n_id > 3 else 0
     data_a = p
     n_hex = 0
     if p < b and buf[p] == 82:  # "R": remote frame, optional length digit
-        fl |= wire.F_REMOTE
+        fl |= F_REMOTE
         p += 1
         if p < b and 48 <= buf[p] <= 57:
             p += 1
         data_a = p
     else:
         if p < b and buf[p] == 35:  # "##": CAN FD, flags nibble first
-            fl |= wire.F_FD
+            fl |= F_FD
             p += 1
             if p < b and _hex(buf[p]) >= 0:
                 p += 1
@@ -121,7 +121,7 @@ def _line(buf, a, b):
         while p < b and _hex(buf[p]) >= 0:
             n_hex += 1
             p += 1
-        if n_hex % 2 or n_hex > 2 * wire.MAX_DATA:
+        if n_hex % 2 or n_hex > 2 * MAX_DATA:
             return LINE_MALFORMED, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
     q = p
     while p < b and _space(buf[p]):
@@ -217,7 +217,7 @@ def parse_block(buf, n, final, chan, ci, ts, ids, flags, dlen, data, mal, slow):
 
 @kernel
 def format_lines(t, ids, d, n, chan, chan_len, out):
-    """`(t) chan ID#DATA` lines, as emulator.candump_line writes them, for rows 0..n-1 of
+    """`(t) chan ID#DATA` lines, as `logs.candump_line` writes them, for rows 0..n-1 of
     (t, ids, d) into out; returns the bytes written. `t` >= 0 is printed as Python's %.6f."""
     p = 0
     for r in range(n):

@@ -21,13 +21,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sbw_can.bus import wire
-from sbw_can.bus.contract import Contract
+from sbw_can.bus.frames import Frames, frame_flags
+from sbw_can.bus.wire import Layout
 
 if TYPE_CHECKING:
     import can
-
-COUNTER_MODULO = wire.COUNTER_MODULO
-MAX_DELTA_COUNTER = wire.MAX_DELTA_COUNTER
 
 
 class E2EStatus(Enum):
@@ -47,38 +45,11 @@ OTHER_KINDS = ("unknown_id", "other_contract_id", "error_frame", "remote_frame",
 E2E_ERRORS = (wire.REPEATED, wire.WRONG_SEQUENCE, wire.WRONG_CRC, wire.WRONG_DLC)
 
 
-def frame_of(msg: can.Message) -> tuple:
-    """A python-can message as the receivers take it: (ts, id, data, extended, remote, error, fd)."""
-    return (
-        msg.timestamp,
-        msg.arbitration_id,
-        bytes(msg.data),
-        msg.is_extended_id,
-        msg.is_remote_frame,
-        msg.is_error_frame,
-        msg.is_fd,
-    )
-
-
-def frame_flags(is_extended: bool, is_remote: bool, is_error: bool, is_fd: bool) -> int:
-    return (
-        (wire.F_EXTENDED if is_extended else 0)
-        | (wire.F_REMOTE if is_remote else 0)
-        | (wire.F_ERROR if is_error else 0)
-        | (wire.F_FD if is_fd else 0)
-    )
-
-
-def message_flags(msg: can.Message) -> int:
-    return frame_flags(msg.is_extended_id, msg.is_remote_frame, msg.is_error_frame, msg.is_fd)
-
-
 class Transmitter:
     """Encodes messages of the contract with counter and CRC; one counter per message."""
 
-    def __init__(self, contract: Contract) -> None:
-        self.contract = contract
-        self.layout = contract.layout
+    def __init__(self, layout: Layout) -> None:
+        self.layout = layout
         self._counter: dict[str, int] = {}
 
     def encode(self, name: str, signals: dict[str, float | int]) -> tuple[int, bytes]:
@@ -86,12 +57,12 @@ class Transmitter:
         Every signal of the message must be given (KeyError otherwise)."""
         lay = self.layout
         m = lay.index(name)
-        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
+        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])  # the M_* columns
         values = np.array([float(signals[s]) for s in lay.signal_names[m]], dtype=np.float64)
         counter = self._counter.get(name, 0)
         data = np.zeros(8, dtype=np.uint8)
         wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, counter, data)
-        self._counter[name] = (counter + 1) % COUNTER_MODULO
+        self._counter[name] = (counter + 1) % wire.COUNTER_MODULO
         return frame_id, data.tobytes()
 
 
@@ -109,15 +80,14 @@ class Receiver:
     the arrays of `sbw_can.bus.wire` (`rx_i`, `rx_f`, `other`), which the compiled monitor
     engine updates in place."""
 
-    def __init__(self, contract: Contract, names: tuple[str, ...]) -> None:
-        self.contract = contract
+    def __init__(self, layout: Layout, names: tuple[str, ...]) -> None:
         self.names = names
-        self.layout = lay = contract.layout
+        self.layout = lay = layout
         self.rx_i, self.rx_f = lay.rx_arrays()
         for n in names:
             self.rx_i[lay.index(n), wire.RX_WANTED] = 1
         self.other = np.zeros(wire.N_OTHER, dtype=np.int64)
-        self._one = wire.Frames.empty(1)
+        self._one = Frames.empty(1)
 
     def check(
         self,
@@ -129,9 +99,17 @@ class Receiver:
         is_error: bool = False,
         is_fd: bool = False,
     ) -> Received:
+        self._one.put(0, ts, arbitration_id, frame_flags(is_extended, is_remote, is_error, is_fd), data)
+        return self._check_one()
+
+    def check_message(self, msg: can.Message) -> Received:
+        """`check` of a python-can message."""
+        self._one.put_message(0, msg)
+        return self._check_one()
+
+    def _check_one(self) -> Received:
         lay = self.layout
         one = self._one
-        one.put(0, ts, arbitration_id, frame_flags(is_extended, is_remote, is_error, is_fd), data)
         m, status = wire.rx_check(
             lay.msg_i, lay.sig_i, lay.sig_f, lay.id_map, self.rx_i, self.rx_f, self.other,
             one.ts[0], one.ids[0], one.flags[0], one.dlen[0], one.data[0],

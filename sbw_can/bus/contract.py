@@ -2,17 +2,28 @@
 
 Nothing here restates the contract: the code asks the DBC. What is fixed in code is
 the list of names the tools rely on, checked when the DBC is loaded.
+
+The monitor side needs only the DBC's compiled `Layout`; `load_layout` keeps it in the
+disk cache under a hash of the DBC's bytes, so that a program that has read a DBC once
+starts without cantools (its import and the parse are a fifth of a replay's start-up).
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from functools import cached_property
 from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import cantools
-import cantools.database
+import numpy as np
+
+from sbw_can._cache import cache_dir, source_hash, store
+from sbw_can.bus.wire import TIMEOUT_CYCLES, Layout, compile_layout
+
+if TYPE_CHECKING:
+    import cantools.database
 
 # Names other tools rely on (issue: the contract); a DBC without them is refused.
 REQUIRED = {
@@ -23,8 +34,9 @@ REQUIRED = {
     "DIAG_FaultStatus": ("Residual1", "Residual2", "Diagnosis", "MonitorState"),
     "SUP_State": ("Mode",),
 }
-INPUTS = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")  # what the monitor reads
-TIMEOUT_CYCLES = 10  # a message is stale after 10 of its cycle times
+# What the monitor reads (and the emulator sends), in the order of the engine's inputs:
+# the steps follow the first's frames, the core's values come from the first three.
+INPUTS = ("SBW_Actuator", "ESC_Yaw", "ESC_Speed", "SBW_DriverCmd")
 
 
 def bundled_dbc() -> Path:
@@ -61,7 +73,6 @@ class Contract:
     @cached_property
     def layout(self):  # -> sbw_can.bus.wire.Layout (imported late: wire needs this module)
         """The messages as arrays for the compiled codec."""
-        from sbw_can.bus.wire import compile_layout
 
         return compile_layout(self)
 
@@ -73,6 +84,8 @@ class Contract:
 
 def load_contract(path: Path | str | None = None) -> Contract:
     """Load and check the DBC (`None`: the bundled dbc/sbw.dbc). Raises ValueError."""
+    import cantools.database
+
     p = Path(path) if path is not None else bundled_dbc()
     try:
         db = cantools.database.load_file(str(p), database_format="dbc", strict=True)
@@ -100,6 +113,33 @@ def load_contract(path: Path | str | None = None) -> Contract:
     if problems:
         raise ValueError(f"DBC {p} breaks the contract: " + "; ".join(problems))
     return Contract(db, p)
+
+
+def load_layout(path: Path | str | None = None) -> Layout:
+    """The compiled layout of a DBC that `load_contract` accepts (`None`: the bundled one),
+    from the disk cache when these bytes were compiled before. Raises ValueError."""
+    p = Path(path) if path is not None else bundled_dbc()
+    try:
+        text = p.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot load DBC {p}: {exc.strerror or exc}") from exc
+    code = source_hash("sbw_can.bus.contract", "sbw_can.bus.wire", extra=text)
+    entry = cache_dir() / f"layout-{code}.npz"
+    try:
+        with np.load(entry) as z:
+            names = json.loads(str(z["names"]))
+            return Layout(
+                tuple(names["messages"]),
+                tuple(tuple(s) for s in names["signals"]),
+                *(z[k] for k in ("msg_i", "msg_f", "sig_i", "sig_f", "id_map")),
+            )
+    except (OSError, KeyError, ValueError):
+        pass
+    lay = load_contract(p).layout
+    arrays = {k: getattr(lay, k) for k in ("msg_i", "msg_f", "sig_i", "sig_f", "id_map")}
+    names = json.dumps({"messages": lay.names, "signals": lay.signal_names})
+    store(entry, lambda tmp: np.savez(tmp, names=np.array(names), **arrays))
+    return lay
 
 
 def frame_bits(dlc: int, worst_case: bool) -> int:

@@ -16,43 +16,23 @@ Receiver state per message lives in two arrays (see `RX_*`), so that the one che
 
 from __future__ import annotations
 
-import sys
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
-from numba import njit
 
-from sbw_can.bus.contract import TIMEOUT_CYCLES, Contract
+from sbw_can._jit import kernel
+from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE
 
-
-def _load_numba_numpy_support() -> None:
-    """numba loads its numpy support at the first compile or cache load, and that probes
-    scipy for BLAS: importing scipy.linalg is 0.4 s, a third of a replay's start-up, for
-    np.dot, which these kernels do not use. Load it now with scipy hidden from the probe;
-    numba probes again when something does compile np.dot, so nothing is lost."""
-    if "scipy.linalg" in sys.modules or "numba.np.arraymath" in sys.modules:
-        return
-    sys.modules["scipy.linalg"] = None  # type: ignore[assignment]  # its import -> ImportError
-    try:
-        import numba.np.arraymath  # noqa: F401
-    finally:
-        del sys.modules["scipy.linalg"]
-
-
-_load_numba_numpy_support()
-
-# The compiled functions here and in engine/candump allocate nothing, so they run without
-# numba's reference counting: with it, every call increfs and decrefs each array
-# argument (atomic operations), which cost more than the work itself (measured: 147 of
-# 181 ns a frame in rx_check). `_nrt` is numba's own switch for that.
-kernel = njit(cache=True, nogil=True, _nrt=False)
+if TYPE_CHECKING:
+    from sbw_can.bus.contract import Contract
 
 COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
 # No lost frame is tolerated: the thresholds were calibrated on complete data, and a
 # lost sensor frame holds a value one cycle too long (seen on a loaded vcan0, where it
 # led to a false diagnosis). A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
 MAX_DELTA_COUNTER = 1
-MAX_DATA = 64  # bytes of a CAN FD frame, the longest frame a log can hold
+TIMEOUT_CYCLES = 10  # a message is NO_NEW_DATA after 10 of its cycle times
 
 # Status codes, in the order of codec.E2EStatus
 OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE = range(7)
@@ -60,48 +40,21 @@ N_STATUS = 7
 # Frames that are not checked at all, counted by kind
 UNKNOWN_ID, OTHER_CONTRACT_ID, ERROR_FRAME, REMOTE_FRAME, FD_FRAME = range(5)
 N_OTHER = 5
-# Flag bits of a frame
-F_EXTENDED, F_REMOTE, F_ERROR, F_FD = 1, 2, 4, 8
+
+# Layout columns. msg_i: frame id, length, first signal row, signal count; msg_f: cycle,
+# timeout (s); sig_i: bit count, signed, LSB of a contiguous Intel signal (-1: other
+# layouts), then the bit positions LSB first; sig_f: scale, offset, minimum, maximum (NaN: none)
+M_ID, M_LEN, M_FIRST, M_COUNT = range(4)
+M_CYCLE, M_TIMEOUT = range(2)
+S_NBITS, S_SIGNED, S_LSB, S_POS0 = range(4)
+S_SCALE, S_OFFSET, S_MIN, S_MAX = range(4)
+MAX_BITS = 64
 
 # rx_i columns: last counter (-1: none), failing status since the last good frame (-1:
 # none), wanted (the receiver checks this message), then N_STATUS counts
 RX_COUNTER, RX_BAD, RX_WANTED, RX_COUNTS = 0, 1, 2, 3
 # rx_f columns: time of the last good frame (NaN: none), then the signals' values
 RX_TS, RX_VALUES = 0, 1
-
-
-@dataclass
-class Frames:
-    """A block of received frames as arrays (what the candump parser and the receivers fill)."""
-
-    ts: np.ndarray  # float64 (n,)
-    ids: np.ndarray  # int64 (n,)
-    flags: np.ndarray  # int64 (n,), F_* bits
-    dlen: np.ndarray  # int64 (n,), data length (-1: longer than MAX_DATA)
-    data: np.ndarray  # uint8 (n, MAX_DATA)
-
-    @classmethod
-    def empty(cls, n: int) -> Frames:
-        return cls(
-            np.zeros(n),
-            np.zeros(n, dtype=np.int64),
-            np.zeros(n, dtype=np.int64),
-            np.zeros(n, dtype=np.int64),
-            np.zeros((n, MAX_DATA), dtype=np.uint8),
-        )
-
-    def __post_init__(self) -> None:
-        self._flat = memoryview(self.data.reshape(-1))  # bytes in without numpy's per-call overhead
-
-    def put(self, k: int, ts: float, arbitration_id: int, flags: int, data: bytes) -> None:
-        """Frame row k from Python values (data longer than MAX_DATA: dlen -1)."""
-        n = len(data)
-        self.ts[k] = ts
-        self.ids[k] = arbitration_id
-        self.flags[k] = flags
-        self.dlen[k] = n if n <= MAX_DATA else -1
-        if n <= MAX_DATA:
-            self._flat[k * MAX_DATA : k * MAX_DATA + n] = data
 
 
 def _crc_table() -> np.ndarray:
@@ -138,19 +91,27 @@ class Layout:
 
     names: tuple[str, ...]
     signal_names: tuple[tuple[str, ...], ...]
-    msg_i: np.ndarray  # (M, 4) int64: frame id, length, first signal row, signal count
-    msg_f: np.ndarray  # (M, 2) float64: cycle (s), timeout (s)
-    sig_i: np.ndarray  # (S, 3 + 64) int64: bit count, signed, LSB of a contiguous Intel
-    #                    signal (-1: other layouts), bit positions LSB first
-    sig_f: np.ndarray  # (S, 4) float64: scale, offset, minimum, maximum (NaN: none)
+    msg_i: np.ndarray  # (M, 4) int64, columns M_ID ..
+    msg_f: np.ndarray  # (M, 2) float64, columns M_CYCLE, M_TIMEOUT
+    sig_i: np.ndarray  # (S, S_POS0 + MAX_BITS) int64, columns S_NBITS ..
+    sig_f: np.ndarray  # (S, 4) float64, columns S_SCALE ..
     id_map: np.ndarray  # (2048,) int64: message index of an 11-bit identifier, -1 none
 
     @property
     def max_signals(self) -> int:
-        return int(self.msg_i[:, 3].max()) if len(self.names) else 0
+        return int(self.msg_i[:, M_COUNT].max()) if len(self.names) else 0
 
     def index(self, name: str) -> int:
         return self.names.index(name)
+
+    def frame_id(self, name: str) -> int:
+        return int(self.msg_i[self.index(name), M_ID])
+
+    def cycle_s(self, name: str) -> float:
+        return float(self.msg_f[self.index(name), M_CYCLE])
+
+    def timeout_s(self, name: str) -> float:
+        return float(self.msg_f[self.index(name), M_TIMEOUT])
 
     def signal(self, message: str, signal: str) -> int:
         """Column of `signal` among its message's values (0-based)."""
@@ -188,7 +149,7 @@ def compile_layout(contract: Contract) -> Layout:
                 raise ValueError(f"{msg.name}.{s.name} lies outside the first 8 bytes of the frame")
             intel = pos == list(range(pos[0], pos[0] + s.length))
             sig_i.append(
-                [s.length, int(s.is_signed), pos[0] if intel else -1, *pos, *([0] * (64 - len(pos)))]
+                [s.length, int(s.is_signed), pos[0] if intel else -1, *pos, *([0] * (MAX_BITS - len(pos)))]
             )
             sig_f.append(
                 (
@@ -203,7 +164,7 @@ def compile_layout(contract: Contract) -> Layout:
         tuple(sig_names),
         np.array(msg_i, dtype=np.int64).reshape(-1, 4),
         np.array(msg_f, dtype=np.float64).reshape(-1, 2),
-        np.array(sig_i, dtype=np.int64).reshape(-1, 67),
+        np.array(sig_i, dtype=np.int64).reshape(-1, S_POS0 + MAX_BITS),
         np.array(sig_f, dtype=np.float64).reshape(-1, 4),
         id_map,
     )
@@ -234,16 +195,16 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
     w = _word(data)
     for q in range(count):
         row = first + q
-        n = sig_i[row, 0]
-        if sig_i[row, 2] >= 0:
-            raw = np.int64((w >> np.uint64(sig_i[row, 2])) & np.uint64((1 << n) - 1))
+        n = sig_i[row, S_NBITS]
+        if sig_i[row, S_LSB] >= 0:
+            raw = np.int64((w >> np.uint64(sig_i[row, S_LSB])) & np.uint64((1 << n) - 1))
         else:
             raw = 0
             for j in range(n):
-                raw |= np.int64((w >> np.uint64(sig_i[row, 3 + j])) & np.uint64(1)) << j
-        if sig_i[row, 1] and raw >> (n - 1):
+                raw |= np.int64((w >> np.uint64(sig_i[row, S_POS0 + j])) & np.uint64(1)) << j
+        if sig_i[row, S_SIGNED] and raw >> (n - 1):
             raw -= 1 << n
-        out[o + q] = raw * sig_f[row, 0] + sig_f[row, 1]
+        out[o + q] = raw * sig_f[row, S_SCALE] + sig_f[row, S_OFFSET]
 
 
 @kernel
@@ -258,20 +219,22 @@ def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
         v = values[q]
         if not np.isfinite(v):
             v = 0.0
-        if sig_f[row, 2] == sig_f[row, 2] and v < sig_f[row, 2]:
-            v = sig_f[row, 2]
-        if sig_f[row, 3] == sig_f[row, 3] and v > sig_f[row, 3]:
-            v = sig_f[row, 3]
+        lo = sig_f[row, S_MIN]
+        hi = sig_f[row, S_MAX]
+        if lo == lo and v < lo:
+            v = lo
+        if hi == hi and v > hi:
+            v = hi
         # cantools divides unless the value is an exact multiple of the scale, where its
         # divmod quotient is that same x / scale; then it rounds half to even, as round does.
-        raw = round((v - sig_f[row, 1]) / sig_f[row, 0])
-        n = sig_i[row, 0]
+        raw = round((v - sig_f[row, S_OFFSET]) / sig_f[row, S_SCALE])
+        n = sig_i[row, S_NBITS]
         bits = np.uint64(raw & ((1 << n) - 1))
-        if sig_i[row, 2] >= 0:
-            w |= bits << np.uint64(sig_i[row, 2])
+        if sig_i[row, S_LSB] >= 0:
+            w |= bits << np.uint64(sig_i[row, S_LSB])
         else:
             for j in range(n):
-                w |= ((bits >> np.uint64(j)) & np.uint64(1)) << np.uint64(sig_i[row, 3 + j])
+                w |= ((bits >> np.uint64(j)) & np.uint64(1)) << np.uint64(sig_i[row, S_POS0 + j])
     w = (w & ~np.uint64(0xFFF)) | np.uint64((counter & 0x0F) << 8)  # CRC byte, counter nibble
     for b in range(8):
         data[b] = (w >> np.uint64(8 * b)) & np.uint64(0xFF)
@@ -296,11 +259,11 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
         # Other messages of the contract are traffic for other nodes, not an error.
         other[OTHER_CONTRACT_ID if m >= 0 else UNKNOWN_ID] += 1
         return -1, -1
-    if dlen != msg_i[m, 1]:
+    if dlen != msg_i[m, M_LEN]:
         rx_i[m, RX_COUNTS + WRONG_DLC] += 1
         rx_i[m, RX_BAD] = WRONG_DLC
         return m, WRONG_DLC
-    frame_id = msg_i[m, 0]
+    frame_id = msg_i[m, M_ID]
     if crc_p01(data, frame_id) != data[0]:
         status = WRONG_CRC
     else:
@@ -317,7 +280,7 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
             rx_i[m, RX_COUNTER] = counter  # re-synchronise on a wrong sequence, as Profile 1 does
     rx_i[m, RX_COUNTS + status] += 1
     if status == OK:
-        decode_into(sig_i, sig_f, msg_i[m, 2], msg_i[m, 3], data, rx_f[m], RX_VALUES)
+        decode_into(sig_i, sig_f, msg_i[m, M_FIRST], msg_i[m, M_COUNT], data, rx_f[m], RX_VALUES)
         rx_f[m, RX_TS] = ts
         rx_i[m, RX_BAD] = -1
     elif status != REPEATED:
@@ -340,7 +303,7 @@ def rx_fresh(msg_f, rx_i, rx_f, m, t, max_age_s):
     NO_NEW_DATA when it never came or timed out; else the status of the failing frame
     since the last good one (a repeat does not invalidate); STALE when good and within
     the timeout but older than max_age_s."""
-    return fresh(rx_f[m, RX_TS], rx_i[m, RX_BAD], msg_f[m, 1], t, max_age_s)
+    return fresh(rx_f[m, RX_TS], rx_i[m, RX_BAD], msg_f[m, M_TIMEOUT], t, max_age_s)
 
 
 @kernel

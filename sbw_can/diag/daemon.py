@@ -21,9 +21,7 @@ from collections.abc import Callable
 
 import can
 
-from sbw_can.bus.codec import message_flags
-from sbw_can.bus.frames import raw_socket
-from sbw_can.bus.wire import Frames
+from sbw_can.bus.frames import Frames, RawSocket, frame_io
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 
 log = logging.getLogger("sbw_can.diag.daemon")
@@ -91,27 +89,6 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
 BATCH = 256  # frames taken per engine call at most
 
 
-class _BusReader:
-    """Batches through python-can's `recv` and `send` (any interface)."""
-
-    def __init__(self, bus: can.BusABC) -> None:
-        self.bus = bus
-
-    def read(self, fr: Frames, timeout: float) -> int:
-        n = 0
-        msg = self.bus.recv(timeout=timeout)
-        while msg is not None:
-            fr.put(n, msg.timestamp, msg.arbitration_id, message_flags(msg), bytes(msg.data))
-            n += 1
-            if n == len(fr.ts):
-                break
-            msg = self.bus.recv(timeout=0.0)
-        return n
-
-    def send(self, arbitration_id: int, data: bytes) -> None:
-        self.bus.send(can.Message(arbitration_id=arbitration_id, data=data, is_extended_id=False))
-
-
 def run_monitor(
     bus: can.BusABC,
     engine: MonitorEngine,
@@ -124,12 +101,11 @@ def run_monitor(
     `on_status` gets every status frame, `on_batch` is called after each batch."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
-    raw = raw_socket(bus)
-    reader = raw or _BusReader(bus)
+    reader = frame_io(bus)
     # After a wait of one step with no frame, the kernel has handed over every frame
     # queued before the wait ended, so the steps due by then can run; python-can's other
     # interfaces stamp frames with clocks of their own: two steps of slack there.
-    slack = 0.0 if raw is not None else 2 * T
+    slack = 0.0 if isinstance(reader, RawSocket) else 2 * T
     fr = Frames.empty(BATCH)
     if notifier is not None:
         notifier.notify("READY=1")

@@ -27,8 +27,8 @@ from enum import IntEnum
 import can
 
 import firmware_model as fm
-from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter, frame_of
-from sbw_can.bus.contract import Contract
+from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.bus.wire import Layout
 
 log = logging.getLogger("sbw_can.diag.supervisor")
 
@@ -134,20 +134,20 @@ class Supervisor:
     """The supervisor on a bus: checks DIAG_FaultStatus, sends SUP_State every cycle."""
 
     def __init__(
-        self, contract: Contract, start_s: float | None = None, grace_s: float = STARTUP_GRACE_S
+        self, layout: Layout, start_s: float | None = None, grace_s: float = STARTUP_GRACE_S
     ) -> None:
-        self.contract = contract
-        self.rx = Receiver(contract, ("DIAG_FaultStatus",))
-        self.tx = Transmitter(contract)
+        self.layout = layout
+        self.rx = Receiver(layout, ("DIAG_FaultStatus",))
+        self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
-            silence_s=contract.timeout_s("DIAG_FaultStatus"),
+            silence_s=layout.timeout_s("DIAG_FaultStatus"),
             start_s=time.time() if start_s is None else start_s,
             grace_s=grace_s,
         )
         self.sent = 0
 
     def on_message(self, msg: can.Message) -> None:
-        got = self.rx.check(*frame_of(msg))
+        got = self.rx.check_message(msg)
         if got.name == "DIAG_FaultStatus" and got.status is E2EStatus.OK and got.signals is not None:
             self.logic.on_status(
                 msg.timestamp, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"])
@@ -161,7 +161,7 @@ class Supervisor:
 
     def run(self, bus: can.BusABC, stop: threading.Event) -> None:
         """Receive until `stop`; SUP_State on monotonic deadlines of the DBC cycle."""
-        cycle = self.contract.cycle_s("SUP_State")
+        cycle = self.layout.cycle_s("SUP_State")
         start = time.monotonic()
         n = 0
         while not stop.is_set():
@@ -176,7 +176,7 @@ class Supervisor:
                     continue
             # Judge silence only on what is on the bus: take every queued frame first. A
             # supervisor behind on its queue otherwise compares the wall clock with an old
-            # frame and reads its own lag as a silent monitor (seen in the CI guest).
+            # frame and reads its own lag as a silent monitor.
             for _ in range(1000):  # bounded: a flood must not hold SUP_State back
                 msg = bus.recv(timeout=0.0)
                 if msg is None:

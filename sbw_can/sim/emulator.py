@@ -14,18 +14,17 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import BinaryIO
 
 import can
 import numpy as np
 
-from sbw_can.bus import candump, wire
-from sbw_can.bus.contract import Contract, bus_load
-from sbw_can.bus.frames import raw_socket
-from sbw_can.bus.wire import kernel
+from sbw_can._jit import kernel
+from sbw_can.bus import wire
+from sbw_can.bus.contract import INPUTS, Contract, bus_load
+from sbw_can.bus.frames import frame_io
+from sbw_can.bus.logs import write_frames
+from sbw_can.bus.wire import Layout
 from sbw_can.sim.scenario import Measurements
-
-EMULATED = ("SBW_Actuator", "SBW_DriverCmd", "ESC_Yaw", "ESC_Speed")
 
 
 @dataclass(frozen=True, slots=True)
@@ -54,19 +53,19 @@ def _encode_rows(sig_i, sig_f, first, count, frame_id, values, data):
 
 
 def frame_arrays(
-    meas: Measurements, contract: Contract, T_s: float, t0: float = 0.0
+    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, ids, data) of the emulated ECUs' frames in time order, within one instant by
     identifier (priority); each message every cycle, encoded (saturated at the DBC's
     ranges) with counter and CRC by the compiled codec, all samples at once."""
-    lay = contract.layout
+    lay = layout
     signals = _signals(meas)
     n_samples = meas.t_s.shape[0]
     parts = []
-    for name in EMULATED:
+    for name in INPUTS:
         m = lay.index(name)
         frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
-        rows = np.arange(0, n_samples, round(contract.cycle_s(name) / T_s))
+        rows = np.arange(0, n_samples, round(lay.cycle_s(name) / T_s))
         values = np.empty((rows.shape[0], count))
         for q, sig in enumerate(lay.signal_names[m]):
             values[:, q] = np.asarray(signals[name][sig], dtype=np.float64)[rows]
@@ -80,25 +79,11 @@ def frame_arrays(
     return t0 + sample[order] * T_s, ids[order], data[order]
 
 
-def frames_from(meas: Measurements, contract: Contract, T_s: float, t0: float = 0.0) -> Iterator[Frame]:
+def frames_from(meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0) -> Iterator[Frame]:
     """Frames of the emulated ECUs in time order; within one instant by identifier (priority)."""
-    t, ids, data = frame_arrays(meas, contract, T_s, t0)
+    t, ids, data = frame_arrays(meas, layout, T_s, t0)
     for k in range(t.shape[0]):
         yield Frame(float(t[k]), int(ids[k]), data[k].tobytes())
-
-
-def candump_line(t_s: float, channel: str, arbitration_id: int, data: bytes) -> str:
-    """One line of `candump -l`: (timestamp) channel ID#DATA."""
-    return f"({t_s:.6f}) {channel} {arbitration_id:03X}#{data.hex().upper()}\n"
-
-
-def _sender(bus: can.BusABC) -> Callable[[Frame], None]:
-    """Send one frame: on SocketCAN straight on python-can's socket (`sbw_can.bus.frames`:
-    an instant's frames go out back to back), elsewhere through `bus.send`."""
-    raw = raw_socket(bus)
-    if raw is not None:
-        return lambda f: raw.send(f.arbitration_id, f.data)
-    return lambda f: bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data, is_extended_id=False))
 
 
 def send_live(
@@ -109,7 +94,7 @@ def send_live(
 ) -> int:
     """Send frames on monotonic deadlines start + t_s (drift-free); returns frames sent.
     `on_sent(frame, wall_time_of_send)` is called after each frame."""
-    send = _sender(bus)
+    send = frame_io(bus).send  # on SocketCAN an instant's frames go out back to back
     start = time.monotonic()
     t_first = None
     sent = 0
@@ -127,7 +112,7 @@ def send_live(
                 time.sleep(delay)
         sent_at = time.time()
         try:
-            send(f)
+            send(f.arbitration_id, f.data)
         except (can.CanError, OSError):
             continue  # a full queue or a bus error must not stop the emulator: the frame is lost
         sent += 1
@@ -144,7 +129,7 @@ def info(contract: Contract) -> str:
         f"{'message':>18s} {'ID':>5s} {'cycle ms':>9s} {'frames/s':>9s} {'nominal %':>10s} {'worst %':>8s}",
     ]
     total_nom = total_worst = 0.0
-    for name, rate, _dlc, nom, worst in bus_load(contract, EMULATED):
+    for name, rate, _dlc, nom, worst in bus_load(contract, INPUTS):
         msg = contract.message(name)
         lines.append(
             f"{name:>18s} 0x{msg.frame_id:03X} {msg.cycle_time:>9d} {rate:>9.0f} {100 * nom:>10.2f}"
@@ -167,26 +152,12 @@ def info(contract: Contract) -> str:
 
 def emulator_load(contract: Contract) -> float:
     """Worst-case bus load of the emulated messages, fraction of the bitrate."""
-    return sum(r[4] for r in bus_load(contract, EMULATED))
-
-
-def write_frames(
-    out: BinaryIO, t: np.ndarray, ids: np.ndarray, data: np.ndarray, channel: str = "vcan0"
-) -> int:
-    """Frames (t, ids, data rows) as candump -l lines into a binary file; returns the count."""
-    chan = np.frombuffer(channel.encode(), dtype=np.uint8)
-    block = 1 << 16
-    buf = np.zeros(block * (64 + len(chan)), dtype=np.uint8)
-    for a in range(0, t.shape[0], block):
-        n = min(block, t.shape[0] - a)
-        nb = candump.format_lines(t[a : a + n], ids[a : a + n], data[a : a + n], n, chan, len(chan), buf)
-        out.write(memoryview(buf)[:nb])
-    return int(t.shape[0])
+    return sum(r[4] for r in bus_load(contract, INPUTS))
 
 
 def write_log(
-    meas: Measurements, contract: Contract, T_s: float, path: Path, channel: str = "vcan0", t0: float = 0.0
+    meas: Measurements, layout: Layout, T_s: float, path: Path, channel: str = "vcan0", t0: float = 0.0
 ) -> int:
     """The emulator's frames as a candump -l log at `path`; returns the frames written."""
     with open(path, "wb") as out:
-        return write_frames(out, *frame_arrays(meas, contract, T_s, t0), channel)
+        return write_frames(out, *frame_arrays(meas, layout, T_s, t0), channel)

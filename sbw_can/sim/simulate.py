@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import hashlib
 import math
-import os
 from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.sim.calibration import cache_dir, default_calibration, source_hash
+from sbw_can._cache import cache_dir, source_hash, store
+from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.params import VehicleParams, load_vehicle
 from sbw_can.sim.scenario import FAULT_UNITS, FAULTS, Measurements, Scenario
 
@@ -85,13 +85,8 @@ def measurements(
         truth, nominal, cmd, sc.speed_m_s, T_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
     )
     if path is not None:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(f".{os.getpid()}.tmp.npz")
-            np.savez(tmp, **{f.name: getattr(meas, f.name) for f in fields(Measurements)})
-            tmp.replace(path)
-        except OSError:
-            pass
+        arrays = {f.name: getattr(meas, f.name) for f in fields(Measurements)}
+        store(path, lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as named
     return meas
 
 

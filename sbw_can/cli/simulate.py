@@ -1,0 +1,39 @@
+"""`sbw-can simulate`: offline simulation, truth plant + driver -> diagnostic core."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from sbw_can.cli import add_scenario, add_variant, scenario_of
+
+
+def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
+    p = sub.add_parser("simulate", help="offline simulation: truth plant + driver -> diagnostic core")
+    add_scenario(p, onset=5.0, duration=10.0)
+    add_variant(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument(
+        "--plot", type=Path, default=None, metavar="FILE.png", help="residuals and thresholds over time"
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.simulate import run_scenario
+
+    res = run_scenario(scenario_of(args), default_calibration(args.variant))
+    summary = res.summary()
+    if args.plot:
+        from sbw_can.sim.plot import plot_result
+
+        plot_result(res, args.plot)
+        summary["plot"] = str(args.plot)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        for key, value in summary.items():
+            print(f"{key:>22s}: {value}")
+    return 0
