@@ -42,7 +42,32 @@ from numba import njit
 from firmware_model.enums import Diagnosis, Status
 
 N_STATE = 4  # x = [beta, r, delta, delta_dot] of eq. (4)
-N_ROW = N_STATE * N_STATE + 2 * N_STATE  # Phi (row major), Gamma_i, Gamma_r
+BETA, R, DELTA, DELTA_DOT = range(N_STATE)  # offset of each component within an observer's x_hat
+# One observer row: Phi (row major), then Gamma_i (per A), then Gamma_r (per rad/s).
+G_I = N_STATE * N_STATE
+G_R = G_I + N_STATE
+N_ROW = G_R + N_STATE
+
+# Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
+C_VMIN, C_VMAX, C_LOGV0, C_INVDLOG = range(4)  # speed range, and its log grid (position per log V)
+C_B0, C_B1, C_B2, C_A1, C_A2 = range(4, 9)  # H(z) of eq. (6)
+C_INV_RS, C_DECAY, C_CAP = range(9, 12)  # excitation: 1/r_s, decay per step, cap (rad)
+C_NGRID, C_WINDOW, C_WARMUP, C_THR = range(12, 16)  # grid rows, window, warm-up (steps), index of thr[0, 0]
+C_OBS = C_THR + 1  # first observer row: observer 1's n rows, then observer 2's
+# Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order.
+T_THR1, T_THR2, T_GAIN1, T_GAIN2 = range(4)
+
+# Layout of the state buffer: continuous states, then the integer logic (held as floats,
+# exact far beyond any run length).
+X1, X2 = 0, N_STATE  # observer states x_hat_1, x_hat_2
+W1, W2, W3 = 8, 10, 12  # filter states (transposed direct form II) of rho1, rho2, command
+RAW1, RAW2, FILT1, FILT2 = 14, 15, 16, 17  # last residuals, raw and filtered (rad)
+EXC, THR1, THR2 = 18, 19, 20  # excitation E and the thresholds in force (rad)
+S_STATUS, S_DIAG, S_NEED_INIT, S_WARM, S_PENDING, S_WAITED, S_SEEN1, S_SEEN2, S_STEPS = range(21, 30)
+N_S = 30
+
+# Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
+COL1, COL2 = 0, 1
 
 
 @dataclass(frozen=True)
@@ -108,7 +133,7 @@ class Calibration:
         n = self.n_grid
         obs = np.array([self.obs1, self.obs2], dtype=np.float64)
         zeros = (0.0,) * n
-        tables = (
+        tables = (  # rows T_THR1, T_THR2, T_GAIN1, T_GAIN2
             self.threshold1_rad,
             self.threshold2_rad,
             self.threshold_gain1 or zeros,
@@ -121,7 +146,7 @@ class Calibration:
         head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
         head[C_LOGV0] = math.log(self.v_min_m_s)
         head[C_INVDLOG] = (n - 1) / math.log(self.v_max_m_s / self.v_min_m_s)
-        head[C_B0 : C_B0 + 5] = self.filter_ba
+        head[C_B0 : C_A2 + 1] = self.filter_ba
         head[C_INV_RS] = 1.0 / self.handwheel_ratio
         head[C_DECAY] = self.excitation_decay
         head[C_CAP] = self.excitation_cap_rad
@@ -130,37 +155,6 @@ class Calibration:
         buf = np.concatenate([head, obs.ravel(), thr.ravel()])
         buf.flags.writeable = False
         return buf
-
-
-# Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
-(
-    C_VMIN,
-    C_VMAX,
-    C_LOGV0,
-    C_INVDLOG,
-    C_B0,
-    C_B1,
-    C_B2,
-    C_A1,
-    C_A2,
-    C_INV_RS,
-    C_DECAY,
-    C_CAP,
-    C_NGRID,
-    C_WINDOW,
-    C_WARMUP,
-    C_THR,
-) = range(16)
-C_OBS = 16
-
-# Layout of the state buffer: continuous states, then the integer logic (held as floats,
-# exact far beyond any run length).
-X1, X2 = 0, 4  # observer states
-W1, W2, W3 = 8, 10, 12  # filter states (transposed direct form II) of rho1, rho2, command
-RAW1, RAW2, FILT1, FILT2 = 14, 15, 16, 17  # last residuals, raw and filtered (rad)
-EXC, THR1, THR2 = 18, 19, 20  # excitation E and the thresholds in force (rad)
-S_STATUS, S_DIAG, S_NEED_INIT, S_WARM, S_PENDING, S_WAITED, S_SEEN1, S_SEEN2, S_STEPS = range(21, 30)
-N_S = 30
 
 
 def _fresh() -> np.ndarray:
@@ -202,24 +196,26 @@ def reset(state: State) -> None:
 
 @njit(cache=True, nogil=True)
 def _observer(c, row, w, s, o, i, r):
-    """Advance the observer in s[o:o+4] by one step (eq. (5), ZOH), with its matrices
+    """Advance the observer in s[o:o+N_STATE] by one step (eq. (5), ZOH), with its matrices
     interpolated linearly (weight w, in log speed) between the rows at c[row:] and
     c[row + N_ROW:]: A(V) varies smoothly, and nearest-row selection would leave a
     speed error of up to half a grid step in the model."""
+    # x_hat[k], copied: the loop overwrites s[o:o+N_STATE] component by component.
     x0 = s[o]
     x1 = s[o + 1]
     x2 = s[o + 2]
     x3 = s[o + 3]
+    # x_hat[k+1] = Phi x_hat[k] + Gamma_i i[k] + Gamma_r r[k]  (eq. 5, ZOH), row q of each
     for q in range(N_STATE):
         acc = 0.0
         p = row + N_STATE * q
         for m, xm in ((0, x0), (1, x1), (2, x2), (3, x3)):
             a = c[p + m]
             acc += (a + w * (c[p + m + N_ROW] - a)) * xm
-        g = c[row + 16 + q]
-        acc += (g + w * (c[row + 16 + q + N_ROW] - g)) * i
-        g = c[row + 20 + q]
-        acc += (g + w * (c[row + 20 + q + N_ROW] - g)) * r
+        g = c[row + G_I + q]
+        acc += (g + w * (c[row + G_I + q + N_ROW] - g)) * i
+        g = c[row + G_R + q]
+        acc += (g + w * (c[row + G_R + q + N_ROW] - g)) * r
         s[o + q] = acc
 
 
@@ -234,6 +230,7 @@ def _biquad(c, s, w, u):
 
 @njit(cache=True, nogil=True)
 def _not_running(s, status):
+    """No diagnosis this step (status, an int Status value): re-initialise on the next."""
     s[S_STATUS] = status
     s[S_NEED_INIT] = 1.0
     s[FILT1] = 0.0
@@ -244,22 +241,34 @@ def _not_running(s, status):
 
 
 @njit(cache=True, nogil=True)
-def step_kernel(c, s, i, r, d, v, hw):
-    """One fixed step of the core. Returns (rho1', rho2', diagnosis, status)."""
+def step_kernel(
+    c: np.ndarray, s: np.ndarray, i: float, r: float, d: float, v: float, hw: float
+) -> tuple[float, float, int, int]:
+    """One fixed step of the core: the entry point for compiled callers (the monitor
+    engine, `sbw_can.diag.engine`, calls it from its own kernel); Python calls `step`.
+
+    c: `Calibration.buffer`; s: `State.s`, advanced in place. Inputs: current i (A),
+    yaw rate r (rad/s), steer angle d (rad), speed v (m/s), handwheel angle hw (rad,
+    NaN when unknown). Returns (rho1', rho2', diagnosis, status): the filtered
+    residuals in rad (float) and the Diagnosis and Status values (int). Raw residuals,
+    thresholds and excitation of the step stay in s (RAW1, THR1, EXC, ...).
+    """
     s[S_STEPS] += 1.0
+    # IntEnum members compile to int64 constants; .value keeps the returned types
+    # (float, float, int, int) that compiled callers unpack (int() of a member does not compile).
     if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
-        return _not_running(s, 3)
+        return _not_running(s, Status.INPUT_INVALID.value)
     if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
-        return _not_running(s, 2)
+        return _not_running(s, Status.SUSPENDED.value)
     if s[S_NEED_INIT] != 0.0:
         # Start both observers on the measured yaw rate and steer angle, with zero
         # sideslip and steer rate; the warm-up hides their convergence transient.
         for o in (X1, X2):
-            s[o] = 0.0
-            s[o + 1] = r
-            s[o + 2] = d
-            s[o + 3] = 0.0
-        for w in range(W1, W2 + 2):
+            s[o + BETA] = 0.0
+            s[o + R] = r
+            s[o + DELTA] = d
+            s[o + DELTA_DOT] = 0.0
+        for w in range(W1, W3):  # the residual filters' states (the command's is set below)
             s[w] = 0.0
         # Command filter starts in its steady state for the present command (output 0),
         # so a command held at start-up does not read as a burst of steering activity.
@@ -279,8 +288,8 @@ def step_kernel(c, s, i, r, d, v, hw):
     w = pos - k0
     k = k0 + 1 if w >= 0.5 else k0  # nearest row, for the thresholds
 
-    rho1 = s[X1 + 2] - d
-    rho2 = s[X2 + 2] - d
+    rho1 = s[X1 + DELTA] - d
+    rho2 = s[X2 + DELTA] - d
     _observer(c, C_OBS + k0 * N_ROW, w, s, X1, i, r)
     _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, i, r)
     y1 = _biquad(c, s, W1, rho1)
@@ -295,8 +304,8 @@ def step_kernel(c, s, i, r, d, v, hw):
         e = c[C_CAP]
     s[EXC] = e
     t = int(c[C_THR]) + k
-    t1 = c[t] + c[t + 2 * n] * e
-    t2 = c[t + n] + c[t + 3 * n] * e
+    t1 = c[t + T_THR1 * n] + c[t + T_GAIN1 * n] * e
+    t2 = c[t + T_THR2 * n] + c[t + T_GAIN2 * n] * e
     s[THR1] = t1
     s[THR2] = t2
     s[RAW1] = rho1
@@ -306,11 +315,11 @@ def step_kernel(c, s, i, r, d, v, hw):
 
     if s[S_WARM] > 0.0:
         s[S_WARM] -= 1.0
-        s[S_STATUS] = 0.0
-        return y1, y2, int(s[S_DIAG]), 0
-    s[S_STATUS] = 1.0
-    if s[S_DIAG] != 0.0:
-        return y1, y2, int(s[S_DIAG]), 1
+        s[S_STATUS] = Status.INIT.value
+        return y1, y2, int(s[S_DIAG]), Status.INIT.value
+    s[S_STATUS] = Status.ACTIVE.value
+    if s[S_DIAG] != Diagnosis.NONE.value:
+        return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
 
     c1 = abs(y1) > t1
     c2 = abs(y2) > t2
@@ -328,22 +337,23 @@ def step_kernel(c, s, i, r, d, v, hw):
             s[S_SEEN2] = 1.0
     if s[S_PENDING] != 0.0:
         if s[S_SEEN1] != 0.0 and s[S_SEEN2] != 0.0:
-            s[S_DIAG] = 1.0
-        elif s[S_WAITED] >= c[C_WINDOW]:
-            s[S_DIAG] = 3.0 if s[S_SEEN1] != 0.0 else 2.0
-    return y1, y2, int(s[S_DIAG]), 1
+            s[S_DIAG] = Diagnosis.STEER_ANGLE_SENSOR.value
+        elif s[S_WAITED] >= c[C_WINDOW]:  # window over, one residual crossed: which one isolates
+            seen1 = s[S_SEEN1] != 0.0
+            s[S_DIAG] = Diagnosis.MOTOR_OR_CURRENT_SENSOR.value if seen1 else Diagnosis.YAW_RATE_SENSOR.value
+    return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
 
 
 @njit(cache=True, nogil=True)
 def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status):
     for n in range(i.shape[0]):
         y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
-        out_f[n, 0] = y1
-        out_f[n, 1] = y2
-        out_raw[n, 0] = s[RAW1]
-        out_raw[n, 1] = s[RAW2]
-        out_thr[n, 0] = s[THR1]
-        out_thr[n, 1] = s[THR2]
+        out_f[n, COL1] = y1
+        out_f[n, COL2] = y2
+        out_raw[n, COL1] = s[RAW1]
+        out_raw[n, COL2] = s[RAW2]
+        out_thr[n, COL1] = s[THR1]
+        out_thr[n, COL2] = s[THR2]
         out_exc[n] = s[EXC]
         out_diag[n] = dg
         out_status[n] = st

@@ -6,7 +6,9 @@ shifted by its length, which is a multiple of 15 cycles of every message, so cou
 run on without a seam: one continuous log; 16 copies = 16 M frames, the issue's hour
 of a loaded bus). Then in the same run it times
   (a) `sbw-can replay LOG --output OUT --json` end to end, a fresh process, on both logs
-      (with its peak memory: flat in the log's length), and
+      (with its peak memory: flat in the log's length), and its start-up alone: the best
+      of three replays of a log of one 20 ms bus cycle (imports, calibration, DBC layout,
+      kernels loaded from numba's cache, process exit), and
   (b) the baseline: can.LogReader + cantools decode_message + the core step per frame
       (holding the last value of each signal, one step per SBW_Actuator frame).
 Last line: {"frames": ..., "replay_frames_per_s": ..., "baseline_frames_per_s": ..., "ratio": ...}
@@ -30,9 +32,10 @@ import can
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.bus.contract import load_contract
+from sbw_can.bus.contract import load_contract, load_layout
+from sbw_can.bus.logs import write_frames
 from sbw_can.sim.calibration import default_calibration
-from sbw_can.sim.emulator import frame_arrays, write_frames
+from sbw_can.sim.emulator import frame_arrays
 from sbw_can.sim.simulate import Scenario, measurements
 
 FRAMES_PER_S = 450.0  # of the emulator's bus
@@ -116,7 +119,7 @@ def main() -> None:
     meas = measurements(
         Scenario(fault="steer-angle-bias", onset_s=duration / 2, duration_s=duration, seed=1), cal.T_s_s
     )
-    t, ids, data = frame_arrays(meas, load_contract(), cal.T_s_s)
+    t, ids, data = frame_arrays(meas, load_layout(), cal.T_s_s)
     log = work / "bench.log"
     frames = write_copies(t, ids, data, duration, 1, log)
     long_log = work / "bench-long.log"
@@ -127,6 +130,11 @@ def main() -> None:
         + f" in {time.perf_counter() - t0:.1f} s"
     )
 
+    tiny = work / "tiny.log"
+    cycle = t < 0.020  # one cycle of the slowest message: every input once
+    write_copies(t[cycle], ids[cycle], data[cycle], duration, 1, tiny)
+    startup = min(replay_process(tiny, work / "tiny-out.log")[1] for _ in range(3))
+    print(f"start-up: {startup:.3f} s (best of 3 replays of a {int(cycle.sum())}-frame log)")
     rep, wall, rss = replay_process(log, work / "out.log")
     print(
         f"replay 1x: {rep['frames']} frames, {rep['steps']} steps, {rep['diagnosis']} at "
@@ -153,7 +161,7 @@ def main() -> None:
         print(f"replay {args.repeat}x {fps_long:,.0f} frames/s end to end, ratio {fps_long / base_fps:.2f}")
     print(f"baseline {base_fps:,.0f} frames/s (target: replay >= 1,000,000 frames/s and >= 4x)")
     if args.keep is None:
-        for p in (log, long_log, work / "out.log"):
+        for p in (log, long_log, work / "out.log", tiny, work / "tiny-out.log"):
             p.unlink(missing_ok=True)
     best = fps_long if fps_long is not None else fps_1
     print(
@@ -163,6 +171,7 @@ def main() -> None:
                 "replay_frames_per_s": round(best),
                 "baseline_frames_per_s": round(base_fps),
                 "ratio": round(best / base_fps, 3),
+                "startup_s": round(startup, 3),
                 "frames_1x": rep["frames"],
                 "replay_1x_frames_per_s": round(fps_1),
                 "ratio_1x": round(fps_1 / base_fps, 3),

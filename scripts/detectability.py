@@ -15,7 +15,7 @@ import json
 import math
 
 from sbw_can.sim.campaign import EXPECTED, VAL_SEEDS, shipped_choice, smallest_detectable
-from sbw_can.sim.plant import DEFAULT_MAGNITUDE, FAULT_UNITS
+from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, FAULT_UNITS
 
 SPEEDS = (6.5, 15.0, 30.0)
 

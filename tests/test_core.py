@@ -10,6 +10,7 @@ import pytest
 
 import firmware_model as fm
 from firmware_model import Diagnosis, Status
+from firmware_model.core import DELTA, EXC, G_I, G_R, N_ROW, X1
 from sbw_can.sim.simulate import Scenario, run_scenario
 
 
@@ -17,10 +18,10 @@ def probe_calibration(window=2, warmup=0, thr=0.01, n=2):
     """A calibration whose observers read out the inputs: delta_hat1[k+1] = i[k],
     delta_hat2[k+1] = r[k]; with delta = 0 the residuals are the previous inputs, so the
     isolation logic can be driven residual by residual. The filter is a pass-through."""
-    row1 = [0.0] * 24
-    row2 = [0.0] * 24
-    row1[16 + 2] = 1.0  # Gamma_i -> delta_hat
-    row2[20 + 2] = 1.0  # Gamma_r -> delta_hat
+    row1 = [0.0] * N_ROW
+    row2 = [0.0] * N_ROW
+    row1[G_I + DELTA] = 1.0  # Gamma_i -> delta_hat
+    row2[G_R + DELTA] = 1.0  # Gamma_r -> delta_hat
     return fm.Calibration(
         T_s_s=0.005,
         v_min_m_s=3.0,
@@ -40,14 +41,11 @@ def drive(cal, seq, state=None):
     """seq of (rho1, rho2) wanted at successive steps -> list of (diagnosis, status)."""
     state = state or fm.State()
     out = []
-    prev = (0.0, 0.0)
     fm.step(cal, state, 0.0, 0.0, 0.0, 10.0, 0.0)  # initialise
     for rho1, rho2 in seq:
         # the residual at this step is the input of the previous one
         _, _, dg, st = fm.step(cal, state, rho1, rho2, 0.0, 10.0, 0.0)
         out.append((dg, st))
-        prev = (rho1, rho2)
-    del prev
     return out, state
 
 
@@ -123,13 +121,13 @@ def test_non_finite_input_is_flagged_and_reinitialises(cal, bad):
     # recovery starts a fresh warm-up from the measurements, not from stale estimates
     _, _, _, st = fm.step(cal, state, 1.0, 0.05, 0.01, 10.0, 0.1)
     assert st == Status.INIT
-    assert state.s[fm.core.X1 + 2] != 0.0
+    assert state.s[X1 + DELTA] != 0.0
 
 
 def test_unknown_handwheel_assumes_the_cap(cal):
     state = fm.State()
     fm.step(cal, state, 0.0, 0.0, 0.0, 10.0)  # no handwheel angle
-    assert state.s[fm.core.EXC] == pytest.approx(cal.excitation_cap_rad)
+    assert state.s[EXC] == pytest.approx(cal.excitation_cap_rad)
 
 
 def test_no_allocation_growth_over_100k_steps(cal):
@@ -214,7 +212,7 @@ class Block:
             raise ImportError('blocked ' + name)
 sys.meta_path.insert(0, Block())
 import firmware_model as fm
-row = tuple([0.0] * 24)
+row = tuple([0.0] * fm.core.N_ROW)
 cal = fm.Calibration(T_s_s=0.005, v_min_m_s=3.0, v_max_m_s=40.0, n_grid=2, obs1=(row, row), obs2=(row, row),
                      threshold1_rad=(0.1, 0.1), threshold2_rad=(0.1, 0.1),
                      filter_ba=(1.0, 0.0, 0.0, 0.0, 0.0),

@@ -56,7 +56,7 @@ def test_time_domain_step_follows_the_filter():
 
     ba = residual_filter(T_S)
     c = np.zeros(core.C_OBS)
-    c[core.C_B0 : core.C_B0 + 5] = ba
+    c[core.C_B0 : core.C_A2 + 1] = ba
     s = np.zeros(core.N_S)
     y = np.array([_biquad(c, s, core.W1, 1.0) for _ in range(200)])
     t = np.arange(200) * T_S + T_S / 2

@@ -20,14 +20,15 @@ def emulate_args(sc: dict) -> list[str]:
 
 
 def warm() -> None:
-    """Fill the caches the VM's processes read: calibration, measurements, and every numba
-    kernel they load (compiled here for the CPU named by NUMBA_CPU_NAME)."""
+    """Fill the caches the VM's processes read: calibration, measurements, the compiled
+    DBC layout, and every numba kernel they load (compiled here for the CPU named by
+    NUMBA_CPU_NAME)."""
     import tempfile
     from pathlib import Path
 
     import firmware_model as fm
     from sbw_can.bus.codec import Receiver, Transmitter
-    from sbw_can.bus.contract import load_contract
+    from sbw_can.bus.contract import load_layout
     from sbw_can.cli import build_parser, scenario_of
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import default_calibration
@@ -36,7 +37,7 @@ def warm() -> None:
     from sbw_can.sim.simulate import measurements, run_scenario
 
     cal = default_calibration()
-    contract = load_contract()
+    layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = None
     for sc in (SESSION, CANPLAYER, FLOOD):
@@ -46,10 +47,10 @@ def warm() -> None:
     run_scenario(scenario_of(build_parser("simulate").parse_args(["simulate", "--duration", "1"])), cal)
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "warm.log"
-        write_log(meas, contract, T_s, log)  # emulator encode, candump writer
-        replay(log, cal, contract, Path(tmp) / "out.log")  # parser, engine, status writer
-    arb, data = Transmitter(contract).encode("SUP_State", {"Mode": 0})
-    rx = Receiver(contract, ("SUP_State",))
+        write_log(meas, layout, T_s, log)  # emulator encode, candump writer
+        replay(log, cal, layout, Path(tmp) / "out.log")  # parser, engine, status writer
+    arb, data = Transmitter(layout).encode("SUP_State", {"Mode": 0})
+    rx = Receiver(layout, ("SUP_State",))
     rx.check(0.0, arb, data)
     rx.fresh("SUP_State", 0.0)
 

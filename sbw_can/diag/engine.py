@@ -5,22 +5,15 @@ replay of its recording take the same steps with the same inputs. Only the monit
 input messages drive the clock: the daemon's kernel filter keeps the rest from it, and
 in a replay they are counted and passed over, so that both see the same frames.
 
-Steps follow the actuator's lattice (`sbw_can.diag.sampling`): step k sits half a step
-after the actuator's slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every input the
-receiver state after the frame of its latest slot at or before t_k. It runs as soon as
-those frames are in, or once a frame (live: the clock) is past t_k by the late-frame
-allowance (20 ms): a frame late by up to that is still read in its own step.
-
 Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
 at 10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
 re-initialises when they recover. The driver's command only scales the adaptive
 thresholds: without it the core assumes the worst case and goes on diagnosing.
 
-The per-frame work (E2E check, decode, sampling, core step, DIAG encode) is one numba
-function, `_feed`, over preallocated arrays, which it gathers into named records
-(`Core`, `Codec`, `Rx`, `Lattice`, `Ring`, `Grid`, `Out`) for the functions it calls:
-the live daemon calls it with one batch of frames, replay with a block of parsed
-frames, so both take the same steps with the same bits. `MonitorEngine` is its Python face.
+The per-frame work (E2E check, decode, sampling, core step, DIAG encode) is one
+compiled function, `sbw_can.diag.feed.feed`, over preallocated arrays: the live daemon
+calls it with one batch of frames, replay with a block of parsed frames, so both take
+the same steps with the same bits. `MonitorEngine` is its Python face.
 """
 
 from __future__ import annotations
@@ -29,134 +22,50 @@ import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
 
 import firmware_model as fm
-from firmware_model.core import THR1, THR2, step_kernel
-from firmware_model.enums import Status
-from sbw_can._jit import kernel
 from sbw_can.bus import wire
 from sbw_can.bus.codec import STATUSES, Receiver
 from sbw_can.bus.contract import INPUTS
 from sbw_can.bus.frames import Frames, frame_flags
 from sbw_can.bus.wire import Layout
-from sbw_can.diag.sampling import (
-    N_Q,
-    Q_ACT,
-    Q_DRV,
-    Q_SPD,
-    Q_YAW,
-    SENSOR_INPUTS,
-    STALE_CYCLES,
-    Lattice,
-    Ring,
-    anchor,
-    cause,
-    held,
-    held_status,
-    new_lattice,
-    new_ring,
-    place,
-    slot_at,
-)
-
-MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instead of stepping through it
-# A step waits up to four steps (20 ms) for a late frame, and goes without it after that
-# (STALE): the wait holds back the status frames while an input is missing, and the
-# supervisor declares a monitor silent after 50 ms.
-LATE_CYCLES = 4.0
-
-# Grid.ef: float64 engine state (the grid's origin is the actuator lattice's, t0_s[Q_ACT])
-LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
-# Grid.ei: int64 engine state; PHASE is where a frame stopped when the output filled:
-# 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes);
-# PEND_M is the message index of the frame in hand
-(
+from sbw_can.diag.feed import (
+    ACT_D,
+    ACT_I,
     ANCHORED,
-    K,
-    STEPS,
-    FRAMES,
     BACKWARDS,
-    JUMPS,
     BAD_TS,
-    PREV_STATUS,
-    PREV_DIAG,
-    TX_COUNTER,
-    PHASE,
-    REANCHOR,
-    PEND_M,
+    DRV_HW,
+    EV_STATUS,
+    EV_TIMEBASE,
+    FRAMES,
+    JUMPS,
+    LAST_TS,
+    LATE,
+    LATE_CYCLES,
+    MAX_GAP,
+    MAX_GAP_S,
+    N_EF,
     N_EI,
-) = range(14)
-# Grid.sel: message indices and value columns the engine reads and writes
-(ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
-    range(15)
-)
-# events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
-EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
-# Out.f columns
-O_T, O_RHO1, O_RHO2, O_THR1, O_THR2 = range(5)
-# Out.i columns
-O_STEP, O_DIAG, O_STATUS = range(3)
-
-
-class Core(NamedTuple):
-    """The core's calibration and state buffers (`firmware_model.core`)."""
-
-    c: np.ndarray
-    s: np.ndarray
-
-
-class Codec(NamedTuple):
-    """The contract's compiled layout (`sbw_can.bus.wire.Layout`)."""
-
-    msg_i: np.ndarray
-    msg_f: np.ndarray
-    sig_i: np.ndarray
-    sig_f: np.ndarray
-    id_map: np.ndarray
-
-
-class Rx(NamedTuple):
-    """The receiver's state (`sbw_can.bus.wire` RX_* columns) and the engine's count of
-    invalid steps per message and status."""
-
-    rx_i: np.ndarray
-    rx_f: np.ndarray
-    other: np.ndarray
-    inv: np.ndarray
-
-
-class Grid(NamedTuple):
-    """The step grid's state and what the engine reads and writes of the layout."""
-
-    ef: np.ndarray  # (N_EF,) float64
-    ei: np.ndarray  # (N_EI,) int64
-    sel: np.ndarray  # (N_SEL,) int64
-    stale_s: np.ndarray  # (N_Q,) float64: STALE limit per input (inf: none)
-    q_of: np.ndarray  # (messages,) int64: the input of a message, -1 none
-    scratch: np.ndarray  # (max signals,) float64: DIAG_FaultStatus values to encode
-
-
-class Out(NamedTuple):
-    """Preallocated status-frame rows and events of one call of the kernel."""
-
-    f: np.ndarray  # (cap, 5) float64: t, rho1, rho2, thr1, thr2 (deg)
-    i: np.ndarray  # (cap, 3) int64: step, diagnosis, status
-    d: np.ndarray  # (cap, 8) uint8: the DIAG_FaultStatus bytes
-    ev_f: np.ndarray  # (2 cap + 1, 3)
-    ev_i: np.ndarray  # (2 cap + 1, 5)
-
-
-def _empty_out(cap: int) -> Out:
-    return Out(
-        np.zeros((cap, 5)),
-        np.zeros((cap, 3), dtype=np.int64),
-        np.zeros((cap, 8), dtype=np.uint8),
-        np.zeros((2 * cap + 1, 3)),
-        np.zeros((2 * cap + 1, 5), dtype=np.int64),
-    )
+    O_RHO1,
+    O_RHO2,
+    O_T,
+    O_THR1,
+    O_THR2,
+    PREV_STATUS,
+    RESYNC,
+    SPD_V,
+    STEPS,
+    T_S,
+    YAW_R,
+    Grid,
+    K,
+    empty_out,
+    feed,
+)  # fmt: skip
+from sbw_can.diag.sampling import Q_ACT, SENSOR_INPUTS, STALE_CYCLES, new_lattice, new_ring
 
 
 @dataclass(frozen=True, slots=True)
@@ -193,223 +102,6 @@ class EngineStats:
     time_jumps: int = 0
     bad_timestamps: int = 0
     invalid_steps: Counter = field(default_factory=Counter)  # "<message>.<status>" -> steps
-
-
-@kernel
-def _next_t(grid, lat):
-    """Time of the next step on the grid, t_0 + (k + 1/2) T_s."""
-    return lat.t0_s[Q_ACT] + (grid.ei[K] + 0.5) * grid.ef[T_S]
-
-
-@kernel
-def _anchor(grid, lat, ring, ts):
-    """The grid and every lattice anchored at time ts, no frame taken."""
-    grid.ei[K] = 0
-    anchor(lat, ring, ts)
-
-
-@kernel
-def _ready(grid, lat):
-    """The next step's frames are all in: every input has reached the slot the step
-    uses, but for inputs silent past their STALE limit (not waited for; the actuator,
-    whose slots are the steps, always is)."""
-    t = _next_t(grid, lat)
-    for q in range(N_Q):
-        if lat.slot[q] < slot_at(lat, q, t):
-            if q == Q_ACT or lat.last_s[q] >= t - STALE_CYCLES * lat.period_s[q]:
-                return False
-    return True
-
-
-@kernel
-def _step(core, codec, rx, lat, ring, grid, out, n, e):
-    """Step k of the grid into output row n and events from e; returns the new event count."""
-    ei, sel, stale, msg_f = grid.ei, grid.sel, grid.stale_s, codec.msg_f
-    t = _next_t(grid, lat)
-    ca, ha = cause(msg_f, ring, rx.inv, sel[ACT], Q_ACT, ei[K], t, stale[Q_ACT])
-    cy, hy = cause(msg_f, ring, rx.inv, sel[YAW], Q_YAW, slot_at(lat, Q_YAW, t), t, stale[Q_YAW])
-    cs, hs = cause(msg_f, ring, rx.inv, sel[SPD], Q_SPD, slot_at(lat, Q_SPD, t), t, stale[Q_SPD])
-    hd = held(ring, Q_DRV, slot_at(lat, Q_DRV, t))
-    why = ca | cy | cs
-    if why:
-        i = r = d = v = math.nan
-    else:
-        i = ring.v0[Q_ACT, ha]  # MotorCurrent, A
-        d = math.radians(ring.v1[Q_ACT, ha])  # SteerAngle
-        r = math.radians(ring.v0[Q_YAW, hy])  # YawRate
-        v = ring.v0[Q_SPD, hs]  # VehicleSpeed, m/s
-    hw = math.nan
-    if held_status(msg_f, ring, sel[DRV], Q_DRV, hd, t, math.inf) == wire.OK:
-        hw = math.radians(ring.v0[Q_DRV, hd])  # HandwheelAngle
-    y1, y2, dg, status = step_kernel(core.c, core.s, i, r, d, v, hw)
-    rho1 = math.degrees(y1)
-    rho2 = math.degrees(y2)
-    dm = sel[DIAG]
-    scratch = grid.scratch
-    # encode_into saturates at the signal's range (a residual beyond 32 deg is "large")
-    scratch[sel[DG_R1]] = rho1
-    scratch[sel[DG_R2]] = rho2
-    scratch[sel[DG_DIAG]] = dg
-    scratch[sel[DG_STATE]] = status
-    msg_i = codec.msg_i
-    wire.encode_into(
-        codec.sig_i, codec.sig_f, msg_i[dm, wire.M_FIRST], msg_i[dm, wire.M_COUNT], msg_i[dm, wire.M_ID],
-        scratch, ei[TX_COUNTER], out.d[n],
-    )  # fmt: skip
-    ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
-    step = ei[STEPS]
-    o_f, o_i, ev_f, ev_i = out.f, out.i, out.ev_f, out.ev_i
-    o_f[n, O_T] = t
-    o_f[n, O_RHO1] = rho1
-    o_f[n, O_RHO2] = rho2
-    o_f[n, O_THR1] = math.degrees(core.s[THR1])
-    o_f[n, O_THR2] = math.degrees(core.s[THR2])
-    o_i[n, O_STEP] = step
-    o_i[n, O_DIAG] = dg
-    o_i[n, O_STATUS] = status
-    if status != ei[PREV_STATUS]:
-        ev_f[e, 0] = t
-        ev_i[e, 0] = step
-        ev_i[e, 1] = EV_STATUS
-        ev_i[e, 2] = ei[PREV_STATUS]
-        ev_i[e, 3] = status
-        ev_i[e, 4] = why if status == Status.INPUT_INVALID else 0
-        ei[PREV_STATUS] = status
-        e += 1
-    if dg != ei[PREV_DIAG]:
-        ev_f[e, 0] = t
-        ev_f[e, 1] = rho1
-        ev_f[e, 2] = rho2
-        ev_i[e, 0] = step
-        ev_i[e, 1] = EV_DIAGNOSIS
-        ev_i[e, 2] = ei[PREV_DIAG]
-        ev_i[e, 3] = dg
-        ei[PREV_DIAG] = dg
-        e += 1
-    ei[K] += 1
-    ei[STEPS] += 1
-    return e
-
-
-@kernel
-def _run_steps(t, ready, core, codec, rx, lat, ring, grid, out, n, e):
-    """The steps whose time is before t by more than the late-frame allowance and (ready)
-    those whose frames are in, into output rows n.., events e..; returns (rows, events,
-    complete), not complete when the outputs filled first."""
-    while _next_t(grid, lat) + grid.ef[LATE] < t or (ready and _ready(grid, lat)):
-        if n == out.f.shape[0] or e > out.ev_f.shape[0] - 3:  # room for one step's events
-            return n, e, False
-        e = _step(core, codec, rx, lat, ring, grid, out, n, e)
-        n += 1
-    return n, e, True
-
-
-@kernel
-def _timebase(grid, lat, ring, out, e, ts):
-    """Take a frame's time into the grid; returns (the time to use, events written)."""
-    ef, ei = grid.ef, grid.ei
-    ei[REANCHOR] = 0
-    if ei[ANCHORED] == 0:
-        ei[ANCHORED] = 1
-        _anchor(grid, lat, ring, ts)
-    elif ts < ef[LAST_TS]:
-        # Out of order: take the frame into the current step, do not step backwards.
-        ei[BACKWARDS] += 1
-        ts = ef[LAST_TS]
-    elif ts - _next_t(grid, lat) > ef[MAX_GAP]:
-        ei[JUMPS] += 1
-        out.ev_f[e, 0] = ts
-        out.ev_f[e, 1] = ef[LAST_TS]
-        out.ev_f[e, 2] = ts
-        out.ev_i[e, 0] = ei[STEPS]
-        out.ev_i[e, 1] = EV_TIMEBASE
-        e += 1
-        _anchor(grid, lat, ring, ts)
-    else:
-        # Inputs silent past every timeout (all NO_NEW_DATA): step through the
-        # silence, then anchor the lattices at this frame again, as at the start.
-        ei[REANCHOR] = ts - ef[LAST_TS] > ef[RESYNC]
-    return ts, e
-
-
-@kernel
-def _feed(
-    c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, inv,
-    t0_s, last_s, period_s, inv_period, slot, counted_slot, col0, col1,
-    ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1,
-    ef, ei, sel, stale_s, q_of, scratch,
-    ts_in, ids, flags, dlen, data, start, stop, t_until,
-    o_f, o_i, o_d, ev_f, ev_i,
-):  # fmt: skip
-    """Frames start..stop-1 through the engine, then (t_until finite) the steps due by
-    t_until. Returns (next frame, rows written, events written, done); stops early (not
-    done), to be called again from the frame it returns, when the outputs are full.
-    The arguments are the fields of the records, in their order."""
-    core = Core(c, s)
-    codec = Codec(msg_i, msg_f, sig_i, sig_f, id_map)
-    rx = Rx(rx_i, rx_f, other, inv)
-    lat = Lattice(t0_s, last_s, period_s, inv_period, slot, counted_slot, col0, col1)
-    ring = Ring(ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1)
-    grid = Grid(ef, ei, sel, stale_s, q_of, scratch)
-    out = Out(o_f, o_i, o_d, ev_f, ev_i)
-    ev_cap = ev_f.shape[0] - 3  # room for one frame's events
-    n = 0
-    e = 0
-    j = start
-    while j < stop:
-        if ei[PHASE] == 0:
-            if e > ev_cap:
-                return j, n, e, False
-            ei[FRAMES] += 1
-            ei[PEND_M] = wire.rx_wanted(id_map, rx_i, ids[j], flags[j])
-            if ei[PEND_M] < 0:
-                # Not an input: counted, and it does not move the step clock either, as
-                # the live daemon's kernel filter keeps it from the engine altogether.
-                wire.rx_check(
-                    msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, 0.0, ids[j], flags[j], dlen[j], data[j]
-                )
-                j += 1
-                continue
-            ts = ts_in[j]
-            if not math.isfinite(ts):
-                ei[BAD_TS] += 1
-                j += 1
-                continue
-            ts, e = _timebase(grid, lat, ring, out, e, ts)
-            ef[PEND_TS] = ts
-            ei[PHASE] = 1
-        ts = ef[PEND_TS]
-        if ei[PHASE] == 1:
-            # Steps past waiting for late frames (after a silence: every step before this
-            # frame); the test first, as a call with all these arrays costs.
-            t_due = ts + ef[LATE] if ei[REANCHOR] else ts
-            if _next_t(grid, lat) + ef[LATE] < t_due:
-                n, e, complete = _run_steps(t_due, False, core, codec, rx, lat, ring, grid, out, n, e)
-                if not complete:
-                    return j, n, e, False
-            if ei[REANCHOR]:
-                _anchor(grid, lat, ring, ts)
-                ei[REANCHOR] = 0
-            ef[LAST_TS] = ts
-            prev_counter = rx_i[ei[PEND_M], wire.RX_COUNTER]
-            m, status = wire.rx_check(
-                msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j]
-            )
-            q = q_of[m]
-            if q >= 0:
-                place(lat, ring, rx_i, rx_f, ef[LATE], q, m, status, prev_counter, data[j, 1] & 0x0F, ts)
-            ei[PHASE] = 2
-        # The steps this frame completes
-        if _ready(grid, lat):
-            n, e, complete = _run_steps(ts, True, core, codec, rx, lat, ring, grid, out, n, e)
-            if not complete:
-                return j, n, e, False
-        ei[PHASE] = 0
-        j += 1
-    if ei[ANCHORED] and math.isfinite(t_until):
-        n, e, complete = _run_steps(t_until, True, core, codec, rx, lat, ring, grid, out, n, e)
-        return j, n, e, complete
-    return j, n, e, True
 
 
 class MonitorEngine:
@@ -465,7 +157,7 @@ class MonitorEngine:
         )
         self.ring = new_ring()
         self.inv = np.zeros((len(lay.names), wire.N_STATUS), dtype=np.int64)
-        self.out = _empty_out(capacity)
+        self.out = empty_out(capacity)
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
         # The arrays are updated in place, so the argument list is built once: the fields
@@ -515,7 +207,7 @@ class MonitorEngine:
 
     def _call(self, fr: Frames, start: int, stop: int, t_until: float) -> tuple[int, int, bool]:
         steps_before = int(self.grid.ei[STEPS])
-        j, n, e, done = _feed(
+        j, n, e, done = feed(
             *self._state_args,
             fr.ts,
             fr.ids,

@@ -23,7 +23,8 @@ import firmware_model as fm
 from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
 from sbw_can.bus.wire import Layout
-from sbw_can.diag.engine import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, MonitorEngine
+from sbw_can.diag.engine import MonitorEngine
+from sbw_can.diag.feed import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2
 
 
 class _Progress:

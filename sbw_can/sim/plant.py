@@ -22,12 +22,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from sbw_can.sim.params import G_M_S2, VehicleParams
-from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, FAULT_UNITS, FAULTS, Measurements  # noqa: F401 (re-exported)
+from sbw_can.sim.scenario import FAULTS, Measurements
 
 MISMATCHED = (
     "m_kg",
@@ -109,36 +110,46 @@ class PlantExtras:
 
 DEFAULT_EXTRAS = PlantExtras()
 
-# Index of each truth parameter in the array handed to the compiled integrator.
-_P_NAMES = (
-    "m",
-    "a",
-    "b",
-    "Iz",
-    "Caf",
-    "Car",
-    "tp",
-    "tm",
-    "Jw",
-    "bw",
-    "Kt",
-    "V",
-    "mu",
-    "Fc",
-    "eps",
-    "Kp",
-    "Ki",
-    "Kd",
-    "J_ff",
-    "b_ff",
-    "Kt_nom",
-    "i_lim",
-    "dt",
-    "onset",
-    "fault",
-    "mag",
-)
-P = {n: k for k, n in enumerate(_P_NAMES)}
+# The truth state x = [beta, r, delta, delta_dot] (eq. (4)'s order, as `true_state`).
+N_X = 4
+BETA, R, DELTA, DELTA_DOT = range(N_X)
+
+# Fault codes as the kernel reads them: the index in FAULTS (numba freezes module-level
+# ints as constants at compile time). Yaw and current biases are added after integration.
+FAULT_STEER_BIAS = FAULTS.index("steer-angle-bias")
+FAULT_MOTOR_CONSTANT_DROP = FAULTS.index("motor-constant-drop")
+
+
+class PlantParams(NamedTuple):
+    """What the compiled integrator reads, by name, in SI units. All floats (the fault
+    code too), so that numba sees one type whatever the caller passed."""
+
+    m_kg: float
+    a_m: float
+    b_m: float
+    Iz_kg_m2: float
+    C_af_N_rad: float
+    C_ar_N_rad: float
+    t_p_m: float
+    t_m_m: float
+    J_w_kg_m2: float
+    b_w_N_m_s_rad: float
+    k_t_N_m_A: float  # road-wheel torque per motor ampere, truth
+    V_m_s: float
+    mu: float
+    F_c_N_m: float  # Coulomb friction
+    eps_rad_s: float  # smoothing of sign(delta_dot)
+    Kp_N_m_rad: float  # PID gains of the position controller
+    Ki_N_m_rad_s: float  # N m per (rad s)
+    Kd_N_m_s_rad: float
+    J_ff_kg_m2: float  # feedforward of the command's acceleration and rate (nominal)
+    b_ff_N_m_s_rad: float
+    k_t_nom_N_m_A: float  # torque per ampere the controller assumes (nominal)
+    i_lim_A: float
+    dt_s: float  # controller and integration step
+    onset_s: float
+    fault: float  # index in FAULTS
+    mag: float  # fault magnitude in SI: rad, rad/s, A or fraction of k_m lost
 
 
 @njit(cache=True)
@@ -156,23 +167,23 @@ def _fiala(alpha, C, Fz, mu):
 
 @njit(cache=True)
 def _deriv(p, x, i_true, out):
-    m = p[0]
-    a = p[1]
-    b = p[2]
-    Iz = p[3]
-    V = p[11]
+    m = p.m_kg
+    a = p.a_m
+    b = p.b_m
+    Iz = p.Iz_kg_m2
+    V = p.V_m_s
     L = a + b
-    alpha_f = x[2] - x[0] - a * x[1] / V
-    alpha_r = -x[0] + b * x[1] / V
-    Ff, sf = _fiala(alpha_f, p[4], m * G_M_S2 * b / L, p[12])
-    Fr, _ = _fiala(alpha_r, p[5], m * G_M_S2 * a / L, p[12])
+    alpha_f = x[DELTA] - x[BETA] - a * x[R] / V
+    alpha_r = -x[BETA] + b * x[R] / V
+    Ff, sf = _fiala(alpha_f, p.C_af_N_rad, m * G_M_S2 * b / L, p.mu)
+    Fr, _ = _fiala(alpha_r, p.C_ar_N_rad, m * G_M_S2 * a / L, p.mu)
     # Aligning torque: pneumatic trail falls to zero as the front tyre saturates.
-    tau_a = (p[6] * (1.0 - sf) + p[7]) * Ff
-    out[0] = (Ff + Fr) / (m * V) - x[1]
-    out[1] = (a * Ff - b * Fr) / Iz
-    out[2] = x[3]
-    friction = p[13] * math.tanh(x[3] / p[14])
-    out[3] = (p[10] * i_true - p[9] * x[3] - tau_a - friction) / p[8]
+    tau_a = (p.t_p_m * (1.0 - sf) + p.t_m_m) * Ff
+    out[BETA] = (Ff + Fr) / (m * V) - x[R]
+    out[R] = (a * Ff - b * Fr) / Iz
+    out[DELTA] = x[DELTA_DOT]
+    friction = p.F_c_N_m * math.tanh(x[DELTA_DOT] / p.eps_rad_s)
+    out[DELTA_DOT] = (p.k_t_N_m_A * i_true - p.b_w_N_m_s_rad * x[DELTA_DOT] - tau_a - friction) / p.J_w_kg_m2
     return (Ff + Fr) / m
 
 
@@ -181,60 +192,66 @@ def _integrate(p, cmd, steer_noise, x0, n_sub, x_log, i_log, ay_log, steer_meas_
     """RK4 over the 1 kHz controller grid; logs every `n_sub`-th controller step.
 
     cmd: road-wheel command (rad) per controller step; steer_noise: noise of the
-    angle sensor as the controller reads it (rad). Faults: 1 steer bias (rad),
-    3 current-sensor bias (affects only the reported current, logged separately),
-    4 motor-constant drop (fraction).
+    angle sensor as the controller reads it (rad). Faults acting here: FAULT_STEER_BIAS
+    on the angle the controller reads (rad), FAULT_MOTOR_CONSTANT_DROP on the torque
+    (fraction); the yaw-rate and current biases touch only the reported values.
     """
-    dt = p[22]
+    dt = p.dt_s
+    fault = int(p.fault)
     x = x0.copy()
-    k1 = np.empty(4)
-    k2 = np.empty(4)
-    k3 = np.empty(4)
-    k4 = np.empty(4)
-    xt = np.empty(4)
+    k1 = np.empty(N_X)
+    k2 = np.empty(N_X)
+    k3 = np.empty(N_X)
+    k4 = np.empty(N_X)
+    xt = np.empty(N_X)
     integ = 0.0
     n = cmd.shape[0]
     for s in range(min(n, x_log.shape[0] * n_sub)):
         t = s * dt
-        faulted = t >= p[23]
-        fault = int(p[24])
-        meas = x[2] + steer_noise[s]
-        if faulted and fault == 1:
-            meas += p[25]
+        faulted = t >= p.onset_s
+        meas = x[DELTA] + steer_noise[s]
+        if faulted and fault == FAULT_STEER_BIAS:
+            meas += p.mag
         c = cmd[s]
         c_dot = (cmd[s + 1] - cmd[s - 1]) / (2.0 * dt) if 0 < s < n - 1 else 0.0
         c_ddot = (cmd[s + 1] - 2.0 * c + cmd[s - 1]) / (dt * dt) if 0 < s < n - 1 else 0.0
         e = c - meas
         # Rate from the motor's own encoder (not the diagnosed angle sensor).
-        torque = p[15] * e + p[16] * integ + p[17] * (c_dot - x[3]) + p[18] * c_ddot + p[19] * c_dot
-        i_cmd = torque / p[20]
-        lim = p[21]
+        torque = (
+            p.Kp_N_m_rad * e
+            + p.Ki_N_m_rad_s * integ
+            + p.Kd_N_m_s_rad * (c_dot - x[DELTA_DOT])
+            + p.J_ff_kg_m2 * c_ddot
+            + p.b_ff_N_m_s_rad * c_dot
+        )
+        i_cmd = torque / p.k_t_nom_N_m_A
+        lim = p.i_lim_A
         if i_cmd > lim:
             i_cmd = lim
         elif i_cmd < -lim:
             i_cmd = -lim
         else:
             integ += e * dt  # anti-windup: integrate only when not saturated
-        kt_scale = 1.0 - p[25] if (faulted and fault == 4) else 1.0
+        kt_scale = 1.0 - p.mag if (faulted and fault == FAULT_MOTOR_CONSTANT_DROP) else 1.0
         i_true = i_cmd
         ay = _deriv(p, x, i_true * kt_scale, k1)
-        for q in range(4):
+        for q in range(N_X):
             xt[q] = x[q] + 0.5 * dt * k1[q]
         _deriv(p, xt, i_true * kt_scale, k2)
-        for q in range(4):
+        for q in range(N_X):
             xt[q] = x[q] + 0.5 * dt * k2[q]
         _deriv(p, xt, i_true * kt_scale, k3)
-        for q in range(4):
+        for q in range(N_X):
             xt[q] = x[q] + dt * k3[q]
         _deriv(p, xt, i_true * kt_scale, k4)
         if s % n_sub == 0:
             j = s // n_sub
-            for q in range(4):
+            for q in range(N_X):
                 x_log[j, q] = x[q]
             i_log[j] = i_true
             ay_log[j] = ay
             steer_meas_log[j] = meas
-        for q in range(4):
+        for q in range(N_X):
             x[q] += dt / 6.0 * (k1[q] + 2.0 * k2[q] + 2.0 * k3[q] + k4[q])
 
 
@@ -292,36 +309,36 @@ def simulate_plant(
         "motor-constant-drop": magnitude,
     }[fault]
     values = {
-        "m": truth.m_kg,
-        "a": truth.a_m,
-        "b": truth.b_m,
-        "Iz": truth.Iz_kg_m2,
-        "Caf": truth.C_af_N_rad,
-        "Car": truth.C_ar_N_rad,
-        "tp": truth.t_p_m,
-        "tm": truth.t_m_m,
-        "Jw": truth.J_w_kg_m2,
-        "bw": truth.b_w_N_m_s_rad,
-        "Kt": truth.torque_per_amp_N_m_A,
-        "V": V_m_s,
+        "m_kg": truth.m_kg,
+        "a_m": truth.a_m,
+        "b_m": truth.b_m,
+        "Iz_kg_m2": truth.Iz_kg_m2,
+        "C_af_N_rad": truth.C_af_N_rad,
+        "C_ar_N_rad": truth.C_ar_N_rad,
+        "t_p_m": truth.t_p_m,
+        "t_m_m": truth.t_m_m,
+        "J_w_kg_m2": truth.J_w_kg_m2,
+        "b_w_N_m_s_rad": truth.b_w_N_m_s_rad,
+        "k_t_N_m_A": truth.torque_per_amp_N_m_A,
+        "V_m_s": V_m_s,
         "mu": extras.mu,
-        "Fc": extras.coulomb_N_m,
-        "eps": extras.coulomb_eps_rad_s,
-        "Kp": Kp,
-        "Ki": Kp * w / 5.0,
-        "Kd": max(2.0 * z * w * J - bw, 0.0),
-        "J_ff": J,
-        "b_ff": bw,
-        "Kt_nom": nominal.torque_per_amp_N_m_A,
-        "i_lim": extras.current_limit_A,
-        "dt": dt,
-        "onset": onset_s,
-        "fault": float(fault_code),
+        "F_c_N_m": extras.coulomb_N_m,
+        "eps_rad_s": extras.coulomb_eps_rad_s,
+        "Kp_N_m_rad": Kp,
+        "Ki_N_m_rad_s": Kp * w / 5.0,
+        "Kd_N_m_s_rad": max(2.0 * z * w * J - bw, 0.0),
+        "J_ff_kg_m2": J,
+        "b_ff_N_m_s_rad": bw,
+        "k_t_nom_N_m_A": nominal.torque_per_amp_N_m_A,
+        "i_lim_A": extras.current_limit_A,
+        "dt_s": dt,
+        "onset_s": onset_s,
+        "fault": fault_code,
         "mag": mag_si,
     }
-    p = np.array([values[name] for name in _P_NAMES], dtype=np.float64)
+    p = PlantParams(**{name: float(v) for name, v in values.items()})
     steer_noise_ctrl = rng.normal(0.0, math.radians(sensors.steer_noise_deg), n_ctrl)
-    x_log = np.zeros((n, 4))
+    x_log = np.zeros((n, N_X))
     i_log = np.zeros(n)
     ay_log = np.zeros(n)
     steer_log = np.zeros(n)
@@ -329,7 +346,7 @@ def simulate_plant(
         p,
         np.ascontiguousarray(cmd_road_rad, dtype=np.float64),
         steer_noise_ctrl,
-        np.zeros(4),
+        np.zeros(N_X),
         n_sub,
         x_log,
         i_log,
@@ -341,7 +358,7 @@ def simulate_plant(
     after = t >= onset_s
     # The angle the controller read is the one the Actuator frame reports.
     steer = steer_log
-    yaw = x_log[:, 1] + rng.normal(0.0, math.radians(sensors.yaw_noise_deg_s), n)
+    yaw = x_log[:, R] + rng.normal(0.0, math.radians(sensors.yaw_noise_deg_s), n)
     cur = i_log + rng.normal(0.0, sensors.current_noise_A, n)
     spd = V_m_s + rng.normal(0.0, sensors.speed_noise_m_s, n)
     if fault == "yaw-rate-bias":
