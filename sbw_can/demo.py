@@ -74,8 +74,10 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
     engine = MonitorEngine(cal, layout)
     meas = measurements(sc, cal.T_s_s)
     supervisor = Supervisor(layout)  # its start-up grace runs from here
-    onset_wall: list[float] = []
-    counts = {"frames": 0}
+    onset_wall: float | None = None  # when the emulator sent the first faulty frame
+    diag_t: float | None = None  # frame time of the first diagnosis
+    frames_on_bus = 0
+    seen = 0  # transitions already echoed
     lock = threading.Lock()
     lines: list[str] = []
 
@@ -86,24 +88,22 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
                 print(text, flush=True)
 
     def on_sent(f: Frame, sent_at: float) -> None:
-        counts["frames"] += 1
-        if not onset_wall and sc.fault != "none" and f.t_s >= sc.onset_s:
-            onset_wall.append(sent_at)
+        nonlocal frames_on_bus, onset_wall
+        frames_on_bus += 1
+        if onset_wall is None and sc.fault != "none" and f.t_s >= sc.onset_s:
+            onset_wall = sent_at
             say(f"[emulator]   t={f.t_s:7.3f} s  fault injected: {sc.fault} {sc.magnitude_value:g}")
 
-    seen = [0]
-
-    diag_t: list[float] = []
-
     def on_status(frame: StatusFrame) -> None:
-        counts["frames"] += 1
-        if not diag_t and frame.diagnosis is not fm.Diagnosis.NONE:
+        nonlocal frames_on_bus, diag_t, seen
+        frames_on_bus += 1
+        if diag_t is None and frame.diagnosis is not fm.Diagnosis.NONE:
             # On the bus right after the frame that completed its step came in
-            diag_t.append(engine.last_frame_t or math.nan)
-        for tr in engine.transitions[seen[0] :]:
+            diag_t = engine.last_frame_t or math.nan
+        for tr in engine.transitions[seen:]:
             if tr.what == "diagnosis":
                 say(f"[monitor]    step {tr.step} diagnosis {tr.old} -> {tr.new} ({tr.cause})")
-        seen[0] = len(engine.transitions)
+        seen = len(engine.transitions)
 
     class Echo(logging.Handler):
         def emit(self, record: logging.LogRecord) -> None:
@@ -134,20 +134,19 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         sup_log.removeHandler(handler)
         sup_log.setLevel(saved[0])
         sup_log.propagate = saved[1]
-    onset = onset_wall[0] if onset_wall else None
+    onset = onset_wall
     # Bus time (frame timestamps), onset to the first diagnosing status frame. Not the
     # step's own time: a step runs as soon as its frames are in, before its sampling instant.
-    det = (diag_t[0] - onset) if (diag_t and onset is not None) else None
+    det = (diag_t - onset) if (diag_t is not None and onset is not None) else None
     change = next((c for c in supervisor.logic.changes if c.new is not Mode.NORMAL), None)
     switch = (change.t_s - onset) if (change is not None and onset is not None) else None
-    counts["frames"] += supervisor.sent
     return DemoResult(
         scenario=sc,
         final_mode=supervisor.logic.mode,
         diagnosis=engine.state.diagnosis,
         detection_delay_s=None if det is None or not math.isfinite(det) else round(det, 4),
         switch_delay_s=None if switch is None else round(switch, 4),
-        frames=counts["frames"],
+        frames=frames_on_bus + supervisor.sent,
         e2e_errors=engine.rx.e2e_errors + supervisor.rx.e2e_errors,
         transitions=lines,
     )

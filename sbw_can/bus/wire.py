@@ -29,8 +29,8 @@ if TYPE_CHECKING:
 
 COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
 # No lost frame is tolerated: the thresholds were calibrated on complete data, and a
-# lost sensor frame holds a value one cycle too long (seen on a loaded vcan0, where it
-# led to a false diagnosis). A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
+# lost sensor frame holds a value one cycle too long, which the residuals can take for a
+# fault. A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
 MAX_DELTA_COUNTER = 1
 TIMEOUT_CYCLES = 10  # a message is NO_NEW_DATA after 10 of its cycle times
 

@@ -158,9 +158,9 @@ def setup_logging(args: argparse.Namespace) -> None:
 
 def exit_now(rc: int) -> NoReturn:
     """A daemon's end: the logs and standard streams flushed, then the process ends at once."""
-    # A daemon's stop must be quick (systemd's stop timeout; the issue asks for 1 s):
-    # the bus is shut down and the logs are written, and Python's own teardown of the
-    # loaded numba/LLVM code would add 0.25 s here, over 1 s in the emulated CI guest.
+    # A daemon's stop must be quick (systemd's stop timeout): the bus is shut down and the
+    # logs are written, and Python's own teardown of the loaded numba/LLVM code would add
+    # 0.25 s here, over 1 s in the emulated CI guest.
     import logging
     import os
 

@@ -42,7 +42,9 @@ def observer_poles(A: np.ndarray, L: np.ndarray) -> np.ndarray:
 def discretise_observer(A: np.ndarray, B: np.ndarray, L: np.ndarray, T_s: float) -> tuple[np.ndarray, ...]:
     """Exact zero-order-hold discretisation of eq. (5) with inputs [i, r].
 
-    x_hat' = (A + L C) x_hat + B i - L r  ->  x_hat[k+1] = Phi x_hat[k] + Gi i[k] + Gr r[k].
+    x_hat' = (A + L C) x_hat + B i - L r  ->  x_hat[k+1] = Phi x_hat[k] + Gi i[k] + Gr r[k],
+    by the exponential of the block matrix [[F, G], [0, 0]] T_s: the computation of
+    scipy.signal.cont2discrete(..., method="zoh"), kept here to name its blocks.
     """
     F = A + L @ C
     G = np.hstack([B, -L])
