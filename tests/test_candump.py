@@ -1,9 +1,11 @@
-"""The compiled candump parser and writer against a plain-Python reference."""
+"""The compiled candump parser and writer against plain-Python references: a regex of
+candump's line, and python-can's `CanutilsLogReader` for the lines candump writes."""
 
 import math
 import re
 import struct
 
+import can
 import numpy as np
 import pytest
 
@@ -21,8 +23,9 @@ LINE = re.compile(
 def reference(text: bytes):
     """(frames, malformed line numbers, other-bus count) of a log, by the regex."""
     frames, malformed, other, channel = [], [], 0, None
-    for n, line in enumerate(text.split(b"\n"), 1):
-        if n == len(text.split(b"\n")) and line == b"":
+    lines = text.split(b"\n")
+    for n, line in enumerate(lines, 1):
+        if n == len(lines) and line == b"":
             break
         m = LINE.match(line)
         if m is None:
@@ -118,6 +121,57 @@ def test_parser_equals_the_reference_on_random_and_corrupted_lines(tmp_path, blo
     assert [n for n, _ in report.malformed_examples] == ref_malformed[:10]
     assert report.other_bus_frames == ref_other
     assert len(frames) > 1000 and len(ref_malformed) > 300  # the mix exercises both sides
+
+
+FD_LENGTHS = (0, 1, 5, 8, 12, 16, 20, 24, 32, 48, 64)
+
+
+def candump_l_line(rng) -> str:
+    """A line as candump -L writes it: standard and extended, data, remote and FD frames,
+    on one of two buses, with the optional direction of candump -x."""
+    sec = int(rng.integers(0, 2_000_000_000))
+    ts = rng.choice(
+        [f"{sec}.{int(rng.integers(0, 10**6)):06d}"] * 3
+        + [f"{sec}.{int(rng.integers(0, 10**9)):09d}", f"{sec}", f"{sec}."]
+    )
+    ch = rng.choice(["vcan0", "vcan0", "vcan0", "can1"])
+    if rng.random() < 0.3:
+        ident = f"{int(rng.integers(0, 1 << 29)):08X}"
+    else:
+        ident = f"{int(rng.integers(0, 1 << 11)):03X}"
+    kind = rng.random()
+    if kind < 0.1:
+        body = "R" + rng.choice(["", *"012345678"])
+    elif kind < 0.3:  # FD flags: BRS, ESI, FDF (the kernel's bits, 0-7)
+        n = int(rng.choice(FD_LENGTHS))
+        body = f"#{int(rng.integers(0, 8))}" + bytes(rng.integers(0, 256, n, dtype=np.uint8)).hex().upper()
+    else:
+        body = bytes(rng.integers(0, 256, int(rng.integers(0, 9)), dtype=np.uint8)).hex().upper()
+    return f"({ts}) {ch} {ident}#{body}{rng.choice(['', '', ' T', ' R'])}"
+
+
+def test_parser_equals_python_can_on_candump_lines(tmp_path):
+    """python-can's reader, an implementation of its own, reads the same frames. It is no
+    reference for bad lines (it reads "123#001" as two bytes and stops on others with an
+    exception), for FD flags A-F (it reads the flag nibble as a decimal digit), a tab
+    before the direction, or identifiers above 29 bits (error frames to it): the regex
+    covers those."""
+    rng = np.random.default_rng(1)
+    path = tmp_path / "candump.log"
+    path.write_text("".join(candump_l_line(rng) + "\n" for _ in range(3000)))
+    frames, report = parsed(path)
+    with can.io.CanutilsLogReader(path) as reader:
+        msgs = list(reader)
+    bus = msgs[0].channel
+    theirs = [
+        (m.timestamp, m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_remote_frame, m.is_fd)
+        for m in msgs
+        if m.channel == bus
+    ]
+    assert frames == theirs
+    assert report.malformed_lines == 0 and report.other_bus_frames == len(msgs) - len(theirs)
+    kinds = {(f[3], f[4], f[5]) for f in frames}
+    assert {(False, False, False), (True, False, False), (False, True, False), (True, False, True)} <= kinds
 
 
 def test_timestamps_are_pythons_float(tmp_path):

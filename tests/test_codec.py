@@ -6,26 +6,26 @@ from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
 
 
-def test_frames_pass_profile1_check_and_carry_the_counter(contract, layout):
+def test_frames_pass_profile1_check_and_carry_the_counter(contract, layout, ids):
     tx = Transmitter(layout)
     for n in range(40):
         arb, data = tx.encode("SBW_Actuator", {"SteerAngle": 1.25, "MotorCurrent": -3.5})
-        assert arb == 0xA0 and len(data) == 8
+        assert arb == ids.actuator and len(data) == 8
         assert e2e_p01_check(bytearray(data), arb, data_id_mode=E2E_P01_DATAID_BOTH)
         assert data[1] & 0x0F == n % 15  # alive counter 0..14
-        # the Data ID protects against masquerading: another ID does not check
-        assert not e2e_p01_check(bytearray(data), 0xA1, data_id_mode=E2E_P01_DATAID_BOTH)
+        # the Data ID protects against masquerading: another ID (here the next) does not check
+        assert not e2e_p01_check(bytearray(data), ids.actuator + 1, data_id_mode=E2E_P01_DATAID_BOTH)
     decoded = contract.message("SBW_Actuator").decode(data)
     assert decoded["SteerAngle"] == pytest.approx(1.25) and decoded["MotorCurrent"] == pytest.approx(-3.5)
 
 
-def test_every_bit_flip_is_caught(layout):
+def test_every_bit_flip_is_caught(layout, ids):
     _, data = Transmitter(layout).encode("ESC_Yaw", {"YawRate": 12.3, "LatAccel": 2.0})
     for byte in range(8):
         for bit in range(8):
             bad = bytearray(data)
             bad[byte] ^= 1 << bit
-            assert not e2e_p01_check(bad, 0xC0, data_id_mode=E2E_P01_DATAID_BOTH), (byte, bit)
+            assert not e2e_p01_check(bad, ids.yaw, data_id_mode=E2E_P01_DATAID_BOTH), (byte, bit)
 
 
 def frames(layout, name, n, **signals):
@@ -33,26 +33,26 @@ def frames(layout, name, n, **signals):
     return [tx.encode(name, signals)[1] for _ in range(n)]
 
 
-def test_receiver_statuses(contract, layout):
+def test_receiver_statuses(layout, ids):
     rx = Receiver(layout, ("SBW_Actuator",))
-    f = frames(layout, "SBW_Actuator", 8, SteerAngle=2.0, MotorCurrent=1.0)
-    assert rx.check(0.000, 0xA0, f[0]).status is E2EStatus.OK
-    assert rx.check(0.005, 0xA0, f[1]).status is E2EStatus.OK
-    assert rx.check(0.006, 0xA0, f[1]).status is E2EStatus.REPEATED
+    actuator = ids.actuator
+    f = frames(layout, "SBW_Actuator", 9, SteerAngle=2.0, MotorCurrent=1.0)  # counters 0..8
+    assert rx.check(0.000, actuator, f[0]).status is E2EStatus.OK
+    assert rx.check(0.005, actuator, f[1]).status is E2EStatus.OK
+    assert rx.check(0.006, actuator, f[1]).status is E2EStatus.REPEATED
     assert rx.fresh("SBW_Actuator", 0.007) is E2EStatus.OK  # a repeat does not invalidate
-    assert rx.check(0.010, 0xA0, f[2]).status is E2EStatus.OK
-    assert rx.check(0.015, 0xA0, f[4]).status is E2EStatus.WRONG_SEQUENCE  # one frame lost is a gap too
-    assert rx.check(0.016, 0xA0, f[5]).status is E2EStatus.OK  # re-synchronised on 4
-    assert rx.check(0.017, 0xA0, f[7]).status is E2EStatus.WRONG_SEQUENCE
+    assert rx.check(0.010, actuator, f[2]).status is E2EStatus.OK
+    assert rx.check(0.015, actuator, f[4]).status is E2EStatus.WRONG_SEQUENCE  # one frame lost is a gap too
+    assert rx.check(0.016, actuator, f[5]).status is E2EStatus.OK  # re-synchronised on 4
+    assert rx.check(0.017, actuator, f[7]).status is E2EStatus.WRONG_SEQUENCE
     assert rx.fresh("SBW_Actuator", 0.016) is E2EStatus.WRONG_SEQUENCE
-    bad = bytearray(frames(layout, "SBW_Actuator", 1, SteerAngle=2.0, MotorCurrent=1.0)[0])
+    bad = bytearray(f[0])
     bad[3] ^= 0x10
-    assert rx.check(0.020, 0xA0, bytes(bad)).status is E2EStatus.WRONG_CRC
-    assert rx.check(0.025, 0xA0, f[0][:7]).status is E2EStatus.WRONG_DLC
+    assert rx.check(0.020, actuator, bytes(bad)).status is E2EStatus.WRONG_CRC
+    assert rx.check(0.025, actuator, f[0][:7]).status is E2EStatus.WRONG_DLC
     assert rx.fresh("SBW_Actuator", 0.026) is E2EStatus.WRONG_DLC
     # the wrong sequence re-synchronised the receiver on counter 7, so counter 8 is in sequence
-    counter8 = frames(layout, "SBW_Actuator", 9, SteerAngle=2.0, MotorCurrent=1.0)[8]
-    assert rx.check(0.030, 0xA0, counter8).status is E2EStatus.OK
+    assert rx.check(0.030, actuator, f[8]).status is E2EStatus.OK
     assert rx.fresh("SBW_Actuator", 0.031) is E2EStatus.OK
     assert rx.value("SBW_Actuator", "SteerAngle") == pytest.approx(2.0)
     # 10 cycle times (50 ms) without a good frame: NO_NEW_DATA
@@ -68,12 +68,12 @@ def test_receiver_statuses(contract, layout):
     ) == (5, 1, 2, 1, 1)
 
 
-def test_foreign_frames_are_counted_never_raised(layout):
+def test_foreign_frames_are_counted_never_raised(layout, ids):
     rx = Receiver(layout, ("SBW_Actuator",))
     assert rx.check(0.0, 0x7FF, b"\x00" * 8).name is None
-    assert rx.check(0.0, 0xA0, b"\x00" * 8, is_extended=True).name is None
-    assert rx.check(0.0, 0x90, b"\x00" * 8).name is None  # DIAG_FaultStatus: not for this receiver
-    assert rx.check(0.0, 0xA0, b"", is_remote=True).status is None
+    assert rx.check(0.0, ids.actuator, b"\x00" * 8, is_extended=True).name is None  # extended: not it
+    assert rx.check(0.0, ids.diag, b"\x00" * 8).name is None  # not for this receiver
+    assert rx.check(0.0, ids.actuator, b"", is_remote=True).status is None
     assert rx.check(0.0, 0, b"", is_error=True).status is None
     assert rx.counts["unknown_id"] == 2 and rx.counts["other_contract_id"] == 1
     assert rx.fresh("SBW_Actuator", 0.0) is E2EStatus.NO_NEW_DATA

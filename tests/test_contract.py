@@ -33,23 +33,21 @@ def test_cantools_loads_every_name_of_the_contract():
     assert senders["DIAG_FaultStatus"] == ["DIAG_MON"] and senders["SUP_State"] == ["SUPERVISOR"]
 
 
-def test_bundled_copy_is_the_contract():
-    assert load_contract().path.resolve() == DBC.resolve()
+def test_bundled_copy_is_the_contract(contract):
+    assert contract.path.resolve() == DBC.resolve()
 
 
-def test_value_tables_equal_the_enums():
-    c = load_contract()
-    assert c.choices("DIAG_FaultStatus", "Diagnosis") == {d.value: d.name for d in fm.Diagnosis}
-    assert c.choices("DIAG_FaultStatus", "MonitorState") == {s.value: s.name for s in fm.Status}
-    assert c.choices("SUP_State", "Mode") == {m.value: m.name for m in Mode}
+def test_value_tables_equal_the_enums(contract):
+    assert contract.choices("DIAG_FaultStatus", "Diagnosis") == {d.value: d.name for d in fm.Diagnosis}
+    assert contract.choices("DIAG_FaultStatus", "MonitorState") == {s.value: s.name for s in fm.Status}
+    assert contract.choices("SUP_State", "Mode") == {m.value: m.name for m in Mode}
 
 
-def test_resolutions_do_not_limit_the_diagnosis():
-    c = load_contract()
-    assert c.lsb("SBW_Actuator", "SteerAngle") <= 0.005
-    assert c.lsb("ESC_Yaw", "YawRate") <= 0.01  # against a 2.8 deg/s fault
-    assert c.lsb("SBW_Actuator", "MotorCurrent") <= 0.01
-    assert c.lsb("DIAG_FaultStatus", "Residual1") <= 0.001
+def test_resolutions_do_not_limit_the_diagnosis(contract):
+    assert contract.lsb("SBW_Actuator", "SteerAngle") <= 0.005
+    assert contract.lsb("ESC_Yaw", "YawRate") <= 0.01  # against a 2.8 deg/s fault
+    assert contract.lsb("SBW_Actuator", "MotorCurrent") <= 0.01
+    assert contract.lsb("DIAG_FaultStatus", "Residual1") <= 0.001
 
 
 def test_frame_bits_from_first_principles():
@@ -58,12 +56,11 @@ def test_frame_bits_from_first_principles():
     assert frame_bits(8, worst_case=True) == 111 + (34 + 64 - 1) // 4 == 135
 
 
-def test_emulator_bus_load_under_40_percent():
-    c = load_contract()
-    rows = bus_load(c, INPUTS)
+def test_emulator_bus_load_under_40_percent(contract):
+    rows = bus_load(contract, INPUTS)
     assert sum(r[1] for r in rows) == pytest.approx(450.0)  # frames/s: 200 + 100 + 100 + 50
-    assert emulator_load(c) == pytest.approx(450 * 135 / 500_000)
-    assert emulator_load(c) <= 0.40
+    assert emulator_load(contract) == pytest.approx(450 * 135 / 500_000)
+    assert emulator_load(contract) <= 0.40
 
 
 def test_broken_dbc_is_refused_with_reasons(tmp_path):

@@ -11,50 +11,66 @@ import pytest
 
 from sbw_can.diag.daemon import SystemdNotifier
 
+SBW = [sys.executable, "-m", "sbw_can"]
 
-def start_monitor(tmp_path, env_extra=None):
-    env = {**os.environ, **(env_extra or {})}
-    return subprocess.Popen(
-        [sys.executable, "-m", "sbw_can", "monitor", "-i", "virtual", "-c", "daemon-test"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-    )
+
+@pytest.fixture
+def notify(tmp_path):
+    """A NOTIFY_SOCKET for the monitor's READY=1 and WATCHDOG=1."""
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(tmp_path / "notify.sock"))
+    sock.settimeout(30.0)
+    yield sock
+    sock.close()
+
+
+@pytest.fixture
+def start_monitor(tmp_path):
+    """start_monitor(*args, env={...}): `sbw-can monitor ARGS` with these variables added to
+    the environment; a monitor still running at the end of the test is killed."""
+    procs = []
+
+    def start(*args, env):
+        proc = subprocess.Popen(
+            [*SBW, "monitor", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, **env},
+            cwd=tmp_path,
+        )
+        procs.append(proc)
+        return proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
-def test_signal_stops_monitor_within_1s_exit_0(tmp_path, sig):
-    sock_path = tmp_path / "notify.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.settimeout(30.0)
-    proc = start_monitor(tmp_path, {"NOTIFY_SOCKET": str(sock_path), "WATCHDOG_USEC": "200000"})
-    try:
-        assert sock.recv(64) == b"READY=1"
-        t0 = time.monotonic()
-        kicks = 0
-        while time.monotonic() - t0 < 0.5:
-            if sock.recv(64) == b"WATCHDOG=1":
-                kicks += 1
-        assert kicks >= 4  # every 100 ms, half of WATCHDOG_USEC
-        t0 = time.monotonic()
-        proc.send_signal(sig)
-        rc = proc.wait(timeout=5)
-        assert time.monotonic() - t0 < 1.0
-        assert rc == 0, proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        sock.close()
+def test_signal_stops_monitor_within_1s_exit_0(notify, start_monitor, sig):
+    env = {"NOTIFY_SOCKET": notify.getsockname(), "WATCHDOG_USEC": "200000"}
+    proc = start_monitor("-i", "virtual", "-c", "daemon-test", env=env)
+    assert notify.recv(64) == b"READY=1"
+    t0 = time.monotonic()
+    kicks = 0
+    while time.monotonic() - t0 < 0.5:
+        if notify.recv(64) == b"WATCHDOG=1":
+            kicks += 1
+    assert kicks >= 4  # every 100 ms, half of WATCHDOG_USEC
+    t0 = time.monotonic()
+    proc.send_signal(sig)
+    rc = proc.wait(timeout=5)
+    assert time.monotonic() - t0 < 1.0
+    assert rc == 0, proc.stderr.read()
 
 
 def test_no_interface_is_a_clear_error(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["HOME"] = str(tmp_path)  # no python-can config file either
     out = subprocess.run(
-        [sys.executable, "-m", "sbw_can", "monitor"],
+        [*SBW, "monitor"],
         capture_output=True,
         text=True,
         env=env,
@@ -79,43 +95,21 @@ def test_notifier_abstract_socket_and_watchdog_pid():
     n.close()
 
 
-def test_python_can_environment_configures_the_bus(tmp_path):
+def test_python_can_environment_configures_the_bus(notify, start_monitor):
     """No -i/-c: python-can's own configuration (here CAN_INTERFACE/CAN_CHANNEL) is used."""
-    sock_path = tmp_path / "n.sock"
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(sock_path))
-    sock.settimeout(30.0)
-    env = {
-        **os.environ,
-        "CAN_INTERFACE": "virtual",
-        "CAN_CHANNEL": "env-test",
-        "NOTIFY_SOCKET": str(sock_path),
-    }
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "sbw_can", "monitor"],
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-        cwd=tmp_path,
-    )
-    try:
-        assert sock.recv(64) == b"READY=1"
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=5) == 0
-        assert "env-test" in proc.stderr.read()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        sock.close()
+    env = {"CAN_INTERFACE": "virtual", "CAN_CHANNEL": "env-test", "NOTIFY_SOCKET": notify.getsockname()}
+    proc = start_monitor(env=env)
+    assert notify.recv(64) == b"READY=1"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=5) == 0
+    assert "env-test" in proc.stderr.read()
 
 
-def test_emulate_output_writes_a_log_without_a_bus(tmp_path):
+def test_emulate_output_writes_a_log_without_a_bus(tmp_path, ids):
     log = tmp_path / "a.log"
     out = subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "sbw_can",
+            *SBW,
             "emulate",
             "--fault",
             "steer-angle-bias",
@@ -134,9 +128,9 @@ def test_emulate_output_writes_a_log_without_a_bus(tmp_path):
     )
     assert out.returncode == 0, out.stderr
     lines = log.read_text().splitlines()
-    assert len(lines) == 2 / 0.005 * 2.25 and lines[0].startswith("(0.000000) vcan0 0A0#")
+    assert len(lines) == 2 / 0.005 * 2.25 and lines[0].startswith(f"(0.000000) vcan0 {ids.actuator:03X}#")
     bad = subprocess.run(
-        [sys.executable, "-m", "sbw_can", "emulate", "--output", str(tmp_path / "no" / "x.log")],
+        [*SBW, "emulate", "--output", str(tmp_path / "no" / "x.log")],
         capture_output=True,
         text=True,
         timeout=120,

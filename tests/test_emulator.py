@@ -12,7 +12,7 @@ from sbw_can.sim.emulator import INPUTS, frames_from, send_live, write_log
 from sbw_can.sim.simulate import Scenario, measurements
 
 
-def test_frames_follow_the_dbc_cycles(contract, cal, layout):
+def test_frames_follow_the_dbc_cycles(contract, cal, layout, ids):
     meas = measurements(Scenario(duration_s=1.0), cal.T_s_s)
     frames = list(frames_from(meas, layout, cal.T_s_s))
     for name in INPUTS:
@@ -21,22 +21,23 @@ def test_frames_follow_the_dbc_cycles(contract, cal, layout):
         assert np.allclose(np.diff(ts), contract.cycle_s(name))
     # within one instant, by priority
     same = [f.arbitration_id for f in frames if f.t_s == 0.0]
-    assert same == sorted(same) == [0xA0, 0xB0, 0xC0, 0xD0]
+    assert same == sorted(same) == [ids.actuator, ids.driver, ids.yaw, ids.speed]
 
 
-def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path, layout):
+def test_log_is_candump_format_read_back_by_python_can(contract, cal, tmp_path, layout, ids):
     meas = measurements(Scenario(duration_s=0.5), cal.T_s_s)
     path = tmp_path / "a.log"
     n = write_log(meas, layout, cal.T_s_s, path)
     first = path.read_text().splitlines()[0]
-    assert first == "(0.000000) vcan0 0A0#" + first.split("#")[1] and len(first.split("#")[1]) == 16
+    data = first.split("#")[1]
+    assert first == f"(0.000000) vcan0 {ids.actuator:03X}#{data}" and len(data) == 16
     msgs = list(can.LogReader(str(path)))
     assert len(msgs) == n == 0.5 / 0.005 * 2.25
     decoded = contract.db.decode_message(msgs[0].arbitration_id, msgs[0].data)
     assert decoded["SteerAngle"] == pytest.approx(np.degrees(meas.steer_angle_rad[0]), abs=0.005)
 
 
-def test_live_schedule_is_drift_free(layout, cal):
+def test_live_schedule_is_drift_free(layout, cal, ids):
     """2 s live on a virtual bus: the Actuator period within 2 % of 5 ms and no drift."""
     meas = measurements(Scenario(duration_s=2.0), cal.T_s_s)
     channel = f"emu-{uuid.uuid4().hex[:6]}"
@@ -47,7 +48,7 @@ def test_live_schedule_is_drift_free(layout, cal):
     def listen():
         while not stop.is_set():
             m = rx.recv(timeout=0.05)
-            if m is not None and m.arbitration_id == 0xA0:
+            if m is not None and m.arbitration_id == ids.actuator:
                 stamps.append(m.timestamp)
 
     th = threading.Thread(target=listen)

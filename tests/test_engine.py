@@ -2,16 +2,26 @@
 
 import itertools
 import math
+import threading
+import time
+import uuid
 
+import can
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import firmware_model as fm
+from sbw_can.bus.codec import Transmitter
+from sbw_can.bus.contract import load_contract
+from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine
-from sbw_can.sim.emulator import Frame, frames_from
+from sbw_can.sim.emulator import Frame, frames_from, send_live
 from sbw_can.sim.simulate import Scenario, measurements, run_scenario
+
+# For the strategies, which are built before any fixture: the ids of three inputs.
+INPUT_IDS = [load_contract().message(name).frame_id for name in ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")]
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +68,8 @@ def status_after(out, t, n=3):
     return [f.status for f in out if f.t_s > t][:n]
 
 
-def test_corrupted_crc_flags_the_step_and_no_diagnosis(cal, layout, clean_frames):
-    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xA0)
+def test_corrupted_crc_flags_the_step_and_no_diagnosis(cal, layout, ids, clean_frames):
+    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == ids.actuator)
     bad = bytearray(victim.data)
     bad[2] ^= 0x40
     frames = [Frame(f.t_s, f.arbitration_id, bytes(bad)) if f is victim else f for f in clean_frames]
@@ -70,8 +80,8 @@ def test_corrupted_crc_flags_the_step_and_no_diagnosis(cal, layout, clean_frames
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
 
 
-def test_repeated_counter_is_ignored_not_invalid(cal, layout, clean_frames):
-    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xC0)
+def test_repeated_counter_is_ignored_not_invalid(cal, layout, ids, clean_frames):
+    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == ids.yaw)
     frames = inject(clean_frames, victim.t_s, Frame(victim.t_s + 1e-4, victim.arbitration_id, victim.data))
     eng, out = run(cal, layout, frames)
     assert eng.rx.counts["REPEATED"] == 1
@@ -79,8 +89,8 @@ def test_repeated_counter_is_ignored_not_invalid(cal, layout, clean_frames):
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
 
 
-def test_wrong_dlc_and_unknown_id_are_counted(cal, layout, clean_frames):
-    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == 0xA0)
+def test_wrong_dlc_and_unknown_id_are_counted(cal, layout, ids, clean_frames):
+    victim = next(f for f in clean_frames if f.t_s >= 2.0 and f.arbitration_id == ids.actuator)
     frames = [Frame(f.t_s, f.arbitration_id, f.data[:6]) if f is victim else f for f in clean_frames]
     frames = inject(frames, 2.5, Frame(2.5001, 0x321, b"\x01\x02"))
     eng, out = run(cal, layout, frames)
@@ -112,15 +122,15 @@ def test_timestamps_backwards_and_jumps(cal, layout, clean_frames):
     assert all(b > a for a, b in itertools.pairwise(ts))
 
 
-def test_non_finite_timestamp_is_counted(cal, layout, clean_frames):
+def test_non_finite_timestamp_is_counted(cal, layout, ids, clean_frames):
     eng = MonitorEngine(cal, layout)
-    assert eng.feed(math.nan, 0xA0, clean_frames[0].data) == []
+    assert eng.feed(math.nan, ids.actuator, clean_frames[0].data) == []
     assert eng.stats.bad_timestamps == 1
 
 
-def random_frames(rng: np.random.Generator, n: int, t0: float, t1: float) -> list[tuple]:
+def random_frames(rng: np.random.Generator, ids, n: int, t0: float, t1: float) -> list[tuple]:
     """n random frames between t0 and t1: ids biased to the contract's, any DLC, any data."""
-    ours = np.array([0xA0, 0xB0, 0xC0, 0xD0, 0x90, 0x80])
+    ours = np.array([ids.actuator, ids.driver, ids.yaw, ids.speed, ids.diag, ids.sup])
     ts = np.sort(rng.uniform(t0, t1, n))
     out = []
     for t in ts:
@@ -159,9 +169,9 @@ def check_survived(eng, out, clean):
 
 @settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.integers(0, 2**32 - 1))
-def test_survives_10000_random_frames_among_real_traffic(cal, layout, clean_frames, seed):
+def test_survives_10000_random_frames_among_real_traffic(cal, layout, ids, clean_frames, seed):
     """5 x 2000 random frames merged into a real 4 s stream."""
-    extra = random_frames(np.random.default_rng(seed), 2000, 0.5, 3.9)
+    extra = random_frames(np.random.default_rng(seed), ids, 2000, 0.5, 3.9)
     eng, out = merge_and_run(cal, layout, clean_frames, extra)
     check_survived(eng, out, clean_frames)
     assert eng.rx.counts["unknown_id"] + eng.rx.counts["other_contract_id"] > 0
@@ -172,7 +182,7 @@ def test_survives_10000_random_frames_among_real_traffic(cal, layout, clean_fram
     st.lists(
         st.tuples(
             st.floats(0.5, 3.9),
-            st.integers(0, 0x7FF) | st.sampled_from([0xA0, 0xC0, 0xD0]),
+            st.integers(0, 0x7FF) | st.sampled_from(INPUT_IDS),
             st.binary(max_size=8),
             st.booleans(),
             st.booleans(),
@@ -185,17 +195,8 @@ def test_survives_crafted_frames(cal, layout, clean_frames, extra):
     check_survived(eng, out, clean_frames)
 
 
-def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, layout):
+def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, layout, ids):
     """The same bad frames sent on a python-can virtual bus to the running monitor loop."""
-    import threading
-    import uuid
-
-    import can
-
-    from sbw_can.bus.codec import Transmitter
-    from sbw_can.diag.daemon import run_monitor
-    from sbw_can.sim.emulator import send_live
-
     channel = f"bad-{uuid.uuid4().hex[:6]}"
     emu, mon, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     engine = MonitorEngine(cal, layout)
@@ -207,23 +208,21 @@ def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, layout):
     # E2E Profile 1 can and cannot tell), so the repeated one carries the true speed.
     _, speed = Transmitter(layout).encode("ESC_Speed", {"VehicleSpeed": 6.5})
 
-    def inject(frame: Frame, sent_at: float) -> None:
-        if frame.t_s == 1.5 and frame.arbitration_id == 0xA0:
+    def rogue_frames(frame: Frame, sent_at: float) -> None:
+        if frame.t_s == 1.5 and frame.arbitration_id == ids.actuator:
             bad = bytearray(frame.data)
             bad[0] ^= 0x5A
             sends = [
-                (0xA0, bytes(bad)),
-                (0xD0, speed),
-                (0xD0, speed),
-                (0xA0, frame.data[:3]),
-                (0x555, b"\x01"),
+                (ids.actuator, bytes(bad)),
+                (ids.speed, speed),
+                (ids.speed, speed),
+                (ids.actuator, frame.data[:3]),
+                (0x555, b"\x01"),  # not in the contract
             ]
             for arb, data in sends:
                 rogue.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
 
-    send_live(emu, frames, on_sent=inject)
-    import time
-
+    send_live(emu, frames, on_sent=rogue_frames)
     time.sleep(0.2)
     stop.set()
     th.join()

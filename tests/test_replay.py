@@ -14,14 +14,30 @@ import uuid
 import can
 import pytest
 
-from sbw_can.bus.contract import load_contract
 from sbw_can.bus.logs import LogError, candump_line
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.replay import replay, summary
-from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.emulator import frames_from, send_live, write_log
 from sbw_can.sim.simulate import Scenario, measurements, run_scenario
+
+
+def _time(line: str) -> float:
+    """The timestamp of a candump line."""
+    return float(line[1 : line.index(")")])
+
+
+def _restamped(line: str, t: float) -> str:
+    """The candump line with the timestamp t."""
+    return f"({t:.6f}){line[line.index(')') + 1 :]}"
+
+
+def _times(path) -> list[float]:
+    return [_time(line) for line in path.read_text().splitlines()]
+
+
+def _payloads(path) -> list[str]:
+    return [line.split("#")[1] for line in path.read_text().splitlines()]
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +48,7 @@ def fault_log(tmp_path_factory, cal, layout):
     return sc, path
 
 
-def test_replay_equals_simulate_and_is_repeatable(cal, layout, fault_log, tmp_path):
+def test_replay_equals_simulate_and_is_repeatable(cal, layout, ids, fault_log, tmp_path):
     sc, path = fault_log
     eng, rep, _ = replay(path, cal, layout, tmp_path / "d1.log")
     s = summary(eng, rep)
@@ -43,10 +59,10 @@ def test_replay_equals_simulate_and_is_repeatable(cal, layout, fault_log, tmp_pa
     replay(path, cal, layout, tmp_path / "d2.log")
     assert (tmp_path / "d1.log").read_bytes() == (tmp_path / "d2.log").read_bytes()
     lines = (tmp_path / "d1.log").read_text().splitlines()
-    assert len(lines) == s["steps"] and lines[0].startswith("(0.002500) vcan0 090#")
+    assert len(lines) == s["steps"] and lines[0].startswith(f"(0.002500) vcan0 {ids.diag:03X}#")
 
 
-def test_live_session_replays_to_the_same_status_frames(cal, layout, tmp_path):
+def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_path):
     """Emulator and monitor live on a virtual bus, everything recorded; the replay of the
     recording emits the live monitor's DIAG_FaultStatus frames, byte for byte."""
     channel = f"rec-{uuid.uuid4().hex[:6]}"
@@ -75,16 +91,14 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, tmp_path):
         t.join()
     for b in (emu, mon, rec):
         b.shutdown()
-    live = [bytes(m.data) for m in recorded if m.arbitration_id == 0x90]
+    live = [bytes(m.data) for m in recorded if m.arbitration_id == ids.diag]
     assert engine.state.diagnosis.name == "YAW_RATE_SENSOR"
     path = tmp_path / "session.log"
     with open(path, "w") as f:
         for m in recorded:
             f.write(candump_line(m.timestamp, "vcan0", m.arbitration_id, bytes(m.data)))
     eng2, _, _ = replay(path, cal, layout, tmp_path / "replayed.log")
-    replayed = [
-        bytes.fromhex(line.split("#")[1]) for line in (tmp_path / "replayed.log").read_text().splitlines()
-    ]
+    replayed = [bytes.fromhex(p) for p in _payloads(tmp_path / "replayed.log")]
     # The recorder stops with the monitor: the last few live frames may not be on record,
     # and the replay steps on through the record's last timestamps. Compare what both have.
     n = min(len(live), len(replayed))
@@ -93,16 +107,15 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, tmp_path):
     assert eng2.first_diagnosis.step == engine.first_diagnosis.step
 
 
-def test_malformed_lines_other_buses_and_time_faults(cal, layout, fault_log, tmp_path):
+def test_malformed_lines_other_buses_and_time_faults(cal, layout, ids, fault_log, tmp_path):
     _, path = fault_log
+    actuator, yaw = f"{ids.actuator:03X}", f"{ids.yaw:03X}"
     lines = path.read_text().splitlines(keepends=True)
     lines.insert(10, "garbage that is no frame\n")
-    lines.insert(20, "(12.5) vcan0 0A0#123\n")  # odd number of hex digits
-    lines.insert(30, "(0.1) can1 0A0#0011223344556677\n")  # another bus
-    lines.insert(40, "(0.0001) vcan0 0A0#0011223344556677\n")  # backwards in time, bad CRC too
-    lines.append(
-        "(9999.0) vcan0 0C0#0011223344556677\n"
-    )  # a jump (an input frame: only inputs drive the clock)
+    lines.insert(20, f"(12.5) vcan0 {actuator}#123\n")  # odd number of hex digits
+    lines.insert(30, f"(0.1) can1 {actuator}#0011223344556677\n")  # another bus
+    lines.insert(40, f"(0.0001) vcan0 {actuator}#0011223344556677\n")  # backwards in time, bad CRC too
+    lines.append(f"(9999.0) vcan0 {yaw}#0011223344556677\n")  # a jump (an input: only inputs drive the clock)
     bad = tmp_path / "bad.log"
     bad.write_text("".join(lines))
     eng, rep, _ = replay(bad, cal, layout)
@@ -136,7 +149,7 @@ def test_other_formats_through_logreader(cal, layout, fault_log, tmp_path):
 
 
 @pytest.mark.parametrize("content", [None, b"\x00\x01binary nonsense\n" * 50])
-def test_unreadable_input_exits_nonzero_with_message(tmp_path, content):
+def test_unreadable_input_exits_nonzero_with_message(cal, layout, tmp_path, content):
     path = tmp_path / "x.log"
     if content is not None:
         path.write_bytes(content)
@@ -149,7 +162,7 @@ def test_unreadable_input_exits_nonzero_with_message(tmp_path, content):
     assert out.returncode == 2
     assert "cannot open" in out.stderr or "not a candump log" in out.stderr
     with pytest.raises(LogError):
-        replay(path, default_calibration(), load_contract().layout)
+        replay(path, cal, layout)
 
 
 def test_cli_acceptance(tmp_path):
@@ -195,29 +208,25 @@ def test_cli_acceptance(tmp_path):
     assert d1.read_bytes() == d2.read_bytes()
 
 
-def test_only_input_frames_drive_the_step_clock(cal, layout, fault_log, tmp_path):
+def test_only_input_frames_drive_the_step_clock(cal, layout, ids, fault_log, tmp_path):
     """Frames of other messages (here the supervisor's SUP_State for 30 s before the
     emulator starts) are counted but do not anchor or advance the steps: the live
     daemon's kernel filter keeps them from its engine, and replay must match it."""
     _, path = fault_log
     t0 = 1_700_000_000.0
-    sup = [candump_line(t0 - 30.0 + 0.01 * k, "vcan0", 0x080, bytes(8)) for k in range(3000)]
-    shifted = [
-        f"({float(line[1 : line.index(')')]) + t0:.6f}){line[line.index(')') + 1 :]}"
-        for line in path.read_text().splitlines(keepends=True)
-    ]
+    sup = [candump_line(t0 - 30.0 + 0.01 * k, "vcan0", ids.sup, bytes(8)) for k in range(3000)]
+    shifted = [_restamped(line, _time(line) + t0) for line in path.read_text().splitlines(keepends=True)]
     mixed = tmp_path / "mixed.log"
-    mixed.write_text("".join(sorted(sup + shifted, key=lambda line: float(line[1 : line.index(")")]))))
+    mixed.write_text("".join(sorted(sup + shifted, key=_time)))
     eng, _, _ = replay(mixed, cal, layout, tmp_path / "d.log")
     plain, _, _ = replay(path, cal, layout, tmp_path / "d0.log")
     assert eng.rx.counts["other_contract_id"] == 3000
     assert eng.stats.steps == plain.stats.steps  # no steps for the 30 s before the first input
     first = (tmp_path / "d.log").read_text().splitlines()[0]
-    assert first.startswith(f"({t0 + cal.T_s_s / 2:.6f}) vcan0 090#")
+    assert first.startswith(f"({t0 + cal.T_s_s / 2:.6f}) vcan0 {ids.diag:03X}#")
     assert eng.first_diagnosis.step == plain.first_diagnosis.step
-    ours = [line.split("#")[1] for line in (tmp_path / "d.log").read_text().splitlines()]
-    theirs = [line.split("#")[1] for line in (tmp_path / "d0.log").read_text().splitlines()]
-    assert ours == theirs  # the same status frames, byte for byte
+    # the same status frames, byte for byte
+    assert _payloads(tmp_path / "d.log") == _payloads(tmp_path / "d0.log")
 
 
 def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_it(
@@ -228,16 +237,12 @@ def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_
     that the restarted frames do not sit on step boundaries."""
     _, path = fault_log
     lines = path.read_text().splitlines(keepends=True)
-    stamp = [float(line[1 : line.index(")")]) for line in lines]
     gap = 5.0013  # a silence of 5 s, and 1.3 ms off the old grid
-    moved = [
-        f"({t + gap:.6f}){line[line.index(')') + 1 :]}" if t >= 1.0 else line
-        for t, line in zip(stamp, lines, strict=True)
-    ]
+    moved = [_restamped(line, _time(line) + gap) if _time(line) >= 1.0 else line for line in lines]
     restarted = tmp_path / "restart.log"
     restarted.write_text("".join(moved))
     eng, _, _ = replay(restarted, cal, layout, tmp_path / "d.log")
-    steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d.log").read_text().splitlines()]
+    steps = _times(tmp_path / "d.log")
     back = 1.0 + gap
     after = [t for t in steps if t > back]
     assert after[0] == pytest.approx(back + cal.T_s_s / 2, abs=1e-6)
@@ -251,21 +256,16 @@ def test_a_stream_that_restarts_after_a_silence_gets_the_grid_half_a_step_after_
 def _restamp(path, out, stamp):
     """Copy a candump log with each instant's frames moved to stamp(t, k) (k: the instant's
     index), keeping their order; returns the new file."""
-    lines = path.read_text().splitlines(keepends=True)
-    t_of = [float(line[1 : line.index(")")]) for line in lines]
     k, prev_t, prev_new, moved = -1, None, -math.inf, []
-    for t, line in zip(t_of, lines, strict=True):
+    for line in path.read_text().splitlines(keepends=True):
+        t = _time(line)
         if t != prev_t:
             k, prev_t = k + 1, t
         new = max(stamp(t, k), prev_new + 1e-6)  # a queue: a late frame delays the next ones
         prev_new = new
-        moved.append(f"({new:.6f}){line[line.index(')') + 1 :]}")
+        moved.append(_restamped(line, new))
     out.write_text("".join(moved))
     return out
-
-
-def _payloads(path):
-    return [line.split("#")[1] for line in path.read_text().splitlines()]
 
 
 @pytest.mark.parametrize("fault", ["none", "yaw-rate-bias", "steer-angle-bias"])
@@ -308,7 +308,7 @@ def test_sender_clock_drift_is_followed(cal, layout, tmp_path, ppm):
     assert _payloads(tmp_path / "d1.log") == _payloads(tmp_path / "d0.log")
     assert e1.first_diagnosis.step == e0.first_diagnosis.step
     assert e1.state.diagnosis.name == "STEER_ANGLE_SENSOR"
-    steps = [float(line[1 : line.index(")")]) for line in (tmp_path / "d1.log").read_text().splitlines()]
+    steps = _times(tmp_path / "d1.log")
     period = (steps[-1] - steps[0]) / (len(steps) - 1)
     assert period == pytest.approx(cal.T_s_s * (1.0 + ppm * 1e-6), rel=2e-5)  # on the sender's clock
 

@@ -10,7 +10,6 @@ import pytest
 
 import firmware_model as fm
 from sbw_can.bus.codec import Transmitter
-from sbw_can.bus.contract import load_contract
 from sbw_can.diag.supervisor import Mode, Supervisor, SupervisorLogic
 
 D, S = fm.Diagnosis, fm.Status
@@ -110,8 +109,7 @@ def test_frames_failing_e2e_count_as_silence(layout):
     assert sup.logic.mode is Mode.SAFE_STOP and "silent or failing E2E" in sup.logic.changes[0].cause
 
 
-def test_sup_state_every_10ms_on_a_virtual_bus(layout):
-    contract = load_contract()
+def test_sup_state_every_10ms_on_a_virtual_bus(contract, layout, ids):
     channel = f"sup-{uuid.uuid4().hex[:6]}"
     sup_bus = can.Bus(interface="virtual", channel=channel)
     listener = can.Bus(interface="virtual", channel=channel)
@@ -123,7 +121,7 @@ def test_sup_state_every_10ms_on_a_virtual_bus(layout):
     t_end = time.monotonic() + 1.0
     while time.monotonic() < t_end:
         msg = listener.recv(timeout=0.05)
-        if msg is not None and msg.arbitration_id == 0x80:
+        if msg is not None and msg.arbitration_id == ids.sup:
             stamps.append(msg.timestamp)
     stop.set()
     th.join()
@@ -133,5 +131,5 @@ def test_sup_state_every_10ms_on_a_virtual_bus(layout):
     assert len(stamps) >= 90
     assert sum(periods) / len(periods) == pytest.approx(0.010, rel=0.02)
     # no monitor on this bus: after the 1 s grace the supervisor is in SAFE_STOP and says so
-    modes = [contract.message("SUP_State").decode(m)["Mode"] for m in [sup.state_frame().data]]
-    assert str(modes[0]) == "SAFE_STOP"
+    mode = contract.message("SUP_State").decode(sup.state_frame().data)["Mode"]
+    assert str(mode) == "SAFE_STOP"

@@ -13,173 +13,61 @@ than sleeping, and share one recorded session where they can.
 from __future__ import annotations
 
 import itertools
+import json
 import math
 import os
-import shutil
-import signal
-import socket
 import subprocess
-import sys
-import tempfile
 import time
-import uuid
-from pathlib import Path
 
 import pytest
 
+from sbw_can.bus.codec import Transmitter
 from tests.vcan_scenarios import CANPLAYER, FLOOD, SESSION, emulate_args
+from tests.vcan_support import (
+    BUS,
+    IFACE,
+    SBW,
+    Tail,
+    end_record,
+    frame,
+    good,
+    keep,
+    read_candump,
+    record,
+    start,
+    start_monitor,
+    stop,
+    vcan_reason,
+    workdir,
+)
 
-IFACE = os.environ.get("SBW_VCAN", "vcan0")
-TOOLS = ("candump", "cansend", "cangen", "canplayer")
-
-
-def _vcan_reason() -> str | None:
-    if not hasattr(socket, "AF_CAN"):
-        return "this Python has no socket.AF_CAN"
-    if not Path(f"/sys/class/net/{IFACE}").exists():
-        return f"no {IFACE} interface (sudo bash scripts/setup-vcan.sh, or run in ../shared/tools/vcan-vm)"
-    try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
-        s.bind((IFACE,))
-        s.close()
-    except OSError as exc:
-        return f"cannot open a CAN_RAW socket on {IFACE}: {exc}"
-    missing = [t for t in TOOLS if shutil.which(t) is None]
-    if missing:
-        return f"can-utils missing ({', '.join(missing)}): apt-get install -y can-utils"
-    return None
-
-
-REASON = _vcan_reason()
+REASON = vcan_reason()
 if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
     # CI runs these inside the VM and must not pass by skipping them.
     raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
-SBW = [sys.executable, "-m", "sbw_can"]
-BUS = ["-i", "socketcan", "-c", IFACE]
-
-
-def workdir() -> Path:
-    """Recordings and logs go to a tmpfs where there is one: in the VM the root file system
-    is 9p with dirsync, and candump writing there cannot keep up with the bus."""
-    shm = Path("/dev/shm")
-    return Path(tempfile.mkdtemp(prefix="sbw-vcan-", dir=shm if shm.is_dir() else None))
-
-
-def keep(d: Path) -> None:
-    """SBW_VCAN_KEEP=DIR: copy a test's recordings and process logs there (out of the VM's tmpfs)."""
-    if os.environ.get("SBW_VCAN_KEEP"):
-        shutil.copytree(d, Path(os.environ["SBW_VCAN_KEEP"]) / d.name, dirs_exist_ok=True)
-
-
-class Tail:
-    """Waits for a text in a growing file, reading only what was appended."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.pos, self.buf = path, 0, ""
-
-    def wait_for(self, text: str, timeout: float) -> None:
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            try:
-                with open(self.path) as f:
-                    f.seek(self.pos)
-                    chunk = f.read()
-                    self.pos = f.tell()
-            except OSError:
-                chunk = ""
-            self.buf = (self.buf + chunk)[-200:]
-            if text in self.buf:
-                return
-            time.sleep(0.2)
-        raise TimeoutError(f"{text!r} not in {self.path}")
-
-
-def start(args: list[str], log: Path, env: dict | None = None) -> subprocess.Popen:
-    return subprocess.Popen(
-        args,
-        stdout=open(log.with_suffix(".out"), "w"),
-        stderr=open(log, "w"),
-        env={**os.environ, **(env or {})},
-    )
-
-
-class Notify:
-    """A NOTIFY_SOCKET the monitor reports READY=1 to: in the abstract namespace, since the
-    VM's file systems (9p) take no socket files."""
-
-    def __init__(self, _unused: Path | None = None) -> None:
-        self.path = f"@sbw-test-{uuid.uuid4().hex}"
-        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-        self.sock.bind("\0" + self.path[1:])
-
-    def wait(self, what: bytes, timeout: float) -> None:
-        self.sock.settimeout(timeout)
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.sock.recv(256) == what:
-                return
-        raise TimeoutError(what)
-
-
-def read_candump(path: Path) -> list[tuple[float, int, bytes]]:
-    out = []
-    for line in path.read_text().splitlines():
-        parts = line.split()
-        if len(parts) < 3 or "#" not in parts[2]:
-            continue
-        ident, data = parts[2].split("#", 1)
-        out.append((float(parts[0].strip("()")), int(ident, 16), bytes.fromhex(data)))
-    return out
-
-
-def good(frames, arbitration_id, contract):
-    """Frames of one id that pass E2E (random traffic may use the id too), decoded."""
-    from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
-
-    msg = contract.by_id[arbitration_id]
-    return [
-        (t, d, msg.decode(d, decode_choices=False))
-        for t, i, d in frames
-        if i == arbitration_id
-        and len(d) == 8
-        and e2e_p01_check(bytearray(d), i, data_id_mode=E2E_P01_DATAID_BOTH)
-    ]
-
-
-def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> tuple[int, float]:
-    t0 = time.monotonic()
-    proc.send_signal(sig)
-    try:
-        rc = proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        rc = proc.wait()
-    return rc, time.monotonic() - t0
 
 
 @pytest.fixture(scope="module")
-def session():
+def session(ids):
     """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
     yaw-rate fault; SIGTERM ends the monitor before the emulator stops."""
     d = workdir()
     rec = d / "candump.log"
-    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
-    notify = Notify(d / "notify.sock")
-    mon = start([*SBW, "monitor", *BUS], d / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    dump = record(rec)
+    mon, notify = start_monitor(d)
     sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
     notify.wait(b"READY=1", timeout=300)
     emu = start([*SBW, "emulate", *BUS, *emulate_args(SESSION)], d / "emulator.err")
     # The monitor runs until well after the fault; its SIGTERM is part of the record.
-    Tail(rec).wait_for(" 0A0#", timeout=400)
+    Tail(rec).wait_for(f" {ids.actuator:03X}#", timeout=400)  # the emulator's first frame
     time.sleep(SESSION["stop_monitor_at_s"])
     mon_rc, mon_stop_s = stop(mon)
     time.sleep(1.0)  # the supervisor notices the silence
     emu.wait(timeout=SESSION["duration"] + 120)
     sup_rc, _ = stop(sup)
     time.sleep(0.3)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(timeout=10)
+    end_record(dump)
     keep(d)
     return {
         "dir": d,
@@ -193,12 +81,12 @@ def session():
     }
 
 
-def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract):
+def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract, ids):
     frames = session["frames"]
-    modes = [(t, sig["Mode"]) for t, _, sig in good(frames, 0x80, contract)]
+    modes = [(t, sig["Mode"]) for t, _, sig in good(frames, contract, "SUP_State")]
     seq = [m for i, (_, m) in enumerate(modes) if i == 0 or modes[i - 1][1] != m]
     assert seq[:2] == [0, 2], seq  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
-    t0 = next(t for t, i, _ in frames if i == 0xA0)  # bus time of the emulator's first frame
+    t0 = next(t for t, i, _ in frames if i == ids.actuator)  # bus time of the emulator's first frame
     onset = t0 + SESSION["onset"]
     t_switch = next(t for t, m in modes if m == 2)
     print(
@@ -210,7 +98,7 @@ def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract):
 
 def test_no_status_frame_missed(session, contract):
     """Every step's DIAG_FaultStatus is on the bus: counters contiguous, count = steps."""
-    diag = good(session["frames"], 0x90, contract)
+    diag = good(session["frames"], contract, "DIAG_FaultStatus")
     counters = [sig["Counter"] for _, _, sig in diag]
     assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
     steps = int(session["monitor_err"].rsplit("stopped after ", 1)[1].split(" steps")[0])
@@ -232,7 +120,7 @@ def test_emulator_periods_hold_on_the_kernel_bus(session, contract):
         assert mean == pytest.approx(msg.cycle_time / 1000, rel=0.02)
 
 
-def test_replay_of_the_recording_gives_the_live_decisions(session, contract):
+def test_replay_of_the_recording_gives_the_live_decisions(session, ids):
     """`sbw-can replay` of candump's record: the same DIAG_FaultStatus frames, step by step."""
     out = session["dir"] / "replayed.log"
     r = subprocess.run(
@@ -242,55 +130,51 @@ def test_replay_of_the_recording_gives_the_live_decisions(session, contract):
         timeout=600,
     )
     assert r.returncode == 0, r.stderr
-    live = [d for _, i, d in session["frames"] if i == 0x90]
+    live = [d for _, i, d in session["frames"] if i == ids.diag]
     replayed = [d for _, _, d in read_candump(out)]
     n = min(len(live), len(replayed))
     assert n > 0.9 * len(live)
     assert live[:n] == replayed[:n]
 
 
-def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract):
+def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract, ids):
     assert session["monitor_rc"] == 0
     assert session["monitor_stop_s"] < 1.0
-    last_diag = max(t for t, i, _ in session["frames"] if i == 0x90)
-    modes = [(t, sig["Mode"]) for t, _, sig in good(session["frames"], 0x80, contract)]
+    last_diag = max(t for t, i, _ in session["frames"] if i == ids.diag)
+    modes = [(t, sig["Mode"]) for t, _, sig in good(session["frames"], contract, "SUP_State")]
     t_stop = next(t for t, m in modes if m == 4)
     assert 0.0 < t_stop - last_diag < 0.100  # 50 ms silence limit + one 10 ms SUP_State cycle + slack
     assert "silent or failing E2E" in session["supervisor_err"]
 
 
-def test_canplayer_log_is_diagnosed_live_like_replay(contract):
-    tmp_path = workdir()
-    log = tmp_path / "emu.log"
+def test_canplayer_log_is_diagnosed_live_like_replay(contract, ids):
+    d = workdir()
+    log = d / "emu.log"
     subprocess.run([*SBW, "emulate", *emulate_args(CANPLAYER), "--output", str(log)], check=True, timeout=600)
-    rec = tmp_path / "live.log"
-    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
-    notify = Notify(tmp_path / "n.sock")
-    mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    rec = d / "live.log"
+    dump = record(rec)
+    mon, notify = start_monitor(d)
     notify.wait(b"READY=1", timeout=300)
     subprocess.run(
         ["canplayer", "-I", str(log), f"{IFACE}={IFACE}"], check=True, timeout=CANPLAYER["duration"] + 60
     )
     time.sleep(0.5)
     rc, _ = stop(mon)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(timeout=10)
-    keep(tmp_path)
+    end_record(dump)
+    keep(d)
     assert rc == 0
     recorded = read_candump(rec)
-    live = good(recorded, 0x90, contract)
+    live = good(recorded, contract, "DIAG_FaultStatus")
     live_diag = [(t, sig["Diagnosis"]) for t, _, sig in live if sig["Diagnosis"] != 0]
     r = subprocess.run([*SBW, "replay", str(log), "--json"], capture_output=True, text=True, timeout=600)
-    import json
-
     rep = json.loads(r.stdout)
     assert rep["diagnosis"] == "YAW_RATE_SENSOR"
     assert live_diag and live_diag[0][1] == 2
     # Compare where in the data, not at which step: canplayer in a slow guest falls behind
     # and catches up in bursts, which the live monitor's clock (the frames' arrival) sees
     # as fewer steps. The n-th actuator frame on the bus is the log's n-th.
-    played = [t for t, i, _ in recorded if i == 0xA0]
-    logged = [t for t, i, _ in read_candump(log) if i == 0xA0]
+    played = [t for t, i, _ in recorded if i == ids.actuator]
+    logged = [t for t, i, _ in read_candump(log) if i == ids.actuator]
     assert len(played) == len(logged)  # canplayer sent every frame, candump saw it
     n_live = sum(t < live_diag[0][0] for t in played)
     n_replay = sum(t < rep["detection_time_s"] for t in logged)
@@ -300,17 +184,14 @@ def test_canplayer_log_is_diagnosed_live_like_replay(contract):
     assert abs(n_live - n_replay) <= 2
 
 
-def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout):
+def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout, ids):
     """cansend: a bad CRC, a repeated counter, a wrong DLC; cangen floods random frames.
     (Random frames on our ids pass Profile 1 about once in 2000; over this flood that
     leaves a ~0.3 % chance of a value being accepted, the protocol's residual risk.)"""
-    from sbw_can.bus.codec import Transmitter
-
-    tmp_path = workdir()
-    rec = tmp_path / "flood.log"
-    dump = subprocess.Popen(["candump", "-L", IFACE], stdout=open(rec, "w"), stderr=subprocess.DEVNULL)
-    notify = Notify(tmp_path / "n.sock")
-    mon = start([*SBW, "monitor", *BUS], tmp_path / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    d = workdir()
+    rec = d / "flood.log"
+    dump = record(rec)
+    mon, notify = start_monitor(d)
     notify.wait(b"READY=1", timeout=300)
     # The bad frames go first, before the emulator sends: a repeated counter is a copy of
     # the frame before it, and no emulator frame may come between the two (a cansend takes
@@ -318,12 +199,14 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout):
     # A frame with a good CRC and an in-sequence counter is accepted (E2E Profile 1 cannot
     # tell a masquerade from the sender), so the repeated frame carries a true speed.
     _, speed = Transmitter(layout).encode("ESC_Speed", {"VehicleSpeed": 6.5})
-    _, actuator = Transmitter(layout).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
-    bad_crc = bytes([actuator[0] ^ 0x5A]) + actuator[1:]
-    for frame in (f"0A0#{bad_crc.hex()}", f"0D0#{speed.hex()}", f"0D0#{speed.hex()}", "0A0#0011"):
-        subprocess.run(["cansend", IFACE, frame], check=True)
-    emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], tmp_path / "emulator.err")
-    Tail(rec).wait_for(" 0A0#", timeout=400)
+    _, steer = Transmitter(layout).encode("SBW_Actuator", {"SteerAngle": 0.0, "MotorCurrent": 0.0})
+    bad_crc = bytes([steer[0] ^ 0x5A]) + steer[1:]
+    # a bad CRC, a repeated counter, a wrong DLC
+    sends = [(ids.actuator, bad_crc), (ids.speed, speed), (ids.speed, speed), (ids.actuator, b"\x00\x11")]
+    for arb, data in sends:
+        subprocess.run(["cansend", IFACE, frame(arb, data)], check=True)
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(FLOOD)], d / "emulator.err")
+    Tail(rec).wait_for(f" {ids.actuator:03X}#", timeout=400)  # the emulator's first frame
     time.sleep(2.0)
     t_flood = time.time()
     subprocess.run(["cangen", IFACE, "-g", "1", "-n", str(FLOOD["flood_frames"])], check=True, timeout=120)
@@ -332,16 +215,15 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout):
     assert mon.poll() is None  # still running
     rc, _ = stop(mon)
     emu.wait(timeout=FLOOD["duration"] + 120)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(timeout=10)
-    keep(tmp_path)
-    err = (tmp_path / "monitor.err").read_text()
+    end_record(dump)
+    keep(d)
+    err = (d / "monitor.err").read_text()
     assert rc == 0, err
     counts = err.rsplit("receiver ", 1)[1]
     # (the monitor's socket filters on its input ids: the kernel drops the flood's other ids)
     for status in ("WRONG_CRC", "REPEATED", "WRONG_DLC"):
         assert f"'{status}'" in counts, counts
-    diag = good(read_candump(rec), 0x90, contract)
+    diag = good(read_candump(rec), contract, "DIAG_FaultStatus")
     assert all(sig["Diagnosis"] == 0 for _, _, sig in diag)
     during = [t for t, _, _ in diag if t_flood <= t <= t_flood_end]
     expected = (t_flood_end - t_flood) / 0.005

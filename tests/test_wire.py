@@ -88,7 +88,7 @@ def test_decode_equals_cantools_on_random_payloads(contract, mixed, which):
             assert out.tolist() == [ref[s] for s in lay.signal_names[m]], msg.name
 
 
-def test_crc_and_check_equal_profile1(layout):
+def test_crc_and_check_equal_profile1(layout, ids):
     rng = np.random.default_rng(3)
     for frame_id in (0x000, 0x0A0, 0x123, 0x7FF):
         for payload in rng.integers(0, 256, size=(300, 8), dtype=np.uint8):
@@ -103,12 +103,12 @@ def test_crc_and_check_equal_profile1(layout):
         for _ in range(1 + k % 3):
             bad[int(rng.integers(0, 8))] ^= int(rng.integers(1, 256))
         ref = bytearray(bad)
-        e2e_p01_protect(ref, 0xC0, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+        e2e_p01_protect(ref, ids.yaw, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
         crc_ok = ref[0] == bad[0]
-        status = rx.check(0.0, 0xC0, bytes(bad)).status
+        status = rx.check(0.0, ids.yaw, bytes(bad)).status
         assert (status is not E2EStatus.WRONG_CRC) == crc_ok
         if crc_ok and bad[1] & 0x0F < 15:  # the library also refuses counter 15, as the receiver does
-            assert e2e_p01_check(bytearray(bad), 0xC0, data_id_mode=E2E_P01_DATAID_BOTH)
+            assert e2e_p01_check(bytearray(bad), ids.yaw, data_id_mode=E2E_P01_DATAID_BOTH)
 
 
 def test_layout_refuses_what_it_cannot_carry(tmp_path):
