@@ -22,7 +22,8 @@ from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 from sbw_can.diag.supervisor import MODE_FOR, Mode, Supervisor
 from sbw_can.sim.emulator import Frame, frames_from, send_live
-from sbw_can.sim.simulate import Scenario, measurements
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
 
 EXPECTED_MODE = {
     "none": Mode.NORMAL,

@@ -23,7 +23,8 @@ import numpy as np
 
 import firmware_model as fm
 from sbw_can.sim.calibration import default_calibration
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import run_scenario
 
 N = 200_000
 

@@ -30,10 +30,11 @@ from pathlib import Path
 
 import can
 
-from sbw_can.bus.contract import load_contract
+from sbw_can.bus.contract import INPUTS, load_layout
 from sbw_can.sim.emulator import frames_from, send_live
 from sbw_can.sim.params import load_settings
-from sbw_can.sim.simulate import Scenario, measurements
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
 
 
 def cpu_seconds(pid: int) -> float:
@@ -51,7 +52,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--channel", default="vcan0")
     args = ap.parse_args()
-    contract = load_contract()
+    layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = measurements(Scenario(duration_s=args.seconds, seed=21), T_s, cache=True)
     name = f"sbw-lat-{os.getpid()}"
@@ -68,7 +69,7 @@ def main() -> None:
     tx = can.Bus(interface="socketcan", channel=args.channel)
     # Encoded before the clock starts: the first encode loads compiled code (seconds in
     # the guest), and the drift-free sender would then dump that backlog back to back.
-    frames = list(frames_from(meas, contract, T_s))
+    frames = list(frames_from(meas, layout, T_s))
     # tmpfs: the guest's /tmp is 9p, where candump's writes fall behind the bus
     tmp = Path("/dev/shm") if Path("/dev/shm").is_dir() else Path(tempfile.gettempdir())
     rec = tmp / f"{name}.log"
@@ -84,15 +85,12 @@ def main() -> None:
     mon.terminate()
     mon.wait(timeout=10)
     tx.shutdown()
-    seen = []
-    for line in rec.read_text().splitlines():
-        parts = line.split()
-        if len(parts) >= 3 and "#" in parts[2]:
-            seen.append((float(parts[0].strip("()")), int(parts[2].split("#")[0], 16)))
+    seen = [(m.timestamp, m.arbitration_id) for m in can.io.CanutilsLogReader(str(rec))]
     rec.unlink()
-    inputs = sorted(t for t, i in seen if i in (0xA0, 0xB0, 0xC0, 0xD0))
-    actuator = sorted(t for t, i in seen if i == 0xA0)
-    diag = sorted(t for t, i in seen if i == 0x90)
+    input_ids = {layout.frame_id(n) for n in INPUTS}
+    inputs = sorted(t for t, i in seen if i in input_ids)
+    actuator = sorted(t for t, i in seen if i == layout.frame_id("SBW_Actuator"))
+    diag = sorted(t for t, i in seen if i == layout.frame_id("DIAG_FaultStatus"))
     t_last_input = inputs[-1]
     proc, age = [], []
     for k, t in enumerate(diag):

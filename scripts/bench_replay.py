@@ -36,7 +36,8 @@ from sbw_can.bus.contract import load_contract, load_layout
 from sbw_can.bus.logs import write_frames
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.emulator import frame_arrays
-from sbw_can.sim.simulate import Scenario, measurements
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
 
 FRAMES_PER_S = 450.0  # of the emulator's bus
 SEAMLESS_S = 3.0  # 15 counter values of the slowest message (20 ms): copies join without a gap

@@ -18,8 +18,8 @@ import json
 import time
 
 from sbw_can.sim.campaign import EXPECTED, VAL_SEEDS, calibration_for, fault_runs, pool_map, shipped_choice
-from sbw_can.sim.maneuvers import NO_FAULT_SET
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.simulate import run_scenario
 
 DEADLINE_S = {
     "steer-angle-bias": 0.020,

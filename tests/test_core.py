@@ -11,7 +11,8 @@ import pytest
 import firmware_model as fm
 from firmware_model import Diagnosis, Status
 from firmware_model.core import DELTA, EXC, G_I, G_R, N_ROW, X1
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import run_scenario
 
 
 def probe_calibration(window=2, warmup=0, thr=0.01, n=2):

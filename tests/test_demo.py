@@ -7,7 +7,7 @@ import sys
 import pytest
 
 from sbw_can.demo import run_demo
-from sbw_can.sim.simulate import Scenario
+from sbw_can.sim.scenario import Scenario
 
 
 @pytest.mark.parametrize(

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from sbw_can.sim.emulator import INPUTS, frames_from, send_live, write_log
-from sbw_can.sim.simulate import Scenario, measurements
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
 
 
 def test_frames_follow_the_dbc_cycles(contract, cal, layout, ids):

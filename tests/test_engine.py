@@ -1,5 +1,6 @@
 """The monitor engine on frames: same answer as the simulation; bad input flagged, never fatal."""
 
+import inspect
 import itertools
 import math
 import threading
@@ -18,7 +19,8 @@ from sbw_can.bus.contract import load_contract
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.sim.emulator import Frame, frames_from, send_live
-from sbw_can.sim.simulate import Scenario, measurements, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements, run_scenario
 
 # For the strategies, which are built before any fixture: the ids of three inputs.
 INPUT_IDS = [load_contract().message(name).frame_id for name in ("SBW_Actuator", "ESC_Yaw", "ESC_Speed")]
@@ -234,3 +236,17 @@ def test_bad_frames_through_a_virtual_bus_and_run_monitor(cal, layout, ids):
     assert engine.stats.invalid_steps  # the steps after the bad frames were flagged
     assert engine.state.diagnosis is fm.Diagnosis.NONE
     assert engine.stats.steps >= 2.5 / cal.T_s_s - 2
+
+
+def test_feed_takes_the_fields_of_the_records_in_their_order():
+    """The compiled entry takes plain arrays (passing records from Python costs ~2 us a
+    call); MonitorEngine flattens its records into that list, so the two orders must agree."""
+    from sbw_can.diag.feed import Codec, Core, Grid, Out, Rx, feed
+    from sbw_can.diag.sampling import Lattice, Ring
+
+    frames = ("ts_in", "ids", "flags", "dlen", "data", "start", "stop", "t_until")
+    want = [
+        *Core._fields, *Codec._fields, *Rx._fields, *Lattice._fields, *(f"ring_{f}" for f in Ring._fields),
+        *Grid._fields, *frames, *(f"out_{f}" for f in Out._fields),
+    ]  # fmt: skip
+    assert list(inspect.signature(feed.py_func).parameters) == want

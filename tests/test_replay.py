@@ -19,7 +19,8 @@ from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.replay import replay, summary
 from sbw_can.sim.emulator import frames_from, send_live, write_log
-from sbw_can.sim.simulate import Scenario, measurements, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements, run_scenario
 
 
 def _time(line: str) -> float:

@@ -8,7 +8,8 @@ import pytest
 import firmware_model as fm
 from sbw_can.sim import plant
 from sbw_can.sim.campaign import VAL_SEEDS, onset_for
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import run_scenario
 
 SEEDS = tuple(VAL_SEEDS)[:5]
 

@@ -10,7 +10,8 @@ import firmware_model as fm
 from sbw_can.sim.campaign import fit_thresholds, no_fault_stats, shipped_choice, with_thresholds
 from sbw_can.sim.design import choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import run_scenario
 from sbw_can.sim.thresholds import bundled_settings_path, format_table, write_section
 
 

@@ -143,7 +143,8 @@ def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract, 
     last_diag = max(t for t, i, _ in session["frames"] if i == ids.diag)
     modes = [(t, sig["Mode"]) for t, _, sig in good(session["frames"], contract, "SUP_State")]
     t_stop = next(t for t, m in modes if m == 4)
-    assert 0.0 < t_stop - last_diag < 0.100  # 50 ms silence limit + one 10 ms SUP_State cycle + slack
+    # 50 ms silence limit + one 10 ms SUP_State cycle + slack; on failure, the supervisor's why
+    assert 0.0 < t_stop - last_diag < 0.100, session["supervisor_err"][-3000:]
     assert "silent or failing E2E" in session["supervisor_err"]
 
 

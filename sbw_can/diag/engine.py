@@ -60,11 +60,14 @@ from sbw_can.diag.feed import (
     STEPS,
     T_S,
     YAW_R,
+    Codec,
+    Core,
     Grid,
     K,
+    Rx,
     empty_out,
     feed,
-)  # fmt: skip
+)
 from sbw_can.diag.sampling import Q_ACT, SENSOR_INPUTS, STALE_CYCLES, new_lattice, new_ring
 
 
@@ -161,11 +164,11 @@ class MonitorEngine:
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
         # The arrays are updated in place, so the argument list is built once: the fields
-        # of Core, Codec, Rx, Lattice, Ring and Grid, in _feed's order.
-        self._state_args = (
-            cal.buffer, self.state.s, lay.msg_i, lay.msg_f, lay.sig_i, lay.sig_f, lay.id_map,
-            self.rx.rx_i, self.rx.rx_f, self.rx.other, self.inv, *self.lattice, *self.ring, *self.grid,
-        )  # fmt: skip
+        # of Core, Codec, Rx, Lattice, Ring and Grid, in feed's order.
+        core = Core(cal.buffer, self.state.s)
+        codec = Codec(lay.msg_i, lay.msg_f, lay.sig_i, lay.sig_f, lay.id_map)
+        rx = Rx(self.rx.rx_i, self.rx.rx_f, self.rx.other, self.inv)
+        self._state_args = (*core, *codec, *rx, *self.lattice, *self.ring, *self.grid)
         # Load (or compile) the kernel now, not at the first frame: a daemon reports
         # READY after this, and its watchdog must not wait on a compiler.
         self._call(self._one, 0, 0, math.nan)

@@ -280,20 +280,21 @@ def feed(
     ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1,
     ef, ei, sel, stale_s, q_of, scratch,
     ts_in, ids, flags, dlen, data, start, stop, t_until,
-    o_f, o_i, o_d, ev_f, ev_i,
+    out_f, out_i, out_d, out_ev_f, out_ev_i,
 ):  # fmt: skip
     """Frames start..stop-1 through the engine, then (t_until finite) the steps due by
     t_until. Returns (next frame, rows written, events written, done); stops early (not
     done), to be called again from the frame it returns, when the outputs are full.
-    The arguments are the fields of the records, in their order."""
+    The arguments are the fields of the records in their order (Ring's and Out's with
+    a prefix), as tests/test_engine.py checks: MonitorEngine passes them so."""
     core = Core(c, s)
     codec = Codec(msg_i, msg_f, sig_i, sig_f, id_map)
     rx = Rx(rx_i, rx_f, other, inv)
     lat = Lattice(t0_s, last_s, period_s, inv_period, slot, counted_slot, col0, col1)
     ring = Ring(ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1)
     grid = Grid(ef, ei, sel, stale_s, q_of, scratch)
-    out = Out(o_f, o_i, o_d, ev_f, ev_i)
-    ev_cap = ev_f.shape[0] - 3  # room for one frame's events
+    out = Out(out_f, out_i, out_d, out_ev_f, out_ev_i)
+    ev_cap = out_ev_f.shape[0] - 3  # room for one frame's events
     n = 0
     e = 0
     j = start

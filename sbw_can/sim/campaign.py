@@ -21,9 +21,9 @@ import numpy as np
 
 import firmware_model as fm
 from sbw_can.sim.design import DesignChoice, choice_from_settings, design
-from sbw_can.sim.maneuvers import NO_FAULT_SET
 from sbw_can.sim.params import load_settings, load_vehicle
-from sbw_can.sim.simulate import Scenario, run_scenario
+from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.simulate import run_scenario
 
 # Breakpoints sit inside the calibrated 3-40 m/s so that speed noise does not suspend the
 # core during the runs; the schedule is held constant beyond the end points.

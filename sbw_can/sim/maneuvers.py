@@ -14,7 +14,7 @@ import scipy.signal
 
 from sbw_can.sim.model import A_matrix
 from sbw_can.sim.params import VehicleParams
-from sbw_can.sim.scenario import MANEUVERS, NO_FAULT_SET  # noqa: F401 (re-exported)
+from sbw_can.sim.scenario import MANEUVERS
 
 MAX_ROAD_WHEEL_RAD = math.radians(30.0)  # near full lock of a road car
 

@@ -15,12 +15,12 @@ import numpy as np
 
 from sbw_can.sim.campaign import (
     EXPECTED,
-    DesignChoice,
     fault_runs,
     fit_thresholds,
     no_fault_stats,
     with_thresholds,
 )
+from sbw_can.sim.design import DesignChoice
 
 
 @dataclass(frozen=True)
