@@ -3,7 +3,7 @@
 Writes into DIR: emulator logs over faults, speeds and manoeuvres; perturbed copies of
 them (frames late, a sender clock 500 ppm off, a backlog, stalls, two sessions end to
 end, bad lines); the status logs and JSON summaries `sbw-can replay` makes of each (and
-of any --extra log, e.g. one recorded in the CI guest); `sbw-can simulate --json`
+of the recordings in tests/data/ and of any --extra log); `sbw-can simulate --json`
 outputs. Then a manifest, DIR/MANIFEST, of each file's sha256. Wall-clock figures
 (`seconds`, `frames_per_s`) are dropped from the JSON.
 
@@ -123,7 +123,8 @@ def main() -> None:
     with ThreadPoolExecutor(2) as pool:
         list(pool.map(lambda kv: run("emulate", *kv[1], "--output", str(logs / f"{kv[0]}.log")),
                       EMULATED.items()))  # fmt: skip
-        inputs = [logs / f"{name}.log" for name in EMULATED] + perturb(logs) + list(args.extra)
+        recorded = sorted((Path(__file__).resolve().parents[1] / "tests" / "data").glob("*.log"))
+        inputs = [logs / f"{name}.log" for name in EMULATED] + perturb(logs) + recorded + list(args.extra)
 
         def replay(log: Path) -> None:
             status = out / f"replay-{log.stem}.status.log"

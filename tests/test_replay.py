@@ -367,3 +367,18 @@ def test_a_stalling_sender_flags_the_steps_it_misses(cal, layout, tmp_path, faul
     else:
         assert e1.first_diagnosis.step == e0.first_diagnosis.step
         assert e1.state.diagnosis.name == "YAW_RATE_SENSOR"
+
+
+def test_a_recording_of_a_kernel_bus_replays_to_its_fault(cal, layout):
+    """tests/data/vcan-guest-yaw-rate.log: `candump -L vcan0` in the CI guest (a real Linux
+    kernel's SocketCAN timestamps, its jitter) while `sbw-can emulate --fault yaw-rate-bias
+    --onset 4 --duration 8 --seed 31` sent. The replay isolates the yaw-rate sensor within
+    the paper's reach of the onset (the campaigns: <= 22 ms) and reads every frame OK."""
+    from pathlib import Path
+
+    log = Path(__file__).parent / "data" / "vcan-guest-yaw-rate.log"
+    eng, rep, _ = replay(log, cal, layout)
+    first_frame = _time(log.read_text().splitlines()[0])
+    assert rep.frames == 8.0 * 450 and eng.rx.counts["OK"] == rep.frames
+    assert eng.state.diagnosis.name == "YAW_RATE_SENSOR"
+    assert 0.0 <= eng.first_diagnosis.t_s - (first_frame + 4.0) <= 0.022
