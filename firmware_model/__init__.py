@@ -8,13 +8,15 @@ on first use of a name from it, so a program that only reads diagnoses starts fa
 from firmware_model.enums import Diagnosis, Status
 
 __all__ = ["Calibration", "Diagnosis", "State", "Status", "Trace", "reset", "run", "step"]
-_CORE = {"Calibration", "State", "Trace", "reset", "run", "step", "core"}
+# name -> the module that defines it, loaded on first use (the core loads numba)
+_HOMES = {"Calibration": "calibration", "State": "core", "Trace": "core", "reset": "core", "run": "core"}
+_HOMES |= {"step": "core", "core": None}
 
 
 def __getattr__(name: str):
-    if name in _CORE:
+    if name in _HOMES:
         import importlib
 
-        core = importlib.import_module("firmware_model.core")
-        return core if name == "core" else getattr(core, name)
+        core = importlib.import_module(f"firmware_model.{_HOMES[name] or name}")
+        return core if _HOMES[name] is None else getattr(core, name)
     raise AttributeError(f"module 'firmware_model' has no attribute {name!r}")

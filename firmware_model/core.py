@@ -34,127 +34,67 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 from numba import njit
 
+from firmware_model.calibration import Calibration
 from firmware_model.enums import Diagnosis, Status
-
-N_STATE = 4  # x = [beta, r, delta, delta_dot] of eq. (4)
-BETA, R, DELTA, DELTA_DOT = range(N_STATE)  # offset of each component within an observer's x_hat
-# One observer row: Phi (row major), then Gamma_i (per A), then Gamma_r (per rad/s).
-G_I = N_STATE * N_STATE
-G_R = G_I + N_STATE
-N_ROW = G_R + N_STATE
-
-# Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
-C_VMIN, C_VMAX, C_LOGV0, C_INVDLOG = range(4)  # speed range, and its log grid (position per log V)
-C_B0, C_B1, C_B2, C_A1, C_A2 = range(4, 9)  # H(z) of eq. (6)
-C_INV_RS, C_DECAY, C_CAP = range(9, 12)  # excitation: 1/r_s, decay per step, cap (rad)
-C_NGRID, C_WINDOW, C_WARMUP, C_THR = range(12, 16)  # grid rows, window, warm-up (steps), index of thr[0, 0]
-C_OBS = C_THR + 1  # first observer row: observer 1's n rows, then observer 2's
-# Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order.
-T_THR1, T_THR2, T_GAIN1, T_GAIN2 = range(4)
-
-# Layout of the state buffer: continuous states, then the integer logic (held as floats,
-# exact far beyond any run length).
-X1, X2 = 0, N_STATE  # observer states x_hat_1, x_hat_2
-W1, W2, W3 = 8, 10, 12  # filter states (transposed direct form II) of rho1, rho2, command
-RAW1, RAW2, FILT1, FILT2 = 14, 15, 16, 17  # last residuals, raw and filtered (rad)
-EXC, THR1, THR2 = 18, 19, 20  # excitation E and the thresholds in force (rad)
-S_STATUS, S_DIAG, S_NEED_INIT, S_WARM, S_PENDING, S_WAITED, S_SEEN1, S_SEEN2, S_STEPS = range(21, 30)
-N_S = 30
-
-# Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
-COL1, COL2 = 0, 1
-
-
-@dataclass(frozen=True)
-class Calibration:
-    """Calibration constants produced at design time (`sbw_can.sim.design`).
-
-    Plain floats, ints and tuples only, so that it can be serialised, compared and
-    frozen. Rows of `obs1`/`obs2` are the ZOH-discretised observers of eq. (5) at the
-    speeds of the grid: 16 entries of Phi (row major), 4 of Gamma_i (per A), 4 of
-    Gamma_r (per rad/s). Thresholds are in rad, on the filtered residuals; the gains
-    g_j (rad of residual per rad of filtered command) scale the excitation E.
-    """
-
-    T_s_s: float
-    v_min_m_s: float
-    v_max_m_s: float
-    n_grid: int
-    obs1: tuple[tuple[float, ...], ...]
-    obs2: tuple[tuple[float, ...], ...]
-    threshold1_rad: tuple[float, ...]
-    threshold2_rad: tuple[float, ...]
-    filter_ba: tuple[float, float, float, float, float]  # b0, b1, b2, a1, a2 of H(z)
-    isolation_window_steps: int
-    warmup_steps: int
-    threshold_gain1: tuple[float, ...] = ()  # empty: zero gain (fixed thresholds)
-    threshold_gain2: tuple[float, ...] = ()
-    handwheel_ratio: float = 16.0  # r_s: handwheel angle per road-wheel angle
-    excitation_decay: float = 0.995  # per step, of the peak hold E
-    excitation_cap_rad: float = 0.0  # E assumed when the handwheel angle is unknown (NaN)
-    ratio1: float = 1e-4
-    ratio2: float = 1e4
-    variant: str = ""
-
-    def __post_init__(self) -> None:
-        n = self.n_grid
-        problems = []
-        if not (self.T_s_s > 0 and n >= 2 and 0 < self.v_min_m_s < self.v_max_m_s):
-            problems.append("need T_s > 0, n_grid >= 2 and 0 < v_min < v_max")
-        for name in ("obs1", "obs2"):
-            rows = getattr(self, name)
-            if len(rows) != n or any(len(row) != N_ROW for row in rows):
-                problems.append(f"observer tables: {name} must hold {n} rows of {N_ROW}")
-        for name in ("threshold1_rad", "threshold2_rad", "threshold_gain1", "threshold_gain2"):
-            values = getattr(self, name)
-            if len(values) != n and not (name.startswith("threshold_gain") and not values):
-                problems.append(f"threshold tables: {name} must hold {n} values")
-        if len(self.filter_ba) != 5:
-            problems.append("filter_ba must hold b0, b1, b2, a1, a2")
-        if self.isolation_window_steps < 0 or self.warmup_steps < 0 or self.handwheel_ratio <= 0:
-            problems.append("isolation window and warm-up must be >= 0 steps, handwheel ratio > 0")
-        if problems:
-            raise ValueError("calibration: " + "; ".join(problems))
-
-    def speed_grid_m_s(self) -> tuple[float, ...]:
-        """Speeds of the calibration rows: logarithmic from v_min to v_max."""
-        n = self.n_grid
-        q = math.log(self.v_max_m_s / self.v_min_m_s) / (n - 1)
-        return tuple(self.v_min_m_s * math.exp(q * k) for k in range(n))
-
-    @cached_property
-    def buffer(self) -> np.ndarray:
-        """The calibration as one read-only float64 vector for the kernel (built once)."""
-        n = self.n_grid
-        obs = np.array([self.obs1, self.obs2], dtype=np.float64)
-        zeros = (0.0,) * n
-        tables = (  # rows T_THR1, T_THR2, T_GAIN1, T_GAIN2
-            self.threshold1_rad,
-            self.threshold2_rad,
-            self.threshold_gain1 or zeros,
-            self.threshold_gain2 or zeros,
-        )
-        thr = np.array(tables, dtype=np.float64)
-        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(thr))):
-            raise ValueError("calibration: tables hold non-finite values")
-        head = np.zeros(C_OBS)
-        head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
-        head[C_LOGV0] = math.log(self.v_min_m_s)
-        head[C_INVDLOG] = (n - 1) / math.log(self.v_max_m_s / self.v_min_m_s)
-        head[C_B0 : C_A2 + 1] = self.filter_ba
-        head[C_INV_RS] = 1.0 / self.handwheel_ratio
-        head[C_DECAY] = self.excitation_decay
-        head[C_CAP] = self.excitation_cap_rad
-        head[C_NGRID], head[C_WINDOW], head[C_WARMUP] = n, self.isolation_window_steps, self.warmup_steps
-        head[C_THR] = C_OBS + obs.size
-        buf = np.concatenate([head, obs.ravel(), thr.ravel()])
-        buf.flags.writeable = False
-        return buf
+from firmware_model.layout import (
+    BETA,
+    C_A1,
+    C_A2,
+    C_B0,
+    C_B1,
+    C_B2,
+    C_CAP,
+    C_DECAY,
+    C_INV_RS,
+    C_INVDLOG,
+    C_LOGV0,
+    C_NGRID,
+    C_OBS,
+    C_THR,
+    C_VMAX,
+    C_VMIN,
+    C_WARMUP,
+    C_WINDOW,
+    COL1,
+    COL2,
+    DELTA,
+    DELTA_DOT,
+    EXC,
+    FILT1,
+    FILT2,
+    G_I,
+    G_R,
+    N_ROW,
+    N_S,
+    N_STATE,
+    RAW1,
+    RAW2,
+    S_DIAG,
+    S_NEED_INIT,
+    S_PENDING,
+    S_SEEN1,
+    S_SEEN2,
+    S_STATUS,
+    S_STEPS,
+    S_WAITED,
+    S_WARM,
+    T_GAIN1,
+    T_GAIN2,
+    T_THR1,
+    T_THR2,
+    THR1,
+    THR2,
+    W1,
+    W2,
+    W3,
+    X1,
+    X2,
+    R,
+)
 
 
 def _fresh() -> np.ndarray:

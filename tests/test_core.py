@@ -10,7 +10,7 @@ import pytest
 
 import firmware_model as fm
 from firmware_model import Diagnosis, Status
-from firmware_model.core import DELTA, EXC, G_I, G_R, N_ROW, X1
+from firmware_model.layout import DELTA, EXC, G_I, G_R, N_ROW, X1
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import run_scenario
 

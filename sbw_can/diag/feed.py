@@ -18,8 +18,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from firmware_model.core import THR1, THR2, step_kernel
+from firmware_model.core import step_kernel
 from firmware_model.enums import Status
+from firmware_model.layout import THR1, THR2
 from sbw_can._jit import kernel
 from sbw_can.bus import wire
 from sbw_can.diag.sampling import (

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
-from firmware_model.core import Calibration
+from firmware_model.calibration import Calibration
 from sbw_can._cache import cache_dir, source_hash, store
 
 _MEMO: dict[str | None, Calibration] = {}
@@ -22,6 +22,8 @@ def _key(variant: str | None) -> str:
         "sbw_can.sim.model",
         "sbw_can.sim.params",
         "firmware_model.core",
+        "firmware_model.calibration",
+        "firmware_model.layout",
         data=("corvette_c5.toml", "calibration.toml"),
     )
     return f"calibration-{variant or 'default'}-{files}.json"
