@@ -19,6 +19,7 @@ from firmware_model.layout import (
     C_NGRID,
     C_OBS,
     C_RIDE,
+    C_SETTLE,
     C_THR,
     C_VMAX,
     C_VMIN,
@@ -58,6 +59,7 @@ class Calibration:
     # Invalid steps the core predicts through (inputs held, filters and decisions frozen)
     # before it re-initialises; a leaky bucket, paid back one step per valid step.
     ride_through_steps: int = 0
+    settle_steps: int = 0  # after a gap ridden through: decisions held off (status INIT)
     ratio1: float = 1e-4
     ratio2: float = 1e4
     variant: str = ""
@@ -77,7 +79,7 @@ class Calibration:
                 problems.append(f"threshold tables: {name} must hold {n} values")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
-        steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps)
+        steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
         if min(steps) < 0 or self.handwheel_ratio <= 0:
             problems.append("isolation window, warm-up, ride-through must be >= 0 steps, handwheel ratio > 0")
         if problems:
@@ -113,7 +115,7 @@ class Calibration:
         head[C_DECAY] = self.excitation_decay
         head[C_CAP] = self.excitation_cap_rad
         head[C_NGRID], head[C_WINDOW], head[C_WARMUP] = n, self.isolation_window_steps, self.warmup_steps
-        head[C_RIDE] = self.ride_through_steps
+        head[C_RIDE], head[C_SETTLE] = self.ride_through_steps, self.settle_steps
         head[C_THR] = C_OBS + obs.size
         buf = np.concatenate([head, obs.ravel(), thr.ravel()])
         buf.flags.writeable = False

@@ -34,12 +34,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numba import njit
 
 from firmware_model.calibration import Calibration
 from firmware_model.enums import Diagnosis, Status
+from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import (
     BETA,
     C_A1,
@@ -54,6 +56,8 @@ from firmware_model.layout import (
     C_LOGV0,
     C_NGRID,
     C_OBS,
+    C_RIDE,
+    C_SETTLE,
     C_THR,
     C_VMAX,
     C_VMIN,
@@ -74,12 +78,15 @@ from firmware_model.layout import (
     RAW1,
     RAW2,
     S_DIAG,
+    S_GAP,
+    S_I_HOLD,
     S_NEED_INIT,
     S_PENDING,
     S_SEEN1,
     S_SEEN2,
     S_STATUS,
     S_STEPS,
+    S_V_HOLD,
     S_WAITED,
     S_WARM,
     T_GAIN1,
@@ -181,6 +188,52 @@ def _not_running(s, status):
 
 
 @njit(cache=True, nogil=True)
+def _grid(c, v):
+    """(rows n, row k0 below v, weight w of the row above, in log speed; nearest row k)."""
+    n = int(c[C_NGRID])
+    pos = (math.log(v) - c[C_LOGV0]) * c[C_INVDLOG]  # position on the grid, 0 .. n-1
+    k0 = int(pos)
+    if k0 > n - 2:
+        k0 = n - 2
+    w = pos - k0
+    k = k0 + 1 if w >= 0.5 else k0  # nearest row, for the thresholds
+    return n, k0, w, k
+
+
+@njit(cache=True, nogil=True)
+def _excitation(c, s, hw):
+    """E: the decaying peak of the filtered driver command; unknown -> the cap."""
+    e = c[C_DECAY] * s[EXC]
+    if math.isfinite(hw):
+        u = abs(_biquad(c, s, W3, hw * c[C_INV_RS]))
+        if u > e:
+            e = u
+    elif c[C_CAP] > e:
+        e = c[C_CAP]
+    s[EXC] = e
+    return e
+
+
+@njit(cache=True, nogil=True)
+def _ride_through(c, s, hw):
+    """An invalid step within the ride-through budget: each observer predicts open loop,
+    on the last valid current and its own yaw-rate estimate in place of the measurement
+    (so the innovation L (r_hat - r) of eq. (5) is zero), at the last valid speed; each
+    residual filter runs on, on its last residual held. No decision: a gap of a few
+    steps costs no warm-up, and a fault that starts in it shows once the inputs return."""
+    n, k0, w, _ = _grid(c, s[S_V_HOLD])
+    _observer(c, C_OBS + k0 * N_ROW, w, s, X1, s[S_I_HOLD], s[X1 + R])
+    _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, s[S_I_HOLD], s[X2 + R])
+    _biquad(c, s, W1, s[RAW1])
+    _biquad(c, s, W2, s[RAW2])
+    _excitation(c, s, hw)
+    s[S_STATUS] = Status.INPUT_INVALID.value
+    s[FILT1] = 0.0
+    s[FILT2] = 0.0
+    return 0.0, 0.0, int(s[S_DIAG]), Status.INPUT_INVALID.value
+
+
+@njit(cache=True, nogil=True)
 def step_kernel(
     c: np.ndarray, s: np.ndarray, i: float, r: float, d: float, v: float, hw: float
 ) -> tuple[float, float, int, int]:
@@ -197,9 +250,20 @@ def step_kernel(
     # IntEnum members compile to int64 constants; .value keeps the returned types
     # (float, float, int, int) that compiled callers unpack (int() of a member does not compile).
     if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
+        if s[S_NEED_INIT] == 0.0 and s[S_GAP] < c[C_RIDE]:
+            s[S_GAP] += 1.0
+            return _ride_through(c, s, hw)
         return _not_running(s, Status.INPUT_INVALID.value)
     if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
         return _not_running(s, Status.SUSPENDED.value)
+    if s[S_GAP] > 0.0:
+        if s[S_STATUS] == Status.INPUT_INVALID.value and s[S_WARM] < c[C_SETTLE]:
+            # back from a gap: the observers' correction of what they predicted is a
+            # transient of the residuals, not a fault; decisions wait it out (INIT)
+            s[S_WARM] = c[C_SETTLE]
+        s[S_GAP] -= 1.0  # a valid step pays back one step of the ride-through budget
+    s[S_I_HOLD] = i
+    s[S_V_HOLD] = v
     if s[S_NEED_INIT] != 0.0:
         # Start both observers on the measured yaw rate and steer angle, with zero
         # sideslip and steer rate; the warm-up hides their convergence transient.
@@ -217,16 +281,11 @@ def step_kernel(
         s[W3 + 1] = c[C_B2] * u0
         s[EXC] = 0.0 if math.isfinite(hw) else c[C_CAP]
         s[S_NEED_INIT] = 0.0
+        s[S_GAP] = 0.0
         s[S_WARM] = c[C_WARMUP]
         s[S_PENDING] = 0.0
 
-    n = int(c[C_NGRID])
-    pos = (math.log(v) - c[C_LOGV0]) * c[C_INVDLOG]  # position on the grid, 0 .. n-1
-    k0 = int(pos)
-    if k0 > n - 2:
-        k0 = n - 2
-    w = pos - k0
-    k = k0 + 1 if w >= 0.5 else k0  # nearest row, for the thresholds
+    n, k0, w, k = _grid(c, v)
 
     rho1 = s[X1 + DELTA] - d
     rho2 = s[X2 + DELTA] - d
@@ -234,15 +293,7 @@ def step_kernel(
     _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, i, r)
     y1 = _biquad(c, s, W1, rho1)
     y2 = _biquad(c, s, W2, rho2)
-    # Excitation: decaying peak of the filtered driver command; unknown -> the cap.
-    e = c[C_DECAY] * s[EXC]
-    if math.isfinite(hw):
-        u = abs(_biquad(c, s, W3, hw * c[C_INV_RS]))
-        if u > e:
-            e = u
-    elif c[C_CAP] > e:
-        e = c[C_CAP]
-    s[EXC] = e
+    e = _excitation(c, s, hw)
     t = int(c[C_THR]) + k
     t1 = c[t + T_THR1 * n] + c[t + T_GAIN1 * n] * e
     t2 = c[t + T_THR2 * n] + c[t + T_GAIN2 * n] * e
@@ -378,3 +429,8 @@ def run(
         trace.status,
     )
     return trace
+
+
+# The kernels above compile in the layout's constants and the enums: their cached code is
+# stale when any file of this package changes, not only this one.
+flush_stale(globals(), Path(__file__).parent.glob("*.py"))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 from numba import njit
 
@@ -28,3 +29,14 @@ _load_numba_numpy_support()
 # more than the work itself (147 of 181 ns a frame in rx_check). `_nrt` is numba's own
 # switch for that; it is not in numba's documentation, so pyproject.toml bounds numba.
 kernel = njit(cache=True, nogil=True, _nrt=False)
+
+_ROOT = Path(__file__).resolve().parent
+# What the service's kernels compile in: the core, and the modules that define kernels or
+# constants they read (a kernel module calls `flush_stale(globals(), KERNEL_SOURCES)` at its end).
+KERNEL_SOURCES = (
+    *(_ROOT.parent / "firmware_model").glob("*.py"),
+    _ROOT / "_jit.py",
+    *(_ROOT / "bus" / m for m in ("wire.py", "frames.py", "candump.py", "contract.py")),
+    *(_ROOT / "diag" / m for m in ("feed.py", "sampling.py")),
+    *(_ROOT / "sim" / m for m in ("emulator.py", "plant.py", "scenario.py", "params.py")),
+)

@@ -184,6 +184,10 @@ def test_firmware_model_source_imports_only_stdlib_numpy_numba():
         "enum",
         "functools",
         "importlib",
+        "typing",
+        "collections",
+        "hashlib",  # kernel_cache: numba's disk cache at import, never in a step
+        "pathlib",
         "numpy",
         "numba",
         "firmware_model",

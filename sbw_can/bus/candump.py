@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from sbw_can._jit import kernel
+from firmware_model.kernel_cache import flush_stale
+from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, MAX_DATA
 
 # ci: counters and state kept across blocks
@@ -270,3 +271,6 @@ def format_lines(t, ids, d, n, chan, chan_len, out):
         out[p] = 10
         p += 1
     return p
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

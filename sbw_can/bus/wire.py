@@ -21,7 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sbw_can._jit import kernel
+from firmware_model.kernel_cache import flush_stale
+from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE
 
 if TYPE_CHECKING:
@@ -315,3 +316,6 @@ def fresh(last_ts, bad, timeout_s, t, max_age_s):
     if bad >= 0:
         return bad
     return STALE if t - last_ts > max_age_s else OK
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

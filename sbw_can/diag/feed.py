@@ -20,8 +20,9 @@ import numpy as np
 
 from firmware_model.core import step_kernel
 from firmware_model.enums import Status
+from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import THR1, THR2
-from sbw_can._jit import kernel
+from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.sampling import (
     N_Q,
@@ -353,3 +354,6 @@ def feed(
         n, e, complete = _run_steps(t_until, True, core, codec, rx, lat, ring, grid, out, n, e)
         return j, n, e, complete
     return j, n, e, True
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

@@ -20,7 +20,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sbw_can._jit import kernel
+from firmware_model.kernel_cache import flush_stale
+from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.bus.contract import INPUTS
 
@@ -206,3 +207,6 @@ def cause(msg_f, ring, inv, m, q, need, t, max_age_s):
         return 0, h
     inv[m, st] += 1
     return (st + 1) << (4 * q), h
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

@@ -82,6 +82,8 @@ class DesignChoice:
     ratio2: float = 1e4
     isolation_window_steps: int = 4
     warmup_s: float = 1.0
+    ride_through_s: float = 0.0  # gaps the core predicts through; 0: re-initialise on any
+    settle_s: float = 0.0  # after a gap ridden through, decisions held off this long
     variant: str = "paper"
     # Threshold schedule: breakpoints (m/s) and filtered thresholds (rad), linear in between.
     threshold_speeds_m_s: tuple[float, ...] = (3.0, 40.0)
@@ -106,6 +108,8 @@ def choice_from_settings(settings: dict, variant: str | None = None) -> DesignCh
             n_grid=int(core["n_grid"]),
             isolation_window_steps=int(core["isolation_window_steps"]),
             warmup_s=float(core["warmup_s"]),
+            ride_through_s=float(core.get("ride_through_s", 0.0)),
+            settle_s=float(core.get("settle_s", 0.0)),
             ratio1=float(var["ratio1_A2_per_rad2_s2"]),
             ratio2=float(var["ratio2_A2_per_rad2_s2"]),
             variant=variant,
@@ -150,6 +154,8 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         filter_ba=residual_filter(choice.T_s_s),
         isolation_window_steps=choice.isolation_window_steps,
         warmup_steps=round(choice.warmup_s / choice.T_s_s),
+        ride_through_steps=round(choice.ride_through_s / choice.T_s_s),
+        settle_steps=round(choice.settle_s / choice.T_s_s),
         threshold_gain1=g1,
         threshold_gain2=g2,
         handwheel_ratio=p.r_s,

@@ -18,7 +18,8 @@ from pathlib import Path
 import can
 import numpy as np
 
-from sbw_can._jit import kernel
+from firmware_model.kernel_cache import flush_stale
+from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.bus.contract import INPUTS, Contract, bus_load
 from sbw_can.bus.frames import frame_io
@@ -161,3 +162,6 @@ def write_log(
     """The emulator's frames as a candump -l log at `path`; returns the frames written."""
     with open(path, "wb") as out:
         return write_frames(out, *frame_arrays(meas, layout, T_s, t0), channel)
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

@@ -27,6 +27,8 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
+from firmware_model.kernel_cache import flush_stale
+from sbw_can._jit import KERNEL_SOURCES
 from sbw_can.sim.params import G_M_S2, VehicleParams
 from sbw_can.sim.scenario import FAULTS, Measurements
 
@@ -386,3 +388,6 @@ def simulate_plant(
         true_state=x_log,
         true_current_A=i_log,
     )
+
+
+flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

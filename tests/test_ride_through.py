@@ -1,0 +1,85 @@
+"""The core rides over a stated gap of invalid inputs instead of re-initialising (issue 11).
+
+Before, any invalid step (a lost, late or failing frame) restarted the 1 s warm-up, and a
+fault that began in that second was absorbed by the re-initialised observers and never
+diagnosed. Now the core predicts through up to `ride_through_steps` invalid steps (a
+leaky budget) and re-initialises only beyond.
+"""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+import firmware_model as fm
+from sbw_can.sim.gaps import fault_campaign, no_fault_campaign, with_gaps
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
+
+
+@pytest.fixture(scope="module")
+def run(cal):
+    sc = Scenario(fault="yaw-rate-bias", onset_s=3.0, duration_s=5.0, seed=7)
+    meas = measurements(sc, cal.T_s_s)
+
+    def go(starts, length, ride):
+        c = replace(cal, ride_through_steps=ride)
+        return fm.run(c, fm.State(), *with_gaps(meas, np.array(starts, dtype=int), length))
+
+    return go
+
+
+def test_shipped_calibration_rides_over_one_step(cal):
+    assert cal.ride_through_steps == round(0.005 / cal.T_s_s) == 1
+
+
+def test_a_gap_within_the_budget_costs_no_warm_up(run, cal):
+    k = 2 * cal.warmup_steps
+    tr = run([k], 1, ride=1)
+    assert tr.status[k] == fm.Status.INPUT_INVALID
+    assert tr.status[k + 1] == fm.Status.ACTIVE  # not INIT: no re-initialisation
+    assert np.all(tr.status[cal.warmup_steps + 1 : k] == fm.Status.ACTIVE)
+
+
+def test_a_gap_beyond_the_budget_re_initialises(run, cal):
+    k = 2 * cal.warmup_steps
+    tr = run([k], 2, ride=1)
+    assert list(tr.status[k : k + 2]) == [fm.Status.INPUT_INVALID] * 2
+    assert np.all(tr.status[k + 2 : k + 2 + cal.warmup_steps] == fm.Status.INIT)
+
+
+def test_the_budget_leaks_back_one_step_per_valid_step(run, cal):
+    """Gaps of one step every other step use the budget up and never pay it back beyond."""
+    k = 2 * cal.warmup_steps
+    tr = run(list(range(k, k + 40, 2)), 1, ride=2)
+    assert np.all(tr.status[k + 1 : k + 40 : 2] == fm.Status.ACTIVE)
+
+
+def test_a_gap_right_before_the_onset_no_longer_hides_the_fault(run, cal):
+    """The issue's case: without ride-through the gap's re-initialisation absorbs the
+    3 s yaw-rate fault; with it, the fault is isolated as without the gap."""
+    onset = round(3.0 / cal.T_s_s)
+    clean = run([], 0, ride=0)
+    before = run([onset - 1], 1, ride=0)
+    after = run([onset - 1], 1, ride=1)
+    assert fm.Diagnosis(clean.diagnosis[-1]) is fm.Diagnosis.YAW_RATE_SENSOR
+    assert fm.Diagnosis(before.diagnosis[-1]) is fm.Diagnosis.NONE
+    assert fm.Diagnosis(after.diagnosis[-1]) is fm.Diagnosis.YAW_RATE_SENSOR
+
+
+@pytest.mark.slow
+def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated():
+    """Fault-free: 3 speeds x 4 manoeuvres x 2 seeds x 20 s, a one-step gap every 0.5 s on
+    average: no diagnosis. Faults: 4 faults x 3 speeds x 2 seeds x 3 placements of the
+    gap at the onset: isolated as often as without any gap, but for at most one run."""
+    nf = no_fault_campaign(1, 1, 0, seeds=range(2))
+    assert nf.runs == 24 and nf.gaps > 800 and nf.false_diagnoses == 0
+    assert nf.blind_fraction < 0.05  # without ride-through: over 0.8
+    ref = fault_campaign(0, 0, 0, seeds=range(2))
+    gap = fault_campaign(1, 1, 0, seeds=range(2))
+    assert sum(r.isolated for r in gap) >= sum(r.isolated for r in ref) - 1
+    assert sum(r.wrong for r in gap) <= 1
+    worst = max(r.worst_delay_s for r in gap if r.worst_delay_s is not None)
+    assert worst <= max(r.worst_delay_s for r in ref if r.worst_delay_s is not None) + 0.010
+    assert all(math.isfinite(r.worst_delay_s) for r in gap if r.worst_delay_s is not None)
