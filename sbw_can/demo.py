@@ -75,7 +75,8 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
     engine = MonitorEngine(cal, layout)
     meas = measurements(sc, cal.T_s_s)
     supervisor = Supervisor(layout)  # its start-up grace runs from here
-    onset_wall: float | None = None  # when the emulator sent the first faulty frame
+    onset_wall: float | None = None  # when the emulator sent the first faulty frame (frame clock)
+    onset_mono: float | None = None  # the same instant on the supervisor's monotonic clock
     diag_t: float | None = None  # frame time of the first diagnosis
     frames_on_bus = 0
     seen = 0  # transitions already echoed
@@ -89,10 +90,10 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
                 print(text, flush=True)
 
     def on_sent(f: Frame, sent_at: float) -> None:
-        nonlocal frames_on_bus, onset_wall
+        nonlocal frames_on_bus, onset_wall, onset_mono
         frames_on_bus += 1
         if onset_wall is None and sc.fault != "none" and f.t_s >= sc.onset_s:
-            onset_wall = sent_at
+            onset_wall, onset_mono = sent_at, time.monotonic()
             say(f"[emulator]   t={f.t_s:7.3f} s  fault injected: {sc.fault} {sc.magnitude_value:g}")
 
     def on_status(frame: StatusFrame) -> None:
@@ -125,7 +126,9 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         for t in threads:
             t.start()
         send_live(emu_bus, frames, stop, on_sent)
-        time.sleep(0.1)  # let the last status frames reach the supervisor
+        # The last status frames reach the supervisor; not longer: with its inputs gone, the
+        # monitor goes INPUT_INVALID, and past the 100 ms coverage budget the supervisor degrades.
+        time.sleep(0.05)
     finally:
         stop.set()
         for t in threads:
@@ -140,7 +143,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
     # step's own time: a step runs as soon as its frames are in, before its sampling instant.
     det = (diag_t - onset) if (diag_t is not None and onset is not None) else None
     change = next((c for c in supervisor.logic.changes if c.new is not Mode.NORMAL), None)
-    switch = (change.t_s - onset) if (change is not None and onset is not None) else None
+    switch = (change.t_s - onset_mono) if (change is not None and onset_mono is not None) else None
     return DemoResult(
         scenario=sc,
         final_mode=supervisor.logic.mode,

@@ -150,12 +150,14 @@ def test_no_allocation_growth_over_100k_steps(cal):
     for r in rows:
         step(cal, state, *r)
     tracemalloc.start()
-    base_blocks = sum(s.count for s in tracemalloc.take_snapshot().statistics("filename"))
+    before = tracemalloc.take_snapshot()
     for n in range(100_000):
         step(cal, state, *rows[n % 1000])
-    blocks = sum(s.count for s in tracemalloc.take_snapshot().statistics("filename"))
+    after = tracemalloc.take_snapshot()
     tracemalloc.stop()
-    assert blocks - base_blocks <= 2  # the snapshot machinery itself; nothing per step
+    grown = [d for d in after.compare_to(before, "filename") if "tracemalloc" not in str(d.traceback)]
+    # a few blocks of interpreter free lists at most; a per-step allocation would be 100,000
+    assert sum(max(d.count_diff, 0) for d in grown) <= 4
 
 
 def test_deterministic_bit_for_bit_and_batch_equals_steps(cal):

@@ -62,25 +62,79 @@ def test_silent_monitor_is_safe_stop_after_50ms():
     assert lg.mode is Mode.SAFE_STOP and "silent" in lg.changes[-1].cause
 
 
+def test_not_diagnosing_beyond_the_budget_degrades_and_recovers():
+    """100 ms of INPUT_INVALID (or INIT) within 1 s is the coverage budget: beyond it,
+    NORMAL -> MONITOR_DEGRADED; a full second of diagnosing brings NORMAL back."""
+    lg = logic()
+    t = feed(lg, 0.1, 0.5)
+    t = feed(lg, t, t + 0.100, state=S.INPUT_INVALID)  # 20 frames of 5 ms: at the budget
+    assert lg.mode is Mode.NORMAL
+    t = feed(lg, t, t + 0.010, state=S.INIT)
+    assert lg.mode is Mode.MONITOR_DEGRADED and "not diagnosing 105 ms" in lg.changes[-1].cause
+    t = feed(lg, t, t + 0.99)
+    assert lg.mode is Mode.MONITOR_DEGRADED  # the blind frames are still in the window
+    feed(lg, t, t + 0.05)
+    assert lg.mode is Mode.NORMAL and "throughout" in lg.changes[-1].cause
+
+
+def test_a_diagnosis_while_degraded_takes_its_mode_and_blindness_then_is_safe_stop():
+    lg = logic()
+    t = feed(lg, 0.1, 0.5)
+    t = feed(lg, t, t + 0.2, state=S.INIT)
+    assert lg.mode is Mode.MONITOR_DEGRADED
+    t = feed(lg, t, t + 0.1, D.YAW_RATE_SENSOR)
+    assert lg.mode is Mode.REDUNDANT_YAW_RATE_SENSOR
+    feed(lg, t + 1.0, t + 1.2, D.YAW_RATE_SENSOR, state=S.INPUT_INVALID)
+    assert lg.mode is Mode.SAFE_STOP and "while in REDUNDANT_YAW_RATE_SENSOR" in lg.changes[-1].cause
+
+
 def test_persistent_invalid_inputs_are_safe_stop_after_500ms():
     lg = logic()
     t = feed(lg, 0.1, 0.5)
     t = feed(lg, t, t + 0.3, state=S.INPUT_INVALID)
     t = feed(lg, t, t + 0.1, state=S.INIT)  # a recovery resets the clock
-    assert lg.mode is Mode.NORMAL
+    assert lg.mode is Mode.MONITOR_DEGRADED
     feed(lg, t, t + 0.55, state=S.INPUT_INVALID)
     assert lg.mode is Mode.SAFE_STOP and "invalid" in lg.changes[-1].cause
 
 
-def test_suspended_is_not_a_fault_and_startup_has_grace():
+def test_suspended_counts_as_blind_only_while_moving():
     lg = logic()
-    lg.tick(0.9)
+    t = feed(lg, 0.1, 0.5)
+    for k in range(400):  # 2 s below 3 m/s: the monitor suspends by design
+        lg.on_status(t + 0.005 * k, int(D.NONE), int(S.SUSPENDED), moving=False)
     assert lg.mode is Mode.NORMAL
-    feed(lg, 0.95, 3.0, state=S.SUSPENDED)
+    feed(lg, t + 2.0, t + 2.2, state=S.SUSPENDED)  # moving (over 40 m/s): not diagnosed
+    assert lg.mode is Mode.MONITOR_DEGRADED
+
+
+def test_start_up_window_for_monitor_and_vehicle():
+    """Before the monitor's first ACTIVE step nothing is counted (it loads, the ECUs start,
+    the core warms up), for at most the start-up window (10 s)."""
+    lg = logic()
+    lg.tick(9.9)
     assert lg.mode is Mode.NORMAL
-    lg2 = logic()
-    lg2.tick(1.01)
-    assert lg2.mode is Mode.SAFE_STOP and "within" in lg2.changes[-1].cause
+    feed(lg, 1.0, 9.99, state=S.INIT)  # announcing INIT, no inputs yet
+    assert lg.mode is Mode.NORMAL
+    lg.tick(10.01)
+    assert lg.mode is Mode.SAFE_STOP and "not ACTIVE within 10 s" in lg.changes[-1].cause
+    silent = logic()
+    silent.tick(10.01)
+    assert silent.mode is Mode.SAFE_STOP and "no valid DIAG_FaultStatus within" in silent.changes[-1].cause
+
+
+def test_reset_leaves_safe_stop_with_a_new_start_up_window():
+    lg = logic()
+    t = feed(lg, 0.1, 0.5)
+    lg.tick(t + 0.1)
+    assert lg.mode is Mode.SAFE_STOP
+    lg.reset(t + 1.0)
+    assert lg.mode is Mode.NORMAL and "reset from SAFE_STOP" in lg.changes[-1].cause
+    feed(lg, t + 1.0, t + 2.0, state=S.INIT)  # the restarted monitor warms up
+    assert lg.mode is Mode.NORMAL
+    feed(lg, t + 2.0, t + 2.5)
+    lg.tick(t + 2.6)
+    assert lg.mode is Mode.SAFE_STOP  # silence is judged again once it was ACTIVE
 
 
 def test_undefined_values_are_safe_stop():
@@ -130,6 +184,6 @@ def test_sup_state_every_10ms_on_a_virtual_bus(contract, layout, ids):
     periods = [b - a for a, b in itertools.pairwise(stamps)]
     assert len(stamps) >= 90
     assert sum(periods) / len(periods) == pytest.approx(0.010, rel=0.02)
-    # no monitor on this bus: after the 1 s grace the supervisor is in SAFE_STOP and says so
+    # no monitor on this bus, and within the start-up window: NORMAL, as the frames say
     mode = contract.message("SUP_State").decode(sup.state_frame().data)["Mode"]
-    assert str(mode) == "SAFE_STOP"
+    assert str(mode) == "NORMAL" and sup.logic.armed is False

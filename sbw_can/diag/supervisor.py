@@ -1,19 +1,27 @@
-"""Supervisor: from the monitor's diagnosis to a redundancy mode.
+"""Supervisor: from the monitor's diagnosis and coverage to a redundancy mode.
 
 State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
 
     NORMAL --STEER_ANGLE_SENSOR------> REDUNDANT_STEER_ANGLE_SENSOR
     NORMAL --YAW_RATE_SENSOR---------> REDUNDANT_YAW_RATE_SENSOR
     NORMAL --MOTOR_OR_CURRENT_SENSOR-> BACKUP_MOTOR_CHANNEL
-    any degraded mode --a different diagnosis------------------------> SAFE_STOP
+    NORMAL --not diagnosing > 100 ms of the last 1 s--------------> MONITOR_DEGRADED
+    MONITOR_DEGRADED --diagnosing throughout the last 1 s---------> NORMAL
+    MONITOR_DEGRADED --a diagnosis--------------------------------> its redundancy mode
+    a redundancy mode --a different diagnosis, or not diagnosing--> SAFE_STOP
     any mode --no good DIAG_FaultStatus for 10 cycle times (50 ms)---> SAFE_STOP
     any mode --MonitorState INPUT_INVALID without pause for 500 ms---> SAFE_STOP
-    SAFE_STOP is final until restart.
+    start --monitor not ACTIVE within the start-up window (10 s)----> SAFE_STOP
+    SAFE_STOP holds until the supervisor is reset (SIGUSR1, `reset`) or restarted.
 
-A silent monitor, or one whose frames fail E2E, is itself a fault: the steering is no
-longer diagnosed. Before the first good frame the monitor gets a start-up grace
-(1 s by default, `--startup-grace`). SUSPENDED (speed outside the model's range)
-and INIT are not faults.
+Coverage: a step the monitor cannot diagnose (MonitorState INIT, INPUT_INVALID, or
+SUSPENDED while the vehicle moves) leaves the steering unwatched for that step. The
+budget is the fault-tolerant time interval of steering, 100 ms (ISO 26262's example):
+not diagnosing for longer than that within any 1 s window, the system can no longer
+count on a fault being caught in time, so it degrades. Before the monitor is first
+ACTIVE (start-up: the monitor loading, the vehicle's ECUs starting, the 1 s warm-up)
+nothing is counted, for at most the start-up window. Time is the supervisor's
+monotonic clock, never the frames' wall-clock timestamps, which step with NTP.
 """
 
 from __future__ import annotations
@@ -21,6 +29,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -30,7 +39,7 @@ import firmware_model as fm
 from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
 from sbw_can.bus.wire import Layout
 
-log = logging.getLogger("sbw_can.diag.supervisor")
+log = logging.getLogger(__name__)
 
 
 class Mode(IntEnum):
@@ -39,6 +48,7 @@ class Mode(IntEnum):
     REDUNDANT_YAW_RATE_SENSOR = 2
     BACKUP_MOTOR_CHANNEL = 3
     SAFE_STOP = 4
+    MONITOR_DEGRADED = 5  # the monitor is not diagnosing enough of the time
 
 
 MODE_FOR = {
@@ -46,8 +56,15 @@ MODE_FOR = {
     fm.Diagnosis.YAW_RATE_SENSOR: Mode.REDUNDANT_YAW_RATE_SENSOR,
     fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR: Mode.BACKUP_MOTOR_CHANNEL,
 }
+REDUNDANT = frozenset(MODE_FOR.values())
 INVALID_LIMIT_S = 0.5
-STARTUP_GRACE_S = 1.0
+STARTUP_WINDOW_S = 10.0
+COVERAGE_WINDOW_S = 1.0
+BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 example)
+# The calibrated range starts at 3 m/s: below it the monitor suspends by design, and a
+# SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
+MOVING_M_S = 3.0
+BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
 
 
 @dataclass
@@ -60,28 +77,57 @@ class ModeChange:
 
 @dataclass
 class SupervisorLogic:
-    """Pure state machine; times are frame timestamps (or the wall clock when silent)."""
+    """Pure state machine on the supervisor's clock (frame arrivals, or ticks when silent)."""
 
     silence_s: float
     start_s: float
+    cycle_s: float = 0.005  # of DIAG_FaultStatus: the time one status frame stands for
     invalid_limit_s: float = INVALID_LIMIT_S
-    grace_s: float = STARTUP_GRACE_S
+    grace_s: float = STARTUP_WINDOW_S  # start-up window: the monitor ACTIVE within it
+    window_s: float = COVERAGE_WINDOW_S
+    budget_s: float = BLIND_BUDGET_S
     mode: Mode = Mode.NORMAL
-    diagnosis: fm.Diagnosis = fm.Diagnosis.NONE  # the one that set the degraded mode
+    diagnosis: fm.Diagnosis = fm.Diagnosis.NONE  # the one that set the redundancy mode
     last_ok_s: float | None = None
     invalid_since_s: float | None = None
+    armed: bool = False  # the monitor has been ACTIVE since the start (or the reset)
     changes: list[ModeChange] = field(default_factory=list)
+    _recent: deque = field(default_factory=deque)  # (t, blind) of the status frames in the window
+    _blind: int = 0
 
     def _go(self, t: float, new: Mode, cause: str) -> None:
         if new is self.mode:
             return
         change = ModeChange(t, self.mode, new, cause)
         self.changes.append(change)
-        log.info("t=%.4f (+%.3f s) %s -> %s: %s", t, t - self.start_s, change.old.name, new.name, cause)
+        log.info("t=+%.3f s %s -> %s: %s", t - self.start_s, change.old.name, new.name, cause)
         self.mode = new
 
-    def on_status(self, t: float, diagnosis: int, monitor_state: int) -> None:
-        """A DIAG_FaultStatus frame that passed the E2E check."""
+    @property
+    def blind_s(self) -> float:
+        """Time not diagnosed within the last window (status frames x their cycle)."""
+        return self._blind * self.cycle_s
+
+    def reset(self, t: float) -> None:
+        """Back to NORMAL with a new start-up window (an operator's reset of the latch)."""
+        cause = f"reset from {self.mode.name}"
+        if self.mode is Mode.NORMAL:
+            log.info(cause)
+        self._go(t, Mode.NORMAL, cause)
+        self.start_s, self.armed, self.diagnosis = t, False, fm.Diagnosis.NONE
+        self.last_ok_s = self.invalid_since_s = None
+        self._recent.clear()
+        self._blind = 0
+
+    def _count(self, t: float, blind: bool) -> None:
+        self._recent.append((t, blind))
+        self._blind += blind
+        while self._recent and self._recent[0][0] <= t - self.window_s:
+            self._blind -= self._recent.popleft()[1]
+
+    def on_status(self, t: float, diagnosis: int, monitor_state: int, moving: bool = True) -> None:
+        """A DIAG_FaultStatus frame that passed the E2E check; `moving`: the vehicle's speed
+        is at or above MOVING_M_S, or unknown."""
         self.last_ok_s = t
         if self.mode is Mode.SAFE_STOP:
             return
@@ -95,26 +141,55 @@ class SupervisorLogic:
                 f"monitor sent undefined values (Diagnosis {diagnosis}, MonitorState {monitor_state})",
             )
             return
+        self.armed = self.armed or state is fm.Status.ACTIVE
+        if self.armed:  # coverage counts from the monitor's first ACTIVE step on
+            self._count(t, state in BLIND or (state is fm.Status.SUSPENDED and moving))
         if state is fm.Status.INPUT_INVALID:
             self.invalid_since_s = t if self.invalid_since_s is None else self.invalid_since_s
         else:
             self.invalid_since_s = None
         if diag is not fm.Diagnosis.NONE:
-            if self.mode is Mode.NORMAL:
+            if self.mode in (Mode.NORMAL, Mode.MONITOR_DEGRADED):
                 self.diagnosis = diag
                 self._go(t, MODE_FOR[diag], f"diagnosis {diag.name}")
+                # the blindness before the diagnosis was the degraded mode's: the
+                # redundancy mode's coverage counts from its own start
+                self._recent.clear()
+                self._blind = 0
             elif diag is not self.diagnosis:
                 self._go(t, Mode.SAFE_STOP, f"second fault {diag.name} while in {self.mode.name}")
+        self._coverage(t)
         self.tick(t)
 
+    def _coverage(self, t: float) -> None:
+        if not self.armed:
+            return
+        if self.blind_s > self.budget_s:
+            why = (
+                f"monitor not diagnosing {1000 * self.blind_s:.0f} ms of the last {self.window_s:g} s "
+                f"(budget {1000 * self.budget_s:.0f} ms)"
+            )
+            if self.mode is Mode.NORMAL:
+                self._go(t, Mode.MONITOR_DEGRADED, why)
+            elif self.mode in REDUNDANT:
+                self._go(t, Mode.SAFE_STOP, f"{why} while in {self.mode.name}")
+        elif (
+            self.mode is Mode.MONITOR_DEGRADED
+            and self._blind == 0
+            and self._recent[0][0] <= t - self.window_s + 2 * self.cycle_s
+        ):
+            self._go(t, Mode.NORMAL, f"monitor diagnosing throughout the last {self.window_s:g} s")
+
     def tick(self, t: float) -> None:
-        """Time-driven checks: silence and persistent invalid inputs."""
+        """Time-driven checks: start-up window, silence, persistent invalid inputs."""
         if self.mode is Mode.SAFE_STOP:
             return
-        if self.last_ok_s is None:
+        if not self.armed:
             if t - self.start_s > self.grace_s:
-                self._go(t, Mode.SAFE_STOP, f"no valid DIAG_FaultStatus within {self.grace_s:g} s of start")
-        elif t - self.last_ok_s > self.silence_s:
+                what = "no valid DIAG_FaultStatus" if self.last_ok_s is None else "the monitor not ACTIVE"
+                self._go(t, Mode.SAFE_STOP, f"{what} within {self.grace_s:g} s of start")
+            return
+        if t - self.last_ok_s > self.silence_s:
             self._go(
                 t,
                 Mode.SAFE_STOP,
@@ -130,64 +205,107 @@ class SupervisorLogic:
             )
 
 
+class _Episodes:
+    """Logs a failing bus operation once when it starts failing and once when it recovers."""
+
+    def __init__(self, what: str) -> None:
+        self.what, self.failures, self.since = what, 0, 0.0
+
+    def failed(self, exc: Exception, now: float) -> None:
+        if not self.failures:
+            self.since = now
+            log.warning("%s failed: %s (logged again when it recovers)", self.what, exc)
+        self.failures += 1
+
+    def ok(self, now: float) -> None:
+        if self.failures:
+            log.warning(
+                "%s recovered after %d failures in %.2f s", self.what, self.failures, now - self.since
+            )
+            self.failures = 0
+
+
 class Supervisor:
     """The supervisor on a bus: checks DIAG_FaultStatus, sends SUP_State every cycle."""
 
     def __init__(
-        self, layout: Layout, start_s: float | None = None, grace_s: float = STARTUP_GRACE_S
+        self, layout: Layout, start_s: float | None = None, grace_s: float = STARTUP_WINDOW_S
     ) -> None:
         self.layout = layout
-        self.rx = Receiver(layout, ("DIAG_FaultStatus",))
+        self.rx = Receiver(layout, ("DIAG_FaultStatus", "ESC_Speed"))
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
             silence_s=layout.timeout_s("DIAG_FaultStatus"),
-            start_s=time.time() if start_s is None else start_s,
+            start_s=time.monotonic() if start_s is None else start_s,
+            cycle_s=layout.cycle_s("DIAG_FaultStatus"),
             grace_s=grace_s,
         )
         self.sent = 0
+        self.reset_requested = threading.Event()  # set from a signal handler; taken by `run`
 
-    def on_message(self, msg: can.Message) -> None:
+    def receive_ids(self) -> tuple[int, ...]:
+        """The frames the supervisor reads (for the bus's kernel filter)."""
+        return tuple(self.layout.frame_id(n) for n in self.rx.names)
+
+    def on_message(self, msg: can.Message, now: float | None = None) -> None:
+        """A frame, at `now` on the supervisor's clock (default: the frame's timestamp)."""
+        t = msg.timestamp if now is None else now
         got = self.rx.check_message(msg)
         if got.name == "DIAG_FaultStatus" and got.status is E2EStatus.OK and got.signals is not None:
-            self.logic.on_status(
-                msg.timestamp, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"])
-            )
+            speed = self.rx.fresh("ESC_Speed", msg.timestamp)
+            moving = speed is not E2EStatus.OK or self.rx.value("ESC_Speed", "VehicleSpeed") >= MOVING_M_S
+            self.logic.on_status(t, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"]), moving)
         else:
-            self.logic.tick(msg.timestamp)  # any frame moves time on: silence counts from here too
+            self.logic.tick(t)  # any frame moves time on: silence counts from here too
 
     def state_frame(self) -> can.Message:
         arb, data = self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
         return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
 
+    def _receive(self, bus: can.BusABC, timeout: float, rx: _Episodes) -> can.Message | None:
+        try:
+            msg = bus.recv(timeout=timeout)
+        except (can.CanError, OSError) as exc:  # e.g. the interface went down: silence, not death
+            rx.failed(exc, time.monotonic())
+            time.sleep(min(timeout, 0.01))
+            return None
+        rx.ok(time.monotonic())
+        return msg
+
     def run(self, bus: can.BusABC, stop: threading.Event) -> None:
         """Receive until `stop`; SUP_State on monotonic deadlines of the DBC cycle."""
         cycle = self.layout.cycle_s("SUP_State")
+        rx, tx = _Episodes("receive"), _Episodes("SUP_State send")
         start = time.monotonic()
         n = 0
         while not stop.is_set():
+            if self.reset_requested.is_set():
+                self.reset_requested.clear()
+                self.logic.reset(time.monotonic())
             deadline = start + n * cycle
             timeout = deadline - time.monotonic()
             if timeout > 0:
-                msg = bus.recv(timeout=min(timeout, cycle))
+                msg = self._receive(bus, min(timeout, cycle), rx)
                 if msg is not None:
-                    self.on_message(msg)
+                    self.on_message(msg, time.monotonic())
                     continue
                 if time.monotonic() < deadline:
                     continue
-            # Judge silence only on what is on the bus: take every queued frame first. A
-            # supervisor behind on its queue otherwise compares the wall clock with an old
-            # frame and reads its own lag as a silent monitor.
+            # Judge silence only on what is on the bus: take every queued frame first, so
+            # that a supervisor behind on its queue does not read its own lag as silence.
             for _ in range(1000):  # bounded: a flood must not hold SUP_State back
-                msg = bus.recv(timeout=0.0)
+                msg = self._receive(bus, 0.0, rx)
                 if msg is None:
                     break
-                self.on_message(msg)
-            self.logic.tick(time.time())
+                self.on_message(msg, time.monotonic())
+            now = time.monotonic()
+            self.logic.tick(now)
             try:
                 bus.send(self.state_frame())
                 self.sent += 1
-            except can.CanError as exc:
-                log.warning("SUP_State not sent: %s", exc)
+                tx.ok(now)
+            except (can.CanError, OSError) as exc:
+                tx.failed(exc, now)
             n += 1
             if time.monotonic() - (start + n * cycle) > 10 * cycle:
                 n = int((time.monotonic() - start) / cycle) + 1  # overrun: skip, do not burst
