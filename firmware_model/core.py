@@ -106,7 +106,7 @@ from firmware_model.layout import (
 
 def _fresh() -> np.ndarray:
     s = np.zeros(N_S, dtype=np.float64)
-    s[S_STATUS] = Status.INIT
+    s[S_STATUS] = Status.INIT  # as reset_kernel sets it
     s[S_NEED_INIT] = 1.0
     return s
 
@@ -138,7 +138,15 @@ class State:
 
 def reset(state: State) -> None:
     """Clear the latched diagnosis and re-initialise observers and filters."""
-    state.s[:] = _fresh()
+    reset_kernel(state.s)
+
+
+@njit(cache=True, nogil=True)
+def reset_kernel(s: np.ndarray) -> None:
+    """`reset` for compiled callers: the state as `State()` makes it."""
+    s[:] = 0.0
+    s[S_STATUS] = Status.INIT.value
+    s[S_NEED_INIT] = 1.0
 
 
 @njit(cache=True, nogil=True)

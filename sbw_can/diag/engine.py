@@ -49,6 +49,7 @@ from sbw_can.diag.feed import (
     MAX_GAP_S,
     N_EF,
     N_EI,
+    NEW_SESSIONS,
     O_RHO1,
     O_RHO2,
     O_T,
@@ -110,7 +111,13 @@ class EngineStats:
 class MonitorEngine:
     """Deterministic frame-driven monitor around the core's step (`firmware_model`)."""
 
-    def __init__(self, cal: fm.Calibration, layout: Layout, capacity: int = 4096) -> None:
+    def __init__(
+        self, cal: fm.Calibration, layout: Layout, capacity: int = 4096, sessions: bool = False
+    ) -> None:
+        """`sessions` (replay): a jump of the frames' clock, back by more than any input's
+        timeout or ahead by more than MAX_GAP_S, starts a new session with the core reset,
+        so that each recording of a log of several is diagnosed; live (False), a stepped
+        clock re-anchors the grid but keeps a latched diagnosis."""
         self.cal = cal
         self.layout = lay = layout
         self.rx = Receiver(layout, INPUTS)
@@ -129,6 +136,7 @@ class MonitorEngine:
         ef[LAST_TS] = -math.inf
         ei = np.zeros(N_EI, dtype=np.int64)
         ei[PREV_STATUS] = -1
+        ei[NEW_SESSIONS] = sessions
         sel = np.array(
             [
                 lay.index("SBW_Actuator"),

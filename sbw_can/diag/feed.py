@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from firmware_model.core import step_kernel
+from firmware_model.core import reset_kernel, step_kernel
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import THR1, THR2
@@ -46,12 +46,15 @@ MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instea
 # (STALE): the wait holds back the status frames while an input is missing, and the
 # supervisor declares a monitor silent after 50 ms.
 LATE_CYCLES = 4.0
+BACK_CONFIRM = 3  # frames in a row far behind the clock that make it a jump back
 
 # Grid.ef: float64 engine state (the grid's origin is the actuator lattice's, t0_s[Q_ACT])
 LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
 # Grid.ei: int64 engine state; PHASE is where a frame stopped when the output filled:
 # 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes);
-# PEND_M is the message index of the frame in hand
+# PEND_M is the message index of the frame in hand; NEW_SESSIONS (configuration, replay):
+# a jump of the clock starts a new session, with the core reset (its diagnosis unlatched);
+# BACK_RUN counts the frames in a row that came far behind the clock
 (
     ANCHORED,
     K,
@@ -66,8 +69,10 @@ LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
     PHASE,
     REANCHOR,
     PEND_M,
+    NEW_SESSIONS,
+    BACK_RUN,
     N_EI,
-) = range(14)
+) = range(16)
 # Grid.sel: message indices and value columns the engine reads and writes
 (ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
     range(15)
@@ -248,26 +253,49 @@ def _run_steps(t, ready, core, codec, rx, lat, ring, grid, out, n, e):
 
 
 @kernel
-def _timebase(grid, lat, ring, out, e, ts):
+def _jump(core, grid, lat, ring, out, e, ts):
+    """A jump of the frames' clock to ts: an event, and the grid anchored at ts."""
+    ef, ei = grid.ef, grid.ei
+    if ei[NEW_SESSIONS]:
+        reset_kernel(core.s)
+    ei[JUMPS] += 1
+    out.ev_f[e, 0] = ts
+    out.ev_f[e, 1] = ef[LAST_TS]
+    out.ev_f[e, 2] = ts
+    out.ev_i[e, 0] = ei[STEPS]
+    out.ev_i[e, 1] = EV_TIMEBASE
+    _anchor(grid, lat, ring, ts)
+    return e + 1
+
+
+@kernel
+def _timebase(core, grid, lat, ring, out, e, ts):
     """Take a frame's time into the grid; returns (the time to use, events written)."""
     ef, ei = grid.ef, grid.ei
     ei[REANCHOR] = 0
+    if not ef[LAST_TS] - ts > ef[RESYNC]:
+        ei[BACK_RUN] = 0
     if ei[ANCHORED] == 0:
         ei[ANCHORED] = 1
         _anchor(grid, lat, ring, ts)
+    elif ef[LAST_TS] - ts > ef[RESYNC]:
+        # Back by more than any input's timeout: not a reordering but a new session (a log
+        # of sessions end to end) or a clock stepped back (NTP), once BACK_CONFIRM frames
+        # in a row say so (one stray frame does not move the grid); until then the frame
+        # goes into the current step.
+        ei[BACKWARDS] += 1
+        ei[BACK_RUN] += 1
+        if ei[BACK_RUN] >= BACK_CONFIRM:
+            ei[BACK_RUN] = 0
+            e = _jump(core, grid, lat, ring, out, e, ts)
+        else:
+            ts = ef[LAST_TS]
     elif ts < ef[LAST_TS]:
         # Out of order: take the frame into the current step, do not step backwards.
         ei[BACKWARDS] += 1
         ts = ef[LAST_TS]
     elif ts - _next_t(grid, lat) > ef[MAX_GAP]:
-        ei[JUMPS] += 1
-        out.ev_f[e, 0] = ts
-        out.ev_f[e, 1] = ef[LAST_TS]
-        out.ev_f[e, 2] = ts
-        out.ev_i[e, 0] = ei[STEPS]
-        out.ev_i[e, 1] = EV_TIMEBASE
-        e += 1
-        _anchor(grid, lat, ring, ts)
+        e = _jump(core, grid, lat, ring, out, e, ts)
     else:
         # Inputs silent past every timeout (all NO_NEW_DATA): step through the
         # silence, then anchor the lattices at this frame again, as at the start.
@@ -319,7 +347,7 @@ def feed(
                 ei[BAD_TS] += 1
                 j += 1
                 continue
-            ts, e = _timebase(grid, lat, ring, out, e, ts)
+            ts, e = _timebase(core, grid, lat, ring, out, e, ts)
             ef[PEND_TS] = ts
             ei[PHASE] = 1
         ts = ef[PEND_TS]

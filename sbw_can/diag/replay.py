@@ -122,7 +122,7 @@ def replay(
     Raises LogError when the log cannot be read at all."""
     path = Path(path)
     reader = open_log(path, channel)
-    engine = MonitorEngine(cal, layout)
+    engine = MonitorEngine(cal, layout, sessions=True)
     sink = _Sink(engine, output, keep)
     bar = _Progress(path, progress)
     fr = Frames.empty(BLOCK_FRAMES)
@@ -146,12 +146,33 @@ def replay(
     return engine, report, sink.trace()
 
 
+def sessions(engine: MonitorEngine) -> list[dict]:
+    """The log's sessions (split where the frames' clock jumped) that took steps, each with
+    its first step, steps, diagnosis and detection time."""
+    out: list[dict] = [{"start_time": None, "first_step": 0, "diagnosis": "NONE", "detection_time_s": None}]
+    for tr in engine.transitions:
+        if tr.what == "timebase":
+            out.append(
+                {"start_time": tr.t_s, "first_step": tr.step, "diagnosis": "NONE", "detection_time_s": None}
+            )
+        elif tr.what == "diagnosis":
+            out[-1]["diagnosis"] = tr.new
+            if tr.new != "NONE" and out[-1]["detection_time_s"] is None:
+                out[-1]["detection_time_s"] = tr.t_s
+    ends = [s["first_step"] for s in out[1:]] + [engine.stats.steps]
+    for s, end in zip(out, ends, strict=True):
+        s["steps"] = end - s["first_step"]
+    return [s for s in out if s["steps"] > 0]
+
+
 def summary(engine: MonitorEngine, report: ReplayReport) -> dict:
+    """The replay's results; `diagnosis` is the first session's that found a fault."""
     first = engine.first_diagnosis
+    parts = sessions(engine)
     return {
         "frames": report.frames,
         "steps": engine.stats.steps,
-        "diagnosis": engine.state.diagnosis.name,
+        "diagnosis": next((p["diagnosis"] for p in parts if p["diagnosis"] != "NONE"), "NONE"),
         "detection_time_s": None if first is None else first.t_s,
         "detection_step": None if first is None else first.step,
         "transitions": [
@@ -173,6 +194,7 @@ def summary(engine: MonitorEngine, report: ReplayReport) -> dict:
         "other_bus_frames": report.other_bus_frames,
         "time_backwards": engine.stats.time_backwards,
         "time_jumps": engine.stats.time_jumps,
+        "sessions": parts,
         "truncated": report.truncated,
         "channel": report.channel,
         "seconds": round(report.seconds, 4),
