@@ -62,19 +62,20 @@ def test_silent_monitor_is_safe_stop_after_50ms():
     assert lg.mode is Mode.SAFE_STOP and "silent" in lg.changes[-1].cause
 
 
-def test_not_diagnosing_beyond_the_budget_degrades_and_recovers():
+def test_not_diagnosing_beyond_the_budget_degrades_and_stays_degraded():
     """100 ms of INPUT_INVALID (or INIT) within 1 s is the coverage budget: beyond it,
-    NORMAL -> MONITOR_DEGRADED; a full second of diagnosing brings NORMAL back."""
+    NORMAL -> MONITOR_DEGRADED, held after the monitor recovers (a fault that began while
+    it was blind would stay unseen), until a reset."""
     lg = logic()
     t = feed(lg, 0.1, 0.5)
     t = feed(lg, t, t + 0.100, state=S.INPUT_INVALID)  # 20 frames of 5 ms: at the budget
     assert lg.mode is Mode.NORMAL
     t = feed(lg, t, t + 0.010, state=S.INIT)
     assert lg.mode is Mode.MONITOR_DEGRADED and "not diagnosing 105 ms" in lg.changes[-1].cause
-    t = feed(lg, t, t + 0.99)
-    assert lg.mode is Mode.MONITOR_DEGRADED  # the blind frames are still in the window
-    feed(lg, t, t + 0.05)
-    assert lg.mode is Mode.NORMAL and "throughout" in lg.changes[-1].cause
+    t = feed(lg, t, t + 3.0)
+    assert lg.mode is Mode.MONITOR_DEGRADED
+    lg.reset(t)
+    assert lg.mode is Mode.NORMAL
 
 
 def test_a_diagnosis_while_degraded_takes_its_mode_and_blindness_then_is_safe_stop():

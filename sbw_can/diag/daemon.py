@@ -21,8 +21,9 @@ from collections.abc import Callable
 
 import can
 
-from sbw_can.bus.frames import Frames, RawSocket, frame_io
+from sbw_can.bus.frames import FrameIO, Frames, RawSocket, frame_io
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
+from sbw_can.diag.episodes import Episodes
 
 log = logging.getLogger("sbw_can.diag.daemon")
 
@@ -89,6 +90,14 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
 BATCH = 256  # frames taken per engine call at most
 
 
+def _send(io: FrameIO, arbitration_id: int, data: bytes, tx: Episodes) -> None:
+    try:
+        io.send(arbitration_id, data)
+        tx.ok(time.monotonic())
+    except (OSError, can.CanError) as exc:
+        tx.failed(exc, time.monotonic())
+
+
 def run_monitor(
     bus: can.BusABC,
     engine: MonitorEngine,
@@ -107,14 +116,17 @@ def run_monitor(
     # interfaces stamp frames with clocks of their own: two steps of slack there.
     slack = 0.0 if isinstance(reader, RawSocket) else 2 * T
     fr = Frames.empty(BATCH)
+    rx, tx = Episodes(log, "receive"), Episodes(log, "DIAG_FaultStatus send")
     if notifier is not None:
         notifier.notify("READY=1")
+    next_idle = time.monotonic()
     while not stop.is_set():
         t_wait = time.time()
         try:
             n = reader.read(fr, T)
-        except (OSError, can.CanError) as exc:
-            log.warning("receive failed: %s", exc)  # e.g. the interface went down: keep trying
+            rx.ok(time.monotonic())
+        except (OSError, can.CanError) as exc:  # e.g. the interface went down: keep trying
+            rx.failed(exc, time.monotonic())
             stop.wait(T)
             n = 0
         # With no frame, the steps still run (inputs go stale, the status says so).
@@ -122,12 +134,14 @@ def run_monitor(
         for count in rows:
             out = engine.out
             for k in range(count):
-                try:
-                    reader.send(engine.diag_id, out.d[k].tobytes())
-                except (OSError, can.CanError) as exc:
-                    log.warning("DIAG_FaultStatus of step %d not sent: %s", int(out.i[k, 0]), exc)
+                _send(reader, engine.diag_id, out.d[k].tobytes(), tx)
                 if on_status is not None:
                     on_status(engine.row(k))
+        if engine.next_step_t is None and time.monotonic() >= next_idle:
+            # Up, but no input has come yet: say so every cycle (MonitorState INIT), so a
+            # supervisor knows the monitor is alive and not yet diagnosing.
+            _send(reader, engine.diag_id, engine.idle_frame(), tx)
+            next_idle = max(next_idle + T, time.monotonic() - T)
         if on_batch is not None:
             on_batch()
         if notifier is not None:

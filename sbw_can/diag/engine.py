@@ -60,6 +60,7 @@ from sbw_can.diag.feed import (
     SPD_V,
     STEPS,
     T_S,
+    TX_COUNTER,
     YAW_R,
     Codec,
     Core,
@@ -266,6 +267,20 @@ class MonitorEngine:
                 )
                 if self._first_diag is None and new != 0:
                     self._first_diag = self.row(step - steps_before)
+
+    def idle_frame(self) -> bytes:
+        """A DIAG_FaultStatus frame for a cycle without a step (no input yet): residuals 0,
+        the latched diagnosis, MonitorState INIT, on the engine's own alive counter."""
+        lay, ei = self.layout, self.grid.ei
+        m = lay.index("DIAG_FaultStatus")
+        values = np.zeros(max(lay.max_signals, 1))
+        values[lay.signal("DIAG_FaultStatus", "Diagnosis")] = int(self.state.diagnosis)
+        values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
+        data = np.zeros(8, dtype=np.uint8)
+        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])  # the M_* columns
+        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, int(ei[TX_COUNTER]), data)
+        ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
+        return data.tobytes()
 
     def row(self, n: int) -> StatusFrame:
         """Row n of the last call's outputs as a StatusFrame."""

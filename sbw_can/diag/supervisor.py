@@ -6,19 +6,21 @@ State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
     NORMAL --YAW_RATE_SENSOR---------> REDUNDANT_YAW_RATE_SENSOR
     NORMAL --MOTOR_OR_CURRENT_SENSOR-> BACKUP_MOTOR_CHANNEL
     NORMAL --not diagnosing > 100 ms of the last 1 s--------------> MONITOR_DEGRADED
-    MONITOR_DEGRADED --diagnosing throughout the last 1 s---------> NORMAL
     MONITOR_DEGRADED --a diagnosis--------------------------------> its redundancy mode
     a redundancy mode --a different diagnosis, or not diagnosing--> SAFE_STOP
     any mode --no good DIAG_FaultStatus for 10 cycle times (50 ms)---> SAFE_STOP
     any mode --MonitorState INPUT_INVALID without pause for 500 ms---> SAFE_STOP
     start --monitor not ACTIVE within the start-up window (10 s)----> SAFE_STOP
-    SAFE_STOP holds until the supervisor is reset (SIGUSR1, `reset`) or restarted.
+    SAFE_STOP and MONITOR_DEGRADED hold until the supervisor is reset (SIGUSR1, `reset`)
+    or restarted.
 
 Coverage: a step the monitor cannot diagnose (MonitorState INIT, INPUT_INVALID, or
 SUSPENDED while the vehicle moves) leaves the steering unwatched for that step. The
 budget is the fault-tolerant time interval of steering, 100 ms (ISO 26262's example):
 not diagnosing for longer than that within any 1 s window, the system can no longer
-count on a fault being caught in time, so it degrades. Before the monitor is first
+count on a fault being caught in time, so it degrades, and stays degraded: the residuals
+are high-pass filtered, so a sudden fault shows at its onset only, and one that began
+while the monitor was blind stays unseen after it recovers. Before the monitor is first
 ACTIVE (start-up: the monitor loading, the vehicle's ECUs starting, the 1 s warm-up)
 nothing is counted, for at most the start-up window. Time is the supervisor's
 monotonic clock, never the frames' wall-clock timestamps, which step with NTP.
@@ -38,6 +40,7 @@ import can
 import firmware_model as fm
 from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
 from sbw_can.bus.wire import Layout
+from sbw_can.diag.episodes import Episodes
 
 log = logging.getLogger(__name__)
 
@@ -173,12 +176,6 @@ class SupervisorLogic:
                 self._go(t, Mode.MONITOR_DEGRADED, why)
             elif self.mode in REDUNDANT:
                 self._go(t, Mode.SAFE_STOP, f"{why} while in {self.mode.name}")
-        elif (
-            self.mode is Mode.MONITOR_DEGRADED
-            and self._blind == 0
-            and self._recent[0][0] <= t - self.window_s + 2 * self.cycle_s
-        ):
-            self._go(t, Mode.NORMAL, f"monitor diagnosing throughout the last {self.window_s:g} s")
 
     def tick(self, t: float) -> None:
         """Time-driven checks: start-up window, silence, persistent invalid inputs."""
@@ -203,26 +200,6 @@ class SupervisorLogic:
                 f"monitor inputs invalid for {1000 * (t - self.invalid_since_s):.0f} ms "
                 f"(limit {1000 * self.invalid_limit_s:.0f} ms)",
             )
-
-
-class _Episodes:
-    """Logs a failing bus operation once when it starts failing and once when it recovers."""
-
-    def __init__(self, what: str) -> None:
-        self.what, self.failures, self.since = what, 0, 0.0
-
-    def failed(self, exc: Exception, now: float) -> None:
-        if not self.failures:
-            self.since = now
-            log.warning("%s failed: %s (logged again when it recovers)", self.what, exc)
-        self.failures += 1
-
-    def ok(self, now: float) -> None:
-        if self.failures:
-            log.warning(
-                "%s recovered after %d failures in %.2f s", self.what, self.failures, now - self.since
-            )
-            self.failures = 0
 
 
 class Supervisor:
@@ -262,7 +239,7 @@ class Supervisor:
         arb, data = self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
         return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
 
-    def _receive(self, bus: can.BusABC, timeout: float, rx: _Episodes) -> can.Message | None:
+    def _receive(self, bus: can.BusABC, timeout: float, rx: Episodes) -> can.Message | None:
         try:
             msg = bus.recv(timeout=timeout)
         except (can.CanError, OSError) as exc:  # e.g. the interface went down: silence, not death
@@ -275,7 +252,7 @@ class Supervisor:
     def run(self, bus: can.BusABC, stop: threading.Event) -> None:
         """Receive until `stop`; SUP_State on monotonic deadlines of the DBC cycle."""
         cycle = self.layout.cycle_s("SUP_State")
-        rx, tx = _Episodes("receive"), _Episodes("SUP_State send")
+        rx, tx = Episodes(log, "receive"), Episodes(log, "SUP_State send")
         start = time.monotonic()
         n = 0
         while not stop.is_set():

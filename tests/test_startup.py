@@ -1,0 +1,52 @@
+"""Start-up order (issue 11): the monitor announces itself before its inputs come."""
+
+import threading
+import time
+import uuid
+
+import can
+
+import firmware_model as fm
+from sbw_can.bus.codec import E2EStatus, Receiver
+from sbw_can.diag.daemon import run_monitor
+from sbw_can.diag.engine import MonitorEngine
+from sbw_can.sim.emulator import frames_from, send_live
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
+
+
+def test_monitor_sends_init_from_the_start_and_its_counter_runs_on(cal, layout, ids):
+    """No input for 0.3 s: a DIAG_FaultStatus every cycle with MonitorState INIT; then the
+    emulator starts and the engine's frames follow on the same alive counter (the
+    supervisor's receiver sees every frame OK, none out of sequence)."""
+    channel = f"startup-{uuid.uuid4().hex[:6]}"
+    mon, emu, rec = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
+    stop = threading.Event()
+    engine = MonitorEngine(cal, layout)
+    th = threading.Thread(target=run_monitor, args=(mon, engine, stop))
+    th.start()
+    rx = Receiver(layout, ("DIAG_FaultStatus",))
+    states = []
+
+    def take(until):
+        while time.monotonic() < until:
+            m = rec.recv(timeout=0.02)
+            if m is not None and m.arbitration_id == ids.diag:
+                got = rx.check_message(m)
+                states.append((got.status, got.signals and int(got.signals["MonitorState"])))
+
+    take(time.monotonic() + 0.3)
+    idle = len(states)
+    meas = measurements(Scenario(duration_s=1.5, seed=3), cal.T_s_s)
+    sender = threading.Thread(target=send_live, args=(emu, frames_from(meas, layout, cal.T_s_s)))
+    sender.start()
+    take(time.monotonic() + 1.7)
+    sender.join()
+    stop.set()
+    th.join()
+    for b in (mon, emu, rec):
+        b.shutdown()
+    assert 0.3 / cal.T_s_s * 0.5 <= idle <= 0.3 / cal.T_s_s + 2  # one a cycle, a loaded machine may lag
+    assert all(s == (E2EStatus.OK, fm.Status.INIT) for s in states[:idle])
+    assert all(s[0] is E2EStatus.OK for s in states), {s[0] for s in states}
+    assert any(s[1] == fm.Status.ACTIVE for s in states[idle:])  # the engine took over after its warm-up
