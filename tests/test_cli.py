@@ -141,3 +141,31 @@ def test_replay_parser_imports_nothing_heavy():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == []
+
+
+def _help_text(*args):
+    out = sbw(*args, "--help")
+    assert out.returncode == 0, out.stderr
+    return " ".join(out.stdout.split())
+
+
+def test_replay_help_states_the_exit_codes_and_stdin():
+    text = _help_text("replay")
+    for code in ("0 the log was read through", "2 the log cannot be read", "3 the log was read but", "141"):
+        assert code in text
+    assert "- for standard input" in text
+
+
+def test_thresholds_help_says_where_it_writes_and_the_minimum():
+    text = _help_text("thresholds")
+    assert "SBW_CAN_SETTINGS" in text and "$XDG_CONFIG_HOME/sbw-can/calibration.toml" in text
+    assert "20 seeds x 60 s" in text and "never written" in text
+
+
+def test_the_write_minimum_is_the_shipped_campaign():
+    from sbw_can.cli import thresholds as cli_thresholds
+    from sbw_can.sim import thresholds
+    from sbw_can.sim.campaign import CAL_SEEDS
+
+    assert cli_thresholds.MIN_SEEDS == thresholds.MIN_WRITE_SEEDS == len(CAL_SEEDS)
+    assert cli_thresholds.MIN_DURATION_S == thresholds.MIN_WRITE_DURATION_S == 60.0

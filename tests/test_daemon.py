@@ -1,6 +1,7 @@
 """The monitor as a daemon: signals, systemd notification, bus options."""
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -66,6 +67,70 @@ def test_signal_stops_monitor_within_1s_exit_0(notify, start_monitor, sig):
     assert rc == 0, proc.stderr.read()
 
 
+@pytest.mark.parametrize("command", ["monitor", "supervise"])
+def test_sigterm_during_startup_exits_0_with_a_log_line(tmp_path, command):
+    """The handlers are the first thing the command installs: a SIGTERM while the engine
+    and the bus are still loading ends the start-up there (exit 0, a log line), not by the
+    default action (exit 143, nothing logged)."""
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        [*SBW, command, "-i", "virtual", "-c", "startup-test"],
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
+    first = proc.stderr.readline()  # logged right after the handlers are in
+    proc.send_signal(signal.SIGTERM)
+    sent = time.monotonic()
+    rc = proc.wait(timeout=10)
+    rest = proc.stderr.read()
+    assert "starting" in first and sent - t0 < 2.0, first
+    assert rc == 0, first + rest
+    assert "SIGTERM: stopped during start-up" in rest and "monitoring" not in rest, rest
+    assert time.monotonic() - sent < 1.0
+
+
+def test_a_signal_a_library_swallows_during_startup_is_sent_again(tmp_path):
+    """A raise inside a ctypes callback (numba's compiler has them) is printed and
+    dropped by Python: the start-up would go on. The signal comes again and ends it."""
+    code = (
+        "import ctypes, os, signal, sys, time\n"
+        "from sbw_can.cli.monitor import DaemonSignals, StartupStopped\n"
+        "signals = DaemonSignals()\n"
+        "def callback():\n"
+        "    os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    time.sleep(0.05)\n"
+        "swallowing = ctypes.CFUNCTYPE(None)(callback)\n"
+        "t0 = time.monotonic()\n"
+        "try:\n"
+        "    swallowing()\n"
+        "    print('went on', flush=True)\n"
+        "    time.sleep(10)\n"
+        "except StartupStopped as exc:\n"
+        "    signals.started()\n"
+        "    print(f'stopped by {exc} after {time.monotonic() - t0:.2f} s', flush=True)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=tmp_path
+    )
+    assert out.returncode == 0, out.stderr
+    assert "Exception ignored" in out.stderr and "StartupStopped" in out.stderr  # the first raise
+    lines = out.stdout.splitlines()
+    assert lines[0] == "went on" and lines[1].startswith("stopped by SIGTERM after"), out.stdout
+    assert float(lines[1].split()[-2]) < 2.0
+
+
+def test_monitor_freezes_its_heap_after_startup(notify, start_monitor):
+    """gc.freeze() once the engine and the bus are up: the start-up's ~110 k objects are
+    out of every later collection (a full one over them took 16-25 ms)."""
+    proc = start_monitor("-i", "virtual", "-c", "freeze-test", env={"NOTIFY_SOCKET": notify.getsockname()})
+    assert notify.recv(64) == b"READY=1"
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=5) == 0
+    found = re.search(r"monitoring .*\(start-up [\d.]+ s; (\d+) objects frozen\)", proc.stderr.read())
+    assert found and int(found.group(1)) > 50_000
+
+
 def test_no_interface_is_a_clear_error(tmp_path):
     env = {k: v for k, v in os.environ.items() if not k.startswith("CAN_")}
     env["HOME"] = str(tmp_path)  # no python-can config file either
@@ -78,6 +143,21 @@ def test_no_interface_is_a_clear_error(tmp_path):
         timeout=60,
     )
     assert out.returncode == 2 and "no CAN interface" in out.stderr
+
+
+def test_a_bus_that_cannot_open_is_a_clear_error(tmp_path):
+    """No SocketCAN in the kernel (EAFNOSUPPORT), or no such interface (ENODEV): exit 2
+    with the bus named and the reason, not the parsed options."""
+    out = subprocess.run(
+        [*SBW, "monitor", "-i", "socketcan", "-c", "nosuch0"],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=60,
+    )
+    assert out.returncode == 2
+    assert "{'command'" not in out.stderr and "Namespace" not in out.stderr, out.stderr
+    assert "socketcan" in out.stderr and "nosuch0" in out.stderr
 
 
 def test_notifier_is_silent_without_systemd():

@@ -50,3 +50,48 @@ def test_monitor_sends_init_from_the_start_and_its_counter_runs_on(cal, layout, 
     assert all(s == (E2EStatus.OK, fm.Status.INIT) for s in states[:idle])
     assert all(s[0] is E2EStatus.OK for s in states), {s[0] for s in states}
     assert any(s[1] == fm.Status.ACTIVE for s in states[idle:])  # the engine took over after its warm-up
+
+
+def test_supervisor_latch_is_reset_by_sigusr1(tmp_path):
+    """`sbw-can supervise` alone: SAFE_STOP when no monitor shows up within its start-up
+    window; SIGUSR1 resets it to NORMAL with a new window; SIGTERM ends it with exit 0."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    err = tmp_path / "sup.err"
+    channel = f"sup-reset-{uuid.uuid4().hex[:6]}"
+    args = [
+        sys.executable,
+        "-m",
+        "sbw_can",
+        "supervise",
+        "-i",
+        "virtual",
+        "-c",
+        channel,
+        "--startup-grace",
+        "0.5",
+    ]
+    with open(err, "w") as f:
+        proc = subprocess.Popen(args, stderr=f, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+    def wait_for(text, timeout=60.0, times=1):
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if err.read_text().count(text) >= times:
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"{text!r} not in {err.read_text()}")
+
+    try:
+        wait_for("no valid DIAG_FaultStatus within 0.5 s of start")
+        proc.send_signal(signal.SIGUSR1)
+        wait_for("SAFE_STOP -> NORMAL: reset from SAFE_STOP")
+        wait_for("no valid DIAG_FaultStatus within 0.5 s of start", timeout=5.0, times=2)  # a new window
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        rc = proc.wait(timeout=30)
+    assert rc == 0
+    assert err.read_text().count("reset from SAFE_STOP") == 1

@@ -16,13 +16,14 @@ import itertools
 import json
 import math
 import os
+import signal
 import subprocess
 import time
 
 import pytest
 
 from sbw_can.bus.codec import Transmitter
-from tests.vcan_scenarios import CANPLAYER, FLOOD, SESSION, emulate_args
+from tests.vcan_scenarios import CANPLAYER, FLOOD, IFDOWN, SESSION, emulate_args
 from tests.vcan_support import (
     BUS,
     IFACE,
@@ -230,3 +231,40 @@ def test_bad_frames_and_flood_are_flagged_never_fatal(contract, layout, ids):
     expected = (t_flood_end - t_flood) / 0.005
     print(f"status frames during the flood: {len(during)} of {expected:.0f} steps")
     assert len(during) >= 0.95 * expected  # kept emitting on time
+
+
+def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(contract):
+    """`ip link set vcan0 down; sleep 2; up` with the monitor, the supervisor and the
+    emulator running: before, the supervisor died of an uncaught `Network is down` in
+    NORMAL. Now both daemons live through it; the supervisor reads the silence as its rule
+    says (SAFE_STOP after 50 ms, held), logs the failing receive once and its recovery, and
+    SIGUSR1 resets it to NORMAL once the monitor diagnoses again."""
+    d = workdir()
+    mon, notify = start_monitor(d)
+    sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
+    notify.wait(b"READY=1", timeout=300)
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(IFDOWN)], d / "emulator.err")
+    mon_log = Tail(d / "monitor.err")
+    mon_log.wait_for("-> ACTIVE", timeout=400)
+    time.sleep(1.0)
+    subprocess.run(["ip", "link", "set", IFACE, "down"], check=True)
+    time.sleep(2.0)
+    subprocess.run(["ip", "link", "set", IFACE, "up"], check=True)
+    Tail(d / "supervisor.err").wait_for("receive recovered", timeout=120)
+    assert sup.poll() is None and mon.poll() is None and emu.poll() is None
+    mon_log.wait_for("-> ACTIVE", timeout=120)  # re-initialised after the silence
+    sup.send_signal(signal.SIGUSR1)
+    Tail(d / "supervisor.err").wait_for("reset from SAFE_STOP", timeout=60)
+    rec = d / "after.log"
+    dump = record(rec)
+    time.sleep(3.0)
+    end_record(dump)
+    mon_rc, _ = stop(mon)
+    sup_rc, _ = stop(sup)
+    emu.kill()
+    keep(d)
+    err = (d / "supervisor.err").read_text()
+    assert mon_rc == 0 and sup_rc == 0, err
+    assert err.count("receive failed") == 1 and "SAFE_STOP: monitor silent" in err
+    modes = [str(sig["Mode"]) for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
+    assert len(modes) > 100 and set(modes) == {"NORMAL"}, sorted(set(modes))

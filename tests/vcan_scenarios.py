@@ -4,6 +4,7 @@ the host before booting the VM (so the emulator starts from cached measurements)
 SESSION = {"fault": "yaw-rate-bias", "onset": 8.0, "duration": 36.0, "seed": 11, "stop_monitor_at_s": 33.0}
 CANPLAYER = {"fault": "yaw-rate-bias", "onset": 3.0, "duration": 5.0, "seed": 12}
 FLOOD = {"fault": "none", "onset": 5.0, "duration": 14.0, "seed": 13, "flood_frames": 3000}
+IFDOWN = {"fault": "none", "onset": 5.0, "duration": 40.0, "seed": 14}
 
 
 def emulate_args(sc: dict) -> list[str]:
@@ -40,7 +41,7 @@ def warm() -> None:
     layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = None
-    for sc in (SESSION, CANPLAYER, FLOOD):
+    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN):
         args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
         meas = measurements(scenario_of(args), T_s, cache=True)
     fm.step(cal, fm.State(), 0.0, 0.0, 0.0, 10.0, 0.0)

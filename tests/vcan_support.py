@@ -71,6 +71,7 @@ class Tail:
                 chunk = ""
             self.buf = (self.buf + chunk)[-200:]
             if text in self.buf:
+                self.buf = self.buf[self.buf.index(text) + len(text) :]  # the next wait looks further on
                 return
             time.sleep(0.2)
         raise TimeoutError(f"{text!r} not in {self.path}")

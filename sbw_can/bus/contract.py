@@ -92,6 +92,16 @@ def load_contract(path: Path | str | None = None) -> Contract:
     except (OSError, cantools.database.UnsupportedDatabaseFormatError, ValueError) as exc:
         raise ValueError(f"cannot load DBC {p}: {exc}") from exc
     problems = []
+    by_frame: dict[tuple[int, bool], list[str]] = {}
+    for m in db.messages:
+        by_frame.setdefault((m.frame_id, bool(m.is_extended_frame)), []).append(m.name)
+    for (frame_id, extended), names in sorted(by_frame.items()):
+        if len(names) > 1:
+            ident = f"0x{frame_id:08X}" if extended else f"0x{frame_id:03X}"
+            problems.append(f"frame ID {ident} is defined {len(names)} times ({', '.join(names)})")
+    seen_names = [m.name for m in db.messages]
+    for name in sorted({n for n in seen_names if seen_names.count(n) > 1}):
+        problems.append(f"message {name} is defined {seen_names.count(name)} times")
     for name, signals in REQUIRED.items():
         try:
             msg = db.get_message_by_name(name)

@@ -6,13 +6,17 @@ it fills a block with the next frames of one bus of the log and returns their co
 at the end. Bad input never stops a reader: malformed lines are counted with examples,
 frames of other buses are counted, and a log whose data ends early (a cut gzip) ends the
 reading where its data ends, flagged `truncated`. A file that cannot be read at all
-raises `LogError`.
+raises `LogError`. The path `-` is standard input, a candump -l log (gzip or not).
 """
 
 from __future__ import annotations
 
 import gzip
+import io
+import os
+import sys
 import zlib
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -23,6 +27,7 @@ from sbw_can.bus import candump
 from sbw_can.bus.frames import Frames
 
 CANDUMP_SUFFIXES = (".log", ".candump", ".txt")
+STDIN = "-"
 BLOCK_BYTES = 1 << 20
 BLOCK_FRAMES = 1 << 15
 # Bytes of a candump line but its channel name and data: "(" 20 digits "." 6 digits ") "
@@ -59,14 +64,43 @@ def is_candump(path: Path) -> bool:
     return name.endswith(CANDUMP_SUFFIXES) or "." not in name
 
 
+class _Prefixed(io.RawIOBase):
+    """Bytes already read from a stream, then the rest of it."""
+
+    def __init__(self, head: bytes, rest: BinaryIO) -> None:
+        self._head, self._rest = head, rest
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: bytearray | memoryview) -> int:  # type: ignore[override]
+        if self._head:
+            n = min(len(b), len(self._head))
+            b[:n], self._head = self._head[:n], self._head[n:]
+            return n
+        return self._rest.readinto1(b)  # type: ignore[attr-defined]
+
+    def close(self) -> None:
+        self._rest.close()
+        super().close()
+
+
 def open_bytes(path: Path) -> tuple[BinaryIO, BinaryIO]:
     """(the log's bytes, the file under them): decompressed when it is a gzip, told by its
-    magic, not its name. The file is opened once, so a pipe works as well as a file."""
+    magic, not its name. The file is opened once, so a pipe works as well as a file; `-`
+    is standard input."""
     try:
-        raw = open(path, "rb")
+        if str(path) == STDIN:
+            raw = open(sys.stdin.fileno(), "rb", closefd=False)
+        else:
+            raw = open(path, "rb")
     except OSError as exc:
         raise LogError(f"cannot open {path}: {exc.strerror or exc}") from exc
-    if raw.peek(2)[:2] == b"\x1f\x8b":
+    head = raw.peek(2)[:2]
+    if len(head) == 1:  # a pipe that has given one byte so far: wait for the second
+        head = raw.read(1) + raw.read(1)
+        raw = io.BufferedReader(_Prefixed(head, raw))  # type: ignore[arg-type]
+    if head == b"\x1f\x8b":
         return gzip.GzipFile(fileobj=raw, mode="rb"), raw  # type: ignore[return-value]
     return raw, raw
 
@@ -195,11 +229,55 @@ class PythonCanLogReader:
 
 
 def open_log(path: Path, channel: str | None = None) -> CandumpReader | PythonCanLogReader:
-    """A reader of the log at `path` by its name: candump -l, else python-can's formats."""
+    """A reader of the log at `path` by its name: candump -l, else python-can's formats;
+    `-`: standard input, candump -l."""
     path = Path(path)
+    if str(path) == STDIN:
+        return CandumpReader(path, channel)
     if not path.exists():
         raise LogError(f"cannot open {path}: no such file")
     return CandumpReader(path, channel) if is_candump(path) else PythonCanLogReader(path, channel)
+
+
+def survey(path: Path, max_frames: int = 1 << 17) -> tuple[Counter[tuple[str | None, int]], int]:
+    """What the first `max_frames` frames of a log are: frames per (channel, identifier),
+    and the frames looked at. A second pass, in Python, for the message about a log that
+    drove no monitor step; nothing for standard input or a pipe (read once already)."""
+    counts: Counter[tuple[str | None, int]] = Counter()
+    n = 0
+    if str(path) == STDIN or not os.path.isfile(path):
+        return counts, n
+    try:
+        if is_candump(Path(path)):
+            text, raw = open_bytes(Path(path))
+            with raw, text:
+                for line in text:
+                    f = line.split()
+                    if len(f) < 3 or not f[0].startswith(b"(") or b"#" not in f[2]:
+                        continue
+                    try:
+                        ident = int(f[2].split(b"#", 1)[0], 16)
+                    except ValueError:
+                        continue
+                    counts[f[1].decode(errors="replace"), ident] += 1
+                    n += 1
+                    if n >= max_frames:
+                        break
+        else:
+            import can
+
+            reader = can.LogReader(str(path))
+            try:
+                for msg in reader:
+                    counts[None if msg.channel is None else str(msg.channel), msg.arbitration_id] += 1
+                    n += 1
+                    if n >= max_frames:
+                        break
+            finally:
+                reader.stop()
+    except (OSError, EOFError, ValueError, NotImplementedError, zlib.error, LogError):
+        pass  # what was counted before the log ended stands
+    return counts, n
 
 
 def candump_line(t_s: float, channel: str, arbitration_id: int, data: bytes) -> str:

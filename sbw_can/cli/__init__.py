@@ -13,16 +13,28 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from types import TracebackType
 from typing import NoReturn, TypeVar
 
 from sbw_can import __version__
-from sbw_can.sim.scenario import FAULTS, MANEUVERS
+from sbw_can.sim.scenario import FAULTS, MANEUVERS, Scenario
 
 # The commands in the order `sbw-can --help` lists them; each is the module of its name.
-COMMANDS = ("demo", "simulate", "emulate", "replay", "monitor", "supervise", "design", "thresholds")
+COMMANDS = (
+    "demo",
+    "simulate",
+    "emulate",
+    "replay",
+    "monitor",
+    "supervise",
+    "design",
+    "thresholds",
+    "systemd_unit",
+)
 
 Number = TypeVar("Number", int, float)
 
@@ -70,10 +82,8 @@ def add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> N
     p.add_argument("--mismatch", type=float, default=0.10, help="truth-plant parameter spread (default 0.10)")
 
 
-def scenario_of(args: argparse.Namespace):
+def scenario_of(args: argparse.Namespace) -> Scenario:
     """The Scenario of the options `add_scenario` added."""
-    from sbw_can.sim.scenario import Scenario
-
     return Scenario(
         fault=args.fault,
         magnitude=args.magnitude,
@@ -88,8 +98,149 @@ def scenario_of(args: argparse.Namespace):
 
 def add_variant(p: argparse.ArgumentParser) -> None:
     p.add_argument(
-        "--variant", default=None, help="calibration variant of calibration.toml (shipped, paper, ...)"
+        "--variant",
+        default=None,
+        help="calibration variant of calibration.toml (shipped, paper, ...; $SBW_CAN_SETTINGS: another file)",
     )
+
+
+def check_variant(variant: str | None) -> None:
+    """ValueError unless `variant` (None: the default) is one the calibration file defines."""
+    from sbw_can.sim.calibration import settings_path
+    from sbw_can.sim.params import load_settings
+
+    settings = load_settings(settings_path())
+    known = sorted(set(settings.get("variant", {})) & set(settings.get("thresholds", {})))
+    if variant is not None and variant not in known:
+        where = settings_path() or "the bundled calibration.toml"
+        raise ValueError(f"unknown --variant {variant!r}; {where} defines {', '.join(known)}")
+
+
+# Bytes held per 5 ms sample of a run that is simulated whole before it is used (peak
+# resident size over the run length, measured, rounded up): the truth plant's
+# measurements and the core's trace (simulate, emulate --output), and the frames
+# encoded up front for sending (emulate on a bus, demo).
+BYTES_PER_SAMPLE = {"offline": 320, "live": 640}
+MEMORY_BUDGET_BYTES = 4 << 30
+
+
+def check_run(sc: Scenario, live: bool, core: bool, workers: int = 1) -> None:
+    """ValueError (exit 2) for a run that could only end in a silent NONE or a crash: a
+    speed outside the calibrated range (the core is SUSPENDED throughout), a fault outside
+    the run or within the core's warm-up, and (`core`: the core runs over it) a run no
+    longer than the warm-up; or a run too long to hold in memory."""
+    from sbw_can.sim.calibration import settings_path
+    from sbw_can.sim.params import load_settings, load_vehicle
+
+    veh, core_settings = load_vehicle(), load_settings(settings_path())["core"]
+    T_s, warmup = float(core_settings["T_s_s"]), float(core_settings["warmup_s"])
+    lo, hi = veh.v_min_m_s, veh.v_max_m_s
+    if not lo <= sc.speed_m_s <= hi:
+        raise ValueError(
+            f"--speed {sc.speed_m_s:g} m/s is outside the calibrated {lo:g}-{hi:g} m/s: the core is "
+            "SUSPENDED there throughout and diagnoses nothing"
+        )
+    if core and sc.duration_s <= warmup:
+        raise ValueError(
+            f"--duration {sc.duration_s:g} s: the core diagnoses nothing in its first {warmup:g} s "
+            f"(warm-up); give more than {warmup:g} s"
+        )
+    if sc.fault != "none":
+        if sc.magnitude == 0:
+            raise ValueError("--magnitude 0 is no fault: use --fault none")
+        if not warmup <= sc.onset_s < sc.duration_s:
+            raise ValueError(
+                f"--onset {sc.onset_s:g} s: a fault is diagnosed only when it starts after the core's "
+                f"{warmup:g} s warm-up (before, the observers start on the faulty sensor) and within "
+                f"the run; give {warmup:g} <= onset < duration ({sc.duration_s:g} s)"
+            )
+    per = BYTES_PER_SAMPLE["live" if live else "offline"] * workers
+    need = (sc.duration_s / T_s + 1) * per
+    if need > MEMORY_BUDGET_BYTES:
+        limit_s = (MEMORY_BUDGET_BYTES / per - 1) * T_s
+        raise ValueError(
+            f"--duration {sc.duration_s:g} s: the run is held in memory whole, {per} bytes per "
+            f"{T_s * 1e3:g} ms sample, {need / 2**30:.1f} GiB; the limit is {MEMORY_BUDGET_BYTES >> 30} GiB, "
+            f"{limit_s:.0f} s ({limit_s / 3600:.1f} h): split a longer run (e.g. one per --seed)"
+        )
+
+
+class Outputs:
+    """The files a command writes: each checked before anything is opened (not a
+    directory, in a directory that exists, not one of the inputs, not another output),
+    written under a temporary name beside it and renamed into place when the command
+    succeeds, so that a failure leaves no output, whole or half written. A device or
+    FIFO (/dev/null, /dev/stdout) is written directly.
+
+        with Outputs(inputs=(log,)) as outs:
+            tmp = outs.add(args.output, "--output")   # None when the option is not given
+            ...write tmp...
+    """
+
+    def __init__(self, inputs: Sequence[Path | None] = ()) -> None:
+        self._inputs = [Path(p) for p in inputs if p is not None and os.path.isfile(p)]
+        self._finals: list[Path] = []
+        self._staged: list[tuple[Path, Path]] = []  # (temporary, final)
+        self._named: dict[Path, Path] = {}  # name written to -> the output as the user named it
+
+    def add(self, path: Path | None, option: str, plot: bool = False) -> Path | None:
+        """The name to write the output `path` to (None: no such output); ValueError if it
+        cannot be written. `plot`: a name without a suffix gets .png, as matplotlib does."""
+        if path is None:
+            return None
+        path = Path(path)
+        if path.is_dir():
+            raise ValueError(f"cannot write {option} {path}: it is a directory")
+        if plot and not path.suffix:
+            path = path.with_name(path.name + ".png")
+        for other in (*self._inputs, *self._finals):
+            if _same_file(other, path):
+                what = "an output already" if other in self._finals else "the input"
+                raise ValueError(
+                    f"{option} {path} is {what} ({other}): it would be overwritten; write elsewhere"
+                )
+        self._finals.append(path)
+        real = Path(os.path.realpath(path))
+        if path.exists() and not path.is_file():
+            self._named[path] = path
+            return path
+        if not real.parent.is_dir():
+            raise ValueError(f"cannot write {option} {path}: no such directory {real.parent}")
+        tmp = real.with_name(f".{real.stem}.{os.getpid()}.part{real.suffix}")
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+        except OSError as exc:
+            raise ValueError(f"cannot write {option} {path}: {exc.strerror or exc}") from exc
+        self._staged.append((tmp, real))
+        self._named[tmp] = path
+        return tmp
+
+    def final(self, written: Path) -> Path:
+        """The output, as the user named it, that a name `add` returned becomes."""
+        return self._named[written]
+
+    def __enter__(self) -> Outputs:
+        return self
+
+    def __exit__(
+        self, kind: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        try:
+            for tmp, final in self._staged if kind is None else ():
+                os.replace(tmp, final)
+        except OSError as exc:
+            raise ValueError(f"cannot write {final}: {exc.strerror or exc}") from exc
+        finally:
+            for tmp, _ in self._staged:
+                tmp.unlink(missing_ok=True)
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Whether a and b name one file (through symbolic and hard links)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def add_bus(p: argparse.ArgumentParser) -> None:
@@ -128,7 +279,10 @@ def open_bus(args: argparse.Namespace, receive: tuple[int, ...] | None = None):
     try:
         return can.cli.create_bus_from_namespace(args, **extra)
     except argparse.ArgumentError as exc:
-        raise ValueError(f"{exc} ({exc.__cause__})") from exc
+        # python-can's message carries the whole parsed namespace: name the bus and the cause
+        bus = f"-i {getattr(args, 'interface', None)} -c {getattr(args, 'channel', None)}"
+        cause = exc.__cause__ or exc
+        raise ValueError(f"cannot open the CAN bus {bus}: {cause}") from exc
 
 
 def stop_on_signals():
@@ -187,7 +341,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     command = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(command if command in COMMANDS else None).parse_args(argv)
     try:
-        return args.func(args)
+        rc = args.func(args)
+        sys.stdout.flush()  # here, so that a closed pipe is met inside the try
+        return rc
     except ValueError as exc:
         print(f"sbw-can {args.command}: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # The reader of standard output went away (`sbw-can replay x.log | head`): end
+        # quietly, as a tool killed by SIGPIPE would (Python's documented idiom: the
+        # flush at exit must not meet the closed pipe again).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sbw_can.cli import add_scenario, add_variant, scenario_of
+from sbw_can.cli import add_scenario, add_variant, check_run, check_variant, scenario_of
 
 SHOWN = (
     "final_mode",
@@ -34,9 +34,10 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.demo import run_demo
     from sbw_can.sim.calibration import default_calibration
 
-    result = run_demo(
-        scenario_of(args), default_calibration(args.variant), load_layout(args.dbc), echo=not args.json
-    )
+    sc = scenario_of(args)
+    check_run(sc, live=True, core=True)
+    check_variant(args.variant)
+    result = run_demo(sc, default_calibration(args.variant), load_layout(args.dbc), echo=not args.json)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

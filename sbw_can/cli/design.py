@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbw_can.cli import add_variant, positive
+from sbw_can.cli import Outputs, add_variant, check_variant, positive
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -44,18 +44,28 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from sbw_can.sim import design
+    from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.params import load_settings, load_vehicle
 
     p = load_vehicle()
-    choice = design.choice_from_settings(load_settings(), args.variant)
+    check_variant(args.variant)
+    choice = design.choice_from_settings(load_settings(settings_path()), args.variant)
+    for v in args.speeds if args.sweep else (args.speed,):
+        if not p.v_min_m_s <= v <= p.v_max_m_s:
+            raise ValueError(
+                f"speed {v:g} m/s is outside the calibration grid, {p.v_min_m_s:g}-{p.v_max_m_s:g} m/s "
+                "(the vehicle file's limits; the core is SUSPENDED outside)"
+            )
     if args.sweep:
         from sbw_can.sim.sweep import format_rows, plot_rows, sweep
 
-        rows = sweep(choice, args.ratios, args.speeds, n_seeds=args.seeds)
-        print(format_rows(rows))
-        if args.plot:
-            plot_rows(rows, args.plot)
-            print(f"plot: {args.plot}")
+        with Outputs() as outs:
+            plot = outs.add(args.plot, "--plot", plot=True)
+            rows = sweep(choice, args.ratios, args.speeds, n_seeds=args.seeds)
+            print(format_rows(rows))
+            if plot:
+                plot_rows(rows, plot)
+                print(f"plot: {outs.final(plot)}")
         return 0
     A, B = design.A_matrix(p, args.speed), design.B_matrix(p)
     np.set_printoptions(precision=4, suppress=False, linewidth=120)

@@ -6,7 +6,16 @@ import argparse
 import sys
 from pathlib import Path
 
-from sbw_can.cli import add_bus, add_scenario, open_bus, scenario_of, setup_logging, stop_on_signals
+from sbw_can.cli import (
+    Outputs,
+    add_bus,
+    add_scenario,
+    check_run,
+    open_bus,
+    scenario_of,
+    setup_logging,
+    stop_on_signals,
+)
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -30,21 +39,27 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     from sbw_can.bus.contract import load_contract
     from sbw_can.sim import emulator
+    from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.params import load_settings
     from sbw_can.sim.simulate import measurements
 
-    contract = load_contract(args.dbc)
     if args.info:
-        print(emulator.info(contract))
+        print(emulator.info(load_contract(args.dbc)))
         return 0
-    T_s = float(load_settings()["core"]["T_s_s"])
-    meas = measurements(scenario_of(args), T_s, cache=True)
+    sc = scenario_of(args)
+    check_run(sc, live=not args.output, core=False)
+    with Outputs(inputs=(args.dbc,)) as outs:
+        output = outs.add(args.output, "--output")
+        contract = load_contract(args.dbc)
+        T_s = float(load_settings(settings_path())["core"]["T_s_s"])
+        meas = measurements(sc, T_s, cache=True)
+        if output:
+            try:
+                channel = getattr(args, "channel", None) or "vcan0"
+                n = emulator.write_log(meas, contract.layout, T_s, output, channel=channel)
+            except OSError as exc:
+                raise ValueError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     if args.output:
-        try:
-            channel = getattr(args, "channel", None) or "vcan0"
-            n = emulator.write_log(meas, contract.layout, T_s, args.output, channel=channel)
-        except OSError as exc:
-            raise ValueError(f"cannot write {args.output}: {exc}") from exc
         print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)
         return 0
     setup_logging(args)

@@ -1,10 +1,113 @@
-"""`sbw-can monitor`: the diagnostic monitor daemon, sensor frames in, DIAG_FaultStatus out."""
+"""`sbw-can monitor`: the diagnostic monitor daemon, sensor frames in, DIAG_FaultStatus out.
+
+Also the start-up both daemons share (`supervise` uses it): the signal handlers go in
+first, and the heap is frozen once everything is loaded.
+"""
 
 from __future__ import annotations
 
 import argparse
+import gc
+import logging
+import signal
+import threading
+import time
+from types import FrameType
+from typing import TYPE_CHECKING, NoReturn
 
-from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, setup_logging, stop_on_signals
+from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, setup_logging
+
+if TYPE_CHECKING:
+    import can
+
+
+class StartupStopped(BaseException):
+    """SIGTERM or SIGINT while a daemon starts. A BaseException, as KeyboardInterrupt is,
+    so that no `except Exception` in a library on the way swallows it."""
+
+
+class DaemonSignals:
+    """SIGTERM and SIGINT from a daemon's first line on. During start-up (loading the
+    compiled engine takes ~0.3 s, compiling it on a cold cache ~10 s) they raise
+    StartupStopped where the start-up is, so that it ends at once and cleanly, not
+    killed by the default action with no word in the log; once `started()` they only
+    set `stop`, which the daemon's loop checks.
+
+    Two ways a library can meet the raise, both seen in numba's compiler: inside a
+    ctypes callback, where Python prints "Exception ignored" and goes on (so the signal
+    is sent again every RESEND_S until the start-up has ended), or with an error of its
+    own (a RuntimeError): `received` tells the caller that a signal came first."""
+
+    RESEND_S = 0.5
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.received: str | None = None  # the name of the first signal
+        self._starting = True
+        signal.signal(signal.SIGTERM, self._handler)
+        signal.signal(signal.SIGINT, self._handler)
+
+    def _handler(self, signum: int, frame: FrameType | None) -> None:
+        if not self._starting:
+            self.stop.set()
+            return
+        if self.received is None:
+            self.received = signal.Signals(signum).name
+            self._resend(signum)
+        self.stop.set()
+        raise StartupStopped(self.received)
+
+    def _resend(self, signum: int) -> None:
+        def again() -> None:
+            if self._starting:
+                signal.pthread_kill(threading.main_thread().ident, signum)
+                self._resend(signum)
+
+        timer = threading.Timer(self.RESEND_S, again)
+        timer.daemon = True
+        timer.start()
+
+    def started(self) -> threading.Event:
+        """From now on a signal sets the returned event and nothing else: called when the
+        start-up has ended, well or by a signal (before anything else is done then)."""
+        self._starting = False
+        return self.stop
+
+
+def freeze_heap() -> int:
+    """Everything loaded so far (modules, numba's dispatchers, the engine) moves to the
+    collector's permanent generation: a full collection then skips it, and its pause
+    stays short of the 20 ms late-frame allowance (a full pass over the monitor's start-up
+    heap takes 16-25 ms; scripts/bench_pauses.py). Collected first, so that the start-up's
+    garbage is not frozen with it. Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
+def stopped_in_startup(
+    args: argparse.Namespace,
+    log: logging.Logger,
+    signals: DaemonSignals | None,
+    exc: BaseException,
+    bus: can.BusABC | None,
+) -> NoReturn:
+    """The end of a daemon whose start-up raised `exc`: if a signal came first (the
+    raise was its StartupStopped, or what a library made of it), the bus (if it was
+    opened) shut down, a log line, exit 0; otherwise `exc` goes on."""
+    if signals is not None:
+        signals.started()
+    name = signals.received if signals is not None else None
+    if name is None and isinstance(exc, StartupStopped):
+        name = str(exc)  # the signal came inside DaemonSignals(), before it returned
+    if name is None:
+        raise exc
+    setup_logging(args)  # a no-op unless the signal came before the daemon had set it up
+    if bus is not None:
+        bus.shutdown()
+    detail = "" if isinstance(exc, StartupStopped) else f" (interrupted: {type(exc).__name__}: {exc})"
+    log.info("%s: stopped during start-up%s", name, detail)
+    exit_now(0)
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -18,20 +121,29 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
-
-    from sbw_can.bus.contract import INPUTS, load_layout
-    from sbw_can.diag.daemon import SystemdNotifier, run_monitor
-    from sbw_can.diag.engine import MonitorEngine
-    from sbw_can.sim.calibration import default_calibration
-
-    setup_logging(args)
     log = logging.getLogger("sbw_can.diag.daemon")
-    layout = load_layout(args.dbc)
-    engine = MonitorEngine(default_calibration(args.variant), layout)
-    stop = stop_on_signals()
-    bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in INPUTS))
-    notifier = SystemdNotifier()
+    t0 = time.monotonic()
+    signals = bus = notifier = None
+    try:
+        signals = DaemonSignals()  # first: a signal from here on is answered, and logged
+        setup_logging(args)
+        log.info("starting: loading the compiled core (a first start compiles it, ~10 s)")
+        from sbw_can.bus.contract import INPUTS, load_layout
+        from sbw_can.diag.daemon import SystemdNotifier, run_monitor
+        from sbw_can.diag.engine import MonitorEngine
+        from sbw_can.sim.calibration import default_calibration
+
+        layout = load_layout(args.dbc)
+        engine = MonitorEngine(default_calibration(args.variant), layout)
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in INPUTS))
+        notifier = SystemdNotifier()
+        frozen = freeze_heap()
+        stop = signals.started()
+    except BaseException as exc:
+        stopped_in_startup(args, log, signals, exc, bus)
+    finally:
+        if signals is not None:
+            signals.started()  # also when the start-up failed (a ValueError: exit 2 in main)
     seen = 0
 
     def report() -> None:
@@ -40,7 +152,13 @@ def run(args: argparse.Namespace) -> int:
             log.info("t=%.4f step %d %s %s -> %s %s", tr.t_s, tr.step, tr.what, tr.old, tr.new, tr.cause)
         seen = len(engine.transitions)
 
-    log.info("monitoring %s, variant %s", bus.channel_info, engine.cal.variant)
+    log.info(
+        "monitoring %s, variant %s (start-up %.2f s; %d objects frozen)",
+        bus.channel_info,
+        engine.cal.variant,
+        time.monotonic() - t0,
+        frozen,
+    )
     try:
         run_monitor(bus, engine, stop, notifier, on_batch=report)
     finally:

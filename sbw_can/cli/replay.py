@@ -4,9 +4,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
+from collections import Counter
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from sbw_can.cli import add_variant
+from sbw_can.cli import Outputs, add_variant, check_variant
+
+if TYPE_CHECKING:
+    from sbw_can.bus.logs import LogReport
+    from sbw_can.bus.wire import Layout
+    from sbw_can.diag.engine import MonitorEngine
 
 SHOWN = (
     "frames",
@@ -18,17 +26,39 @@ SHOWN = (
     "malformed_lines",
     "other_bus_frames",
     "truncated",
+    "time_backwards",
+    "time_jumps",
     "seconds",
     "frames_per_s",
 )
+# Exit codes (docs/replay.md): read through and diagnosed over; cannot be read at all
+# (or a bad option); read, but the monitor never ran (no step, or never ACTIVE).
+EXIT_OK, EXIT_UNREADABLE, EXIT_NOT_DIAGNOSED = 0, 2, 3
+EPILOG = """\
+exit codes:
+  0  the log was read through and the monitor diagnosed over it (whatever the diagnosis)
+  2  the log cannot be read at all (missing, not a log), or an option is wrong (an output
+     that is the input, in a missing directory or a directory)
+  3  the log was read but the monitor never ran: no step (none of the contract's input
+     messages on the channel; the message says what the log held instead), or no step
+     ACTIVE (shorter than the warm-up, speed outside the calibrated range, inputs invalid)
+  141 standard output was closed early (| head)
+
+INPUT - reads standard input (candump -l, plain or gzip)."""
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p = sub.add_parser(
-        "replay", help="diagnose a recorded bus log (candump -l, .gz; .asc/.blf/.trc via python-can)"
+        "replay",
+        help="diagnose a recorded bus log (candump -l, .gz; .asc/.blf/.trc via python-can)",
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "input", type=Path, metavar="INPUT", help="the log: candump -l (.log, .gz), or .asc/.blf/.trc"
+        "input",
+        type=Path,
+        metavar="INPUT",
+        help="the log: candump -l (.log, .gz), or .asc/.blf/.trc; - for standard input",
     )
     p.add_argument(
         "--output", type=Path, default=None, metavar="OUT.log", help="write the DIAG_FaultStatus frames"
@@ -47,33 +77,40 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sbw_can.bus.contract import load_layout
-    from sbw_can.bus.logs import LogError
+    from sbw_can.bus.logs import STDIN, LogError
     from sbw_can.diag.replay import replay, summary
     from sbw_can.sim.calibration import default_calibration
 
-    try:
-        engine, report, trace = replay(
-            args.input,
-            default_calibration(args.variant),
-            load_layout(args.dbc),
-            args.output,
-            args.channel,
-            progress=not args.json,
-            keep=bool(args.plot),
-        )
-    except LogError as exc:
-        raise ValueError(str(exc)) from exc
-    s = summary(engine, report)
-    if args.plot:
-        from sbw_can.sim.plot import plot_status_frames
+    check_variant(args.variant)
+    stdin = str(args.input) == STDIN
+    name = "standard input" if stdin else args.input.name
+    with Outputs(inputs=(Path("/dev/stdin") if stdin else args.input, args.dbc)) as outs:
+        output = outs.add(args.output, "--output")
+        plot = outs.add(args.plot, "--plot", plot=True)
+        cal, layout = default_calibration(args.variant), load_layout(args.dbc)
+        try:
+            engine, report, trace = replay(
+                args.input, cal, layout, output, args.channel, progress=not args.json, keep=bool(plot)
+            )
+        except LogError as exc:
+            raise ValueError(str(exc)) from exc
+        s = summary(engine, report)
+        if plot:
+            from sbw_can.sim.plot import plot_status_frames
 
-        plot_status_frames(trace, args.plot, f"replay of {args.input.name}")
-        s["plot"] = str(args.plot)
+            plot_status_frames(trace, plot, f"replay of {name}")
+            s["plot"] = str(outs.final(plot))
     if args.json:
         print(json.dumps(s))
     else:
         for key in SHOWN:
             print(f"{key:>18s}: {s[key]}")
+        if len(s["sessions"]) > 1:  # the frames' clock jumped: each session on its own
+            for k, p in enumerate(s["sessions"]):
+                print(
+                    f"{'session ' + str(k + 1):>18s}: from step {p['first_step']}, {p['steps']} steps, "
+                    f"{p['diagnosis']} at {p['detection_time_s']}"
+                )
         for tr in s["transitions"]:
             print(
                 f"{'':>18s}  t={tr['time']:.4f} step {tr['step']} {tr['what']} "
@@ -81,4 +118,84 @@ def run(args: argparse.Namespace) -> int:
             )
         for ex in s["malformed_examples"]:
             print(f"{'malformed':>18s}  line {ex['line']}: {ex['text']}")
-    return 0
+    why = not_diagnosed(args.input, engine, report, layout)
+    if why is None:
+        return EXIT_OK
+    sys.stdout.flush()
+    print(f"sbw-can replay: {name}: {why}", file=sys.stderr)
+    return EXIT_NOT_DIAGNOSED
+
+
+def _id(ident: int) -> str:
+    return f"0x{ident:03X}" if ident <= 0x7FF else f"0x{ident:08X}"
+
+
+def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: Layout) -> str | None:
+    """Why the monitor diagnosed nothing over the log (None: it ran): no step at all, or
+    no step ACTIVE. The identifiers the log held come from a second pass over its first
+    frames (`survey`), taken only here."""
+    from sbw_can.bus.contract import INPUTS
+    from sbw_can.bus.logs import survey
+
+    steps = engine.stats.steps
+    if steps:
+        became = [tr for tr in engine.transitions if tr.what == "status"]
+        if any(tr.new == "ACTIVE" for tr in became):
+            return None
+        cal = engine.cal
+        warm = cal.warmup_steps
+        gloss = {"SUSPENDED": f"speed outside the calibrated {cal.v_min_m_s:g}-{cal.v_max_m_s:g} m/s"}
+        seen = list(
+            dict.fromkeys(
+                f"{tr.new} ({tr.cause or gloss[tr.new]})" if tr.cause or tr.new in gloss else tr.new
+                for tr in became
+            )
+        )
+        short = f"; the log covers {steps} steps, the warm-up alone is {warm}" if steps <= warm else ""
+        return (
+            f"no diagnosis: the monitor took {steps} steps but none ACTIVE{short}; its states: "
+            f"{', '.join(seen[:4]) or engine.state.status.name}"
+        )
+    counts, looked = survey(path)
+    chan = report.channel
+    where = f"channel {chan}" if chan is not None else "the log"
+    first = INPUTS[0]
+    head = (
+        f"no diagnosis: no monitor step, as the steps follow {first} ({_id(layout.frame_id(first))}, "
+        f"one per {layout.cycle_s(first) * 1e3:g} ms) and {where} brought none that passed the checks"
+    )
+    if report.frames == 0 and report.other_bus_frames == 0:
+        bad = f" ({report.malformed_lines} lines, none a frame)" if report.malformed_lines else ""
+        return f"{head}: the log holds no CAN frame{bad}"
+    rx = engine.rx.counts
+    on_chan = Counter({i: k for (c, i), k in counts.items() if c == chan})
+    lines = [head + "."]
+    if looked:
+        inputs = []
+        for n in INPUTS:
+            failing = ", ".join(f"{k.split('.', 1)[1]} {v}" for k, v in rx.items() if k.startswith(f"{n}."))
+            got = on_chan[layout.frame_id(n)]
+            inputs.append(
+                f"{n} {_id(layout.frame_id(n))}: {got}{f' (failing: {failing})' if failing else ''}"
+            )
+        lines.append(f"  frames of the contract's inputs on {where}: " + ", ".join(inputs))
+    named = {layout.frame_id(n): n for n in layout.names}
+    top = ", ".join(f"{_id(i)}{f' {named[i]}' if i in named else ''} x{k}" for i, k in on_chan.most_common(6))
+    held = f"  the log held instead: {report.frames} frames on {where}"
+    if rx.get("unknown_id"):
+        held += f", {rx['unknown_id']} of identifiers the DBC does not define"
+    if top:
+        held += f"; most frequent identifiers {top}"
+    if report.other_bus_frames:
+        others: Counter[str | None] = Counter()
+        for (c, _), k in counts.items():
+            if c != chan:
+                others[c] += k
+        chans = ", ".join(f"{c} x{k}" for c, k in others.most_common(6)) or "not listed"
+        held += f"; {report.other_bus_frames} frames on other channels ({chans}): --channel picks one"
+    if looked:
+        held += f" (identifiers and channels: of the first {looked} frames)"
+    elif report.frames:
+        held += " (identifiers not listed: the input cannot be read twice)"
+    lines.append(held)
+    return "\n".join(lines)

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from sbw_can.cli import add_scenario, add_variant, scenario_of
+from sbw_can.cli import Outputs, add_scenario, add_variant, check_run, check_variant, scenario_of
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -24,13 +24,18 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.sim.calibration import default_calibration
     from sbw_can.sim.simulate import run_scenario
 
-    res = run_scenario(scenario_of(args), default_calibration(args.variant))
-    summary = res.summary()
-    if args.plot:
-        from sbw_can.sim.plot import plot_result
+    sc = scenario_of(args)
+    check_run(sc, live=False, core=True)
+    check_variant(args.variant)
+    with Outputs() as outs:
+        plot = outs.add(args.plot, "--plot", plot=True)
+        res = run_scenario(sc, default_calibration(args.variant))
+        summary = res.summary()
+        if plot:
+            from sbw_can.sim.plot import plot_result
 
-        plot_result(res, args.plot)
-        summary["plot"] = str(args.plot)
+            plot_result(res, plot)
+            summary["plot"] = str(outs.final(plot))
     if args.json:
         print(json.dumps(summary))
     else:

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import logging
+import signal
+import time
 
-from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging, stop_on_signals
+from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
+from sbw_can.cli.monitor import DaemonSignals, freeze_heap, stopped_in_startup
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -14,27 +18,45 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.add_argument(
         "--startup-grace",
         type=positive(float),
-        default=1.0,
+        default=10.0,
         metavar="S",
-        help="time the monitor has to send its first valid status before SAFE_STOP (default 1 s)",
+        help="start-up window: time the monitor has to become ACTIVE (its inputs and 1 s warm-up "
+        "included) before SAFE_STOP (default 10 s). SIGUSR1 resets a latched SAFE_STOP or "
+        "MONITOR_DEGRADED to NORMAL with a new window",
     )
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    import logging
+    log = logging.getLogger("sbw_can.diag.supervisor")
+    t0 = time.monotonic()
+    signals = bus = None
+    try:
+        signals = DaemonSignals()  # first: a signal from here on is answered, and logged
+        setup_logging(args)
+        log.info("starting")
+        from sbw_can.bus.contract import load_layout
+        from sbw_can.diag.supervisor import SUPERVISED, Supervisor
 
-    from sbw_can.bus.contract import load_layout
-    from sbw_can.diag.supervisor import Supervisor
-
-    setup_logging(args)
-    layout = load_layout(args.dbc)
-    supervisor = Supervisor(layout, grace_s=args.startup_grace)
-    stop = stop_on_signals()
-    bus = open_bus(args, receive=(layout.frame_id("DIAG_FaultStatus"),))
+        layout = load_layout(args.dbc)
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in SUPERVISED))
+        frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
+        # The grace runs from here: the bus is open, the monitor's frames can be seen.
+        supervisor = Supervisor(layout, grace_s=args.startup_grace)
+        # SIGUSR1: an operator's reset of the latched mode, taken by the loop at its next cycle
+        signal.signal(signal.SIGUSR1, lambda signum, frame: supervisor.reset_requested.set())
+        stop = signals.started()
+    except BaseException as exc:
+        stopped_in_startup(args, log, signals, exc, bus)
+    finally:
+        if signals is not None:
+            signals.started()  # also when the start-up failed (a ValueError: exit 2 in main)
+    log.info(
+        "supervising %s (start-up %.2f s; %d objects frozen)", bus.channel_info, time.monotonic() - t0, frozen
+    )
     try:
         supervisor.run(bus, stop)
     finally:
         bus.shutdown()
-    logging.getLogger("sbw_can.diag.supervisor").info("stopped in mode %s", supervisor.logic.mode.name)
+    log.info("stopped in mode %s", supervisor.logic.mode.name)
     exit_now(0)

@@ -68,6 +68,7 @@ BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 
 # SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
 MOVING_M_S = 3.0
 BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
+SUPERVISED = ("DIAG_FaultStatus", "ESC_Speed")  # what the supervisor reads (its kernel filter)
 
 
 @dataclass
@@ -209,7 +210,7 @@ class Supervisor:
         self, layout: Layout, start_s: float | None = None, grace_s: float = STARTUP_WINDOW_S
     ) -> None:
         self.layout = layout
-        self.rx = Receiver(layout, ("DIAG_FaultStatus", "ESC_Speed"))
+        self.rx = Receiver(layout, SUPERVISED)
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
             silence_s=layout.timeout_s("DIAG_FaultStatus"),
@@ -219,10 +220,6 @@ class Supervisor:
         )
         self.sent = 0
         self.reset_requested = threading.Event()  # set from a signal handler; taken by `run`
-
-    def receive_ids(self) -> tuple[int, ...]:
-        """The frames the supervisor reads (for the bus's kernel filter)."""
-        return tuple(self.layout.frame_id(n) for n in self.rx.names)
 
     def on_message(self, msg: can.Message, now: float | None = None) -> None:
         """A frame, at `now` on the supervisor's clock (default: the frame's timestamp)."""

@@ -3,20 +3,40 @@
 Designing takes scipy and about half a second here (much longer on a slow target);
 the result depends only on the vehicle file, the design settings and the design code,
 so it is cached under a hash of those (`sbw_can._cache`).
+
+The design settings are the bundled calibration.toml, or the file `$SBW_CAN_SETTINGS`
+names (one that `sbw-can thresholds --write` made, for instance): every program that
+takes a calibration reads it, the daemons too.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
+from pathlib import Path
 
 from firmware_model.calibration import Calibration
 from sbw_can._cache import cache_dir, source_hash, store
 
-_MEMO: dict[str | None, Calibration] = {}
+SETTINGS_ENV = "SBW_CAN_SETTINGS"
+_MEMO: dict[tuple[str | None, Path | None], Calibration] = {}
 
 
-def _key(variant: str | None) -> str:
+def settings_path() -> Path | None:
+    """The design settings file named by $SBW_CAN_SETTINGS; None: the bundled calibration.toml."""
+    named = os.environ.get(SETTINGS_ENV)
+    return Path(named) if named else None
+
+
+def user_settings_path() -> Path:
+    """Where `sbw-can thresholds --write` writes by default: $XDG_CONFIG_HOME/sbw-can/calibration.toml
+    (~/.config when unset)."""
+    base = os.environ.get("XDG_CONFIG_HOME") or os.path.join(os.path.expanduser("~"), ".config")
+    return Path(base) / "sbw-can" / "calibration.toml"
+
+
+def _key(variant: str | None, settings: bytes) -> str:
     files = source_hash(
         "sbw_can.sim.design",
         "sbw_can.sim.model",
@@ -25,6 +45,7 @@ def _key(variant: str | None) -> str:
         "firmware_model.calibration",
         "firmware_model.layout",
         data=("corvette_c5.toml", "calibration.toml"),
+        extra=settings,
     )
     return f"calibration-{variant or 'default'}-{files}.json"
 
@@ -42,10 +63,16 @@ def _from_json(raw: dict) -> Calibration:
 
 
 def default_calibration(variant: str | None = None) -> Calibration:
-    """The calibration of the bundled vehicle and settings (variant: calibration.toml's)."""
-    if variant in _MEMO:
-        return _MEMO[variant]
-    path = cache_dir() / _key(variant)
+    """The calibration of the bundled vehicle and the settings (`settings_path`; variant:
+    one of the settings file's). Raises ValueError when a named settings file is unreadable."""
+    settings = settings_path()
+    if (variant, settings) in _MEMO:
+        return _MEMO[variant, settings]
+    try:
+        text = b"" if settings is None else settings.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"cannot read {SETTINGS_ENV}={settings}: {exc.strerror or exc}") from exc
+    path = cache_dir() / _key(variant, text)
     cal = None
     try:
         cal = _from_json(json.loads(path.read_text()))
@@ -55,8 +82,8 @@ def default_calibration(variant: str | None = None) -> Calibration:
         from sbw_can.sim.design import choice_from_settings, design
         from sbw_can.sim.params import load_settings, load_vehicle
 
-        cal = design(load_vehicle(), choice_from_settings(load_settings(), variant))
-        text = json.dumps(dataclasses.asdict(cal))
-        store(path, lambda tmp: tmp.write_text(text))
-    _MEMO[variant] = cal
+        cal = design(load_vehicle(), choice_from_settings(load_settings(settings), variant))
+        raw = json.dumps(dataclasses.asdict(cal))
+        store(path, lambda tmp: tmp.write_text(raw))
+    _MEMO[variant, settings] = cal
     return cal

@@ -48,6 +48,12 @@ def measurements(
         raise ValueError(f"unknown fault {sc.fault!r}; one of {FAULTS}")
     if not (sc.duration_s > 0 and sc.speed_m_s > 0 and 0 <= sc.mismatch < 1):
         raise ValueError("duration and speed must be positive, mismatch in [0, 1)")
+    if sc.duration_s < T_s:
+        raise ValueError(f"duration {sc.duration_s:g} s is shorter than one step, {T_s:g} s")
+    if sc.fault == "motor-constant-drop" and not 0 < sc.magnitude_value <= 1:
+        raise ValueError(
+            f"motor-constant-drop magnitude {sc.magnitude_value:g}: the fraction of k_m lost is in (0, 1]"
+        )
     path = None
     if cache and nominal is None and extras is None and sensors is None:
         code = source_hash(

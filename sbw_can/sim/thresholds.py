@@ -4,17 +4,24 @@ The campaign runs every speed breakpoint x manoeuvre of the no-fault set x seed 
 random +-10 % mismatch, 60 s each, and sets thresholds at a margin above the worst
 fault-free sample. Unfiltered and filtered thresholds are printed side by side
 (the paper: the filtered ones are an order of magnitude lower).
+
+A fit is written into a user's settings file, never into the installed package, and
+only from a campaign at least as large as the one the shipped thresholds come from.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import re
+import tomllib
 from importlib import resources
 from pathlib import Path
 
+from sbw_can.sim.calibration import settings_path
 from sbw_can.sim.campaign import (
     CAL_SEEDS,
+    MARGIN,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
     Thresholds,
@@ -24,6 +31,13 @@ from sbw_can.sim.campaign import (
 from sbw_can.sim.design import DesignChoice, choice_from_settings
 from sbw_can.sim.params import load_settings
 
+# The smallest campaign whose fit may be written: the one the shipped thresholds come
+# from, whose false-alarm rate was measured (0 of 240 fault-free 60 s runs,
+# scripts/targets.py). The thresholds sit a margin above the worst fault-free peak, and
+# fewer or shorter runs see a lower worst peak: 1 seed x 5 s gave false alarms.
+MIN_WRITE_SEEDS = len(CAL_SEEDS)
+MIN_WRITE_DURATION_S = 60.0
+
 
 def recompute(
     variant: str | None = None,
@@ -32,7 +46,7 @@ def recompute(
     speeds: tuple[float, ...] = THRESHOLD_SPEEDS_M_S,
 ) -> tuple[DesignChoice, NoFaultStats, Thresholds, Thresholds]:
     """Run the campaign; returns the design choice, the statistics, fixed and adaptive fits."""
-    settings = load_settings()
+    settings = load_settings(settings_path())
     variant = variant or settings["default_variant"]
     choice = choice_from_settings(settings, variant)
     stats = no_fault_stats(choice, speeds, seeds=seeds, duration_s=duration_s)
@@ -81,12 +95,47 @@ def bundled_settings_path() -> Path:
     return Path(str(resources.files("sbw_can").joinpath("data", "calibration.toml")))
 
 
-def write_section(path: Path, variant: str, thr: Thresholds) -> None:
-    """Replace the marked [thresholds.<variant>] block of calibration.toml."""
-    text = path.read_text()
+def check_campaign(seeds: int, duration_s: float) -> None:
+    """ValueError unless a campaign of `seeds` x `duration_s` is large enough to write."""
+    if seeds < MIN_WRITE_SEEDS or duration_s < MIN_WRITE_DURATION_S:
+        raise ValueError(
+            f"a campaign of {seeds} seeds x {duration_s:g} s is too small to write: the thresholds are "
+            f"{MARGIN:g} x the worst fault-free peak, and fewer or shorter runs miss the peaks that "
+            f"raise false alarms; the minimum is the shipped campaign, {MIN_WRITE_SEEDS} seeds x "
+            f"{MIN_WRITE_DURATION_S:g} s per speed and manoeuvre"
+        )
+
+
+def in_package(path: Path) -> bool:
+    """Whether `path` lies in the installed sbw_can package (its data directory included)."""
+    package = Path(os.path.realpath(str(resources.files("sbw_can"))))
+    return Path(os.path.realpath(path)).is_relative_to(package)
+
+
+def write_section(path: Path, variant: str, thr: Thresholds, base: Path | None = None) -> None:
+    """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
+    missing file starts as a copy of `base` (default: the bundled calibration.toml).
+    Written whole under a temporary name, then renamed. Refuses the package's own files."""
+    path = Path(path)
+    if in_package(path):
+        raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
+    try:
+        text = (path if path.exists() else (base or bundled_settings_path())).read_text()
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from exc
     pattern = re.compile(
         rf"# BEGIN thresholds\.{re.escape(variant)}\n.*?# END thresholds\.{re.escape(variant)}", re.S
     )
     if not pattern.search(text):
         raise ValueError(f"{path}: no marked block for thresholds.{variant}")
-    path.write_text(pattern.sub(lambda _: render_section(variant, thr), text))
+    text = pattern.sub(lambda _: render_section(variant, thr), text)
+    tomllib.loads(text)  # what is written reads back
+    real = Path(os.path.realpath(path))
+    tmp = real.with_name(f".{real.name}.{os.getpid()}.part")
+    try:
+        real.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(text)
+        os.replace(tmp, real)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from exc

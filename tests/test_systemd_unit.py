@@ -1,0 +1,185 @@
+"""`sbw-can systemd_unit`: a unit that runs this installation, checked as systemd checks it.
+
+`systemd-analyze verify` and `security --offline=true` work on the unit file alone (no
+systemd as PID 1 needed); the tests that use them are skipped where it is not installed.
+"""
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+import sbw_can
+
+SBW = [sys.executable, "-m", "sbw_can"]
+ROOT = Path(__file__).resolve().parents[1]
+ANALYZE = shutil.which("systemd-analyze")
+needs_analyze = pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not installed")
+
+
+def unit(*args: str, env: dict[str, str] | None = None) -> str:
+    """The command's unit; the environment without $SBW_CAN_SETTINGS unless `env` sets it."""
+    environ = {k: v for k, v in os.environ.items() if k != "SBW_CAN_SETTINGS"} | (env or {})
+    out = subprocess.run(
+        [*SBW, "systemd_unit", *args], capture_output=True, text=True, timeout=60, env=environ
+    )
+    assert out.returncode == 0, out.stderr
+    return out.stdout
+
+
+def directives(text: str) -> dict[str, list[str]]:
+    """`Key=value` lines by key, in order (comments and section headers left out)."""
+    found: dict[str, list[str]] = {}
+    for line in text.splitlines():
+        if line and not line.startswith(("#", "[")):
+            key, _, value = line.partition("=")
+            found.setdefault(key, []).append(value)
+    return found
+
+
+def exec_start(text: str) -> list[str]:
+    (line,) = directives(text)["ExecStart"]
+    return line.split()
+
+
+def write_unit(tmp_path: Path, name: str, text: str) -> Path:
+    path = tmp_path / name
+    path.write_text(text)
+    return path
+
+
+def exposure(path: Path) -> float:
+    out = subprocess.run(
+        [ANALYZE, "security", "--offline=true", str(path)], capture_output=True, text=True, timeout=120
+    )
+    assert out.returncode == 0, out.stderr
+    return float(re.search(r"Overall exposure level for \S+: (\d+\.\d)", out.stdout).group(1))
+
+
+def test_exec_start_is_this_installations_program():
+    argv = exec_start(unit("--interface", "can0"))
+    program = argv[: argv.index("monitor")]
+    assert program == [sys.executable, "-m", "sbw_can"]
+    assert Path(program[0]).is_absolute() and Path(program[0]).is_file()
+    assert shutil.which(program[0]) == program[0]  # executable
+    version = subprocess.run([*program, "--version"], capture_output=True, text=True, timeout=60)
+    assert version.stdout.strip() == f"sbw-can {sbw_can.__version__}"
+    where = subprocess.run(
+        [program[0], "-c", "import sbw_can; print(sbw_can.__file__)"], capture_output=True, text=True
+    )
+    assert where.stdout.strip() == sbw_can.__file__
+
+
+def test_the_interface_is_where_it_must_be():
+    text = unit("--interface", "can0")
+    d = directives(text)
+    device = "sys-subsystem-net-devices-can0.device"
+    assert d["BindsTo"] == [device] and device in d["After"]
+    assert d["WantedBy"] == [f"multi-user.target {device}"]  # started when the interface appears
+    assert exec_start(text)[-5:] == ["monitor", "-i", "socketcan", "-c", "can0"]
+    assert "vcan0" not in text
+    assert d["Type"] == ["notify"] and d["WatchdogSec"] == ["2s"] and d["Restart"] == ["on-failure"]
+
+
+def test_interface_names_are_escaped_as_systemd_names_devices():
+    d = directives(unit("--interface", "can-1"))
+    assert d["BindsTo"] == [r"sys-subsystem-net-devices-can\x2d1.device"]
+    if ANALYZE is not None:
+        out = subprocess.run(
+            ["systemd-escape", "--path", "/sys/subsystem/net/devices/can-1"], capture_output=True, text=True
+        )
+        if out.returncode == 0:
+            assert d["BindsTo"] == [out.stdout.strip() + ".device"]
+
+
+@pytest.mark.parametrize("bad", ["", "a b", "x/y", "a:b", "sixteen-chars-xx", ".."])
+def test_a_name_linux_refuses_is_a_clear_error(bad):
+    out = subprocess.run(
+        [*SBW, "systemd_unit", "--interface", bad], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 2 and "not a network interface name" in out.stderr and not out.stdout
+
+
+def test_options_reach_the_unit(tmp_path):
+    dbc = ROOT / "sbw_can" / "data" / "sbw.dbc"
+    mon = directives(unit("--interface", "can0", "--user", "sbw", "--watchdog", "3", "--dbc", str(dbc)))
+    assert mon["User"] == ["sbw"] and "DynamicUser" not in mon and mon["WatchdogSec"] == ["3s"]
+    assert mon["ExecStart"][0].endswith(f"--dbc {dbc.resolve()}")
+    sup = directives(unit("--interface", "can0", "--supervisor", "--startup-grace", "5"))
+    assert sup["ExecStart"][0].endswith("supervise -i socketcan -c can0 --startup-grace 5")
+    assert sup["Type"] == ["exec"] and "WatchdogSec" not in sup
+    assert "sbw-can-monitor.service" in sup["After"] and sup["Wants"] == ["sbw-can-monitor.service"]
+    assert "BindsTo" in sup and "sbw-can-monitor.service" not in sup["BindsTo"]
+
+
+def test_an_installation_in_a_home_directory_is_made_visible_read_only():
+    text = unit("--interface", "can0", "--exec", "/home/someone/.venv/bin/sbw-can", "--user", "someone")
+    d = directives(text)
+    assert d["ProtectHome"] == ["tmpfs"] and d["BindReadOnlyPaths"] == ["/home/someone/.venv"]
+
+
+def test_the_calibration_file_of_this_shell_goes_with_the_monitor(tmp_path):
+    settings = tmp_path / "calibration.toml"
+    settings.write_bytes((ROOT / "sbw_can" / "data" / "calibration.toml").read_bytes())
+    text = unit("--interface", "can0", env={"SBW_CAN_SETTINGS": str(settings)})
+    assert f"Environment=SBW_CAN_SETTINGS={settings.resolve()}" in text.splitlines()
+    assert f"made by `SBW_CAN_SETTINGS={settings.resolve()} sbw-can systemd_unit" in text
+
+
+@pytest.mark.parametrize("name", ["sbw-can-monitor.service", "sbw-can-supervisor.service"])
+def test_the_shipped_units_are_the_commands_output(name):
+    """The lines of the shipped unit (after its comment) are those the command makes for
+    vcan0 and /usr/local/bin/sbw-can: the two cannot drift apart."""
+    shipped = (ROOT / "scripts" / name).read_text()
+    extra = ["--supervisor"] if "supervisor" in name else []
+    made = unit("--interface", "vcan0", "--exec", "/usr/local/bin/sbw-can", *extra)
+    assert shipped[shipped.index("[Unit]") :] == made[made.index("[Unit]") :]
+    assert "sbw-can systemd_unit" in shipped[: shipped.index("[Unit]")]  # the comment points to it
+
+
+@needs_analyze
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("--interface", "can0"),
+        ("--interface", "can-1", "--user", "daemon", "--variant", "paper"),
+        ("--interface", "can0", "--supervisor"),
+    ],
+    ids=["monitor", "monitor-user", "supervisor"],
+)
+def test_systemd_analyze_verify_passes(tmp_path, args):
+    name = "sbw-can-supervisor.service" if "--supervisor" in args else "sbw-can-monitor.service"
+    path = write_unit(tmp_path, name, unit(*args))
+    out = subprocess.run([ANALYZE, "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and not out.stderr.strip(), out.stderr
+
+
+@needs_analyze
+def test_verify_fails_for_a_program_that_is_not_there(tmp_path):
+    """The check that would catch a wrong ExecStart (the shipped unit's path, absent here)."""
+    text = unit("--interface", "can0", "--exec", str(tmp_path / "bin" / "sbw-can"))
+    path = write_unit(tmp_path, "sbw-can-monitor.service", text)
+    out = subprocess.run([ANALYZE, "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0 and "is not executable" in out.stderr
+
+
+@needs_analyze
+@pytest.mark.parametrize(
+    "args",
+    [
+        ("--interface", "can0"),
+        ("--interface", "can0", "--user", "daemon"),
+        ("--interface", "can0", "--supervisor"),
+        ("--interface", "can0", "--exec", "/home/someone/.venv/bin/sbw-can", "--user", "someone"),
+    ],
+    ids=["monitor", "monitor-user", "supervisor", "home"],
+)
+def test_hardening_keeps_the_shipped_units_exposure(tmp_path, args):
+    shipped = exposure(ROOT / "scripts" / "sbw-can-monitor.service")
+    assert shipped <= 5.6  # systemd 252: 5.6 MEDIUM (docs: the anchors review, systemd hardening)
+    made = exposure(write_unit(tmp_path, "sbw-can-unit.service", unit(*args)))
+    assert made <= shipped
