@@ -1,4 +1,4 @@
-"""`sbw-can systemd_unit`: a unit that runs this installation, checked as systemd checks it.
+"""`sbw-can systemd-unit`: a unit that runs this installation, checked as systemd checks it.
 
 `systemd-analyze verify` and `security --offline=true` work on the unit file alone (no
 systemd as PID 1 needed); the tests that use them are skipped where it is not installed.
@@ -25,7 +25,7 @@ def unit(*args: str, env: dict[str, str] | None = None) -> str:
     """The command's unit; the environment without $SBW_CAN_SETTINGS unless `env` sets it."""
     environ = {k: v for k, v in os.environ.items() if k != "SBW_CAN_SETTINGS"} | (env or {})
     out = subprocess.run(
-        [*SBW, "systemd_unit", *args], capture_output=True, text=True, timeout=60, env=environ
+        [*SBW, "systemd-unit", *args], capture_output=True, text=True, timeout=60, env=environ
     )
     assert out.returncode == 0, out.stderr
     return out.stdout
@@ -99,7 +99,7 @@ def test_interface_names_are_escaped_as_systemd_names_devices():
 @pytest.mark.parametrize("bad", ["", "a b", "x/y", "a:b", "sixteen-chars-xx", ".."])
 def test_a_name_linux_refuses_is_a_clear_error(bad):
     out = subprocess.run(
-        [*SBW, "systemd_unit", "--interface", bad], capture_output=True, text=True, timeout=60
+        [*SBW, "systemd-unit", "--interface", bad], capture_output=True, text=True, timeout=60
     )
     assert out.returncode == 2 and "not a network interface name" in out.stderr and not out.stdout
 
@@ -127,7 +127,7 @@ def test_the_calibration_file_of_this_shell_goes_with_the_monitor(tmp_path):
     settings.write_bytes((ROOT / "sbw_can" / "data" / "calibration.toml").read_bytes())
     text = unit("--interface", "can0", env={"SBW_CAN_SETTINGS": str(settings)})
     assert f"Environment=SBW_CAN_SETTINGS={settings.resolve()}" in text.splitlines()
-    assert f"made by `SBW_CAN_SETTINGS={settings.resolve()} sbw-can systemd_unit" in text
+    assert f"made by `SBW_CAN_SETTINGS={settings.resolve()} sbw-can systemd-unit" in text
 
 
 @pytest.mark.parametrize("name", ["sbw-can-monitor.service", "sbw-can-supervisor.service"])
@@ -138,7 +138,7 @@ def test_the_shipped_units_are_the_commands_output(name):
     extra = ["--supervisor"] if "supervisor" in name else []
     made = unit("--interface", "vcan0", "--exec", "/usr/local/bin/sbw-can", *extra)
     assert shipped[shipped.index("[Unit]") :] == made[made.index("[Unit]") :]
-    assert "sbw-can systemd_unit" in shipped[: shipped.index("[Unit]")]  # the comment points to it
+    assert "sbw-can systemd-unit" in shipped[: shipped.index("[Unit]")]  # the comment points to it
 
 
 @needs_analyze

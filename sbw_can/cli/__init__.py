@@ -33,7 +33,7 @@ COMMANDS = (
     "supervise",
     "design",
     "thresholds",
-    "systemd_unit",
+    "systemd-unit",
 )
 
 Number = TypeVar("Number", int, float)
@@ -331,7 +331,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"sbw-can {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name in COMMANDS:
-        module = importlib.import_module(f"{__name__}.{name}")
+        module = importlib.import_module(f"{__name__}.{name.replace('-', '_')}")
         module.add_subparser(sub, with_bus=command is None or command == name)
     return parser
 

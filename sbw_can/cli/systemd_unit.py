@@ -1,4 +1,4 @@
-"""`sbw-can systemd_unit`: a systemd unit that runs the monitor (or the supervisor) of
+"""`sbw-can systemd-unit`: a systemd unit that runs the monitor (or the supervisor) of
 this very installation on one SocketCAN interface.
 
 ExecStart is `sys.executable -m sbw_can`, the interpreter running this command, its
@@ -57,7 +57,7 @@ HARDENING = (
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p = sub.add_parser(
-        "systemd_unit",
+        "systemd-unit",
         help="print a systemd unit that runs this installation's monitor (or supervisor) on an interface",
     )
     p.add_argument(
@@ -227,7 +227,7 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
             f"this installation is in a home directory ({', '.join(hidden)}) that DynamicUser's transient "
             "user cannot read: give --user with its owner"
         )
-    made_by = ["sbw-can", "systemd_unit", "--interface", args.netdev]
+    made_by = ["sbw-can", "systemd-unit", "--interface", args.netdev]
     for option, value in (
         ("--supervisor", args.supervisor or None),
         ("--user", args.user),
@@ -309,6 +309,6 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
 def run(args: argparse.Namespace) -> int:
     text, warnings = unit_text(args)
     for w in warnings:
-        print(f"sbw-can systemd_unit: warning: {w}", file=sys.stderr)
+        print(f"sbw-can systemd-unit: warning: {w}", file=sys.stderr)
     sys.stdout.write(text)
     return 0
