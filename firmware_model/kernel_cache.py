@@ -4,8 +4,10 @@ numba keys a cached kernel by its own source file's time and size, not by the co
 and functions it compiles in from other modules: change `layout.py` and the kernels of
 `core.py` would load from the cache with the old buffer offsets and compute garbage.
 `flush_stale` drops the cached code of a module's kernels when a digest of every file
-they depend on differs from the one stored beside that code; call it at the end of the
-module, after its kernels are decorated and before any is called.
+they depend on differs from the one stored beside that code, and the index of any kernel
+that cannot be read (an empty or cut file: a process or a VM ended mid-write), which
+numba would otherwise raise on at the first call; call it at the end of the module, after
+its kernels are decorated and before any is called.
 """
 
 from __future__ import annotations
@@ -38,6 +40,9 @@ def flush_stale(namespace: dict[str, Any], depends: Iterable[Path]) -> None:
     try:
         stamp = Path(kernels[0]._cache.cache_path) / f"{module}.depends"
         if stamp.is_file() and stamp.read_text() == want:
+            for k in kernels:
+                if not _index_readable(k):
+                    k._cache.flush()
             return
         for k in kernels:
             k._cache.flush()
@@ -45,3 +50,14 @@ def flush_stale(namespace: dict[str, Any], depends: Iterable[Path]) -> None:
         stamp.write_text(want)
     except OSError:
         pass
+
+
+def _index_readable(kernel: Any) -> bool:
+    """The kernel's cache index loads (or there is none yet)."""
+    try:
+        kernel._cache._cache_file._load_index()
+    except FileNotFoundError:
+        return True
+    except Exception:  # any unpickling error: the index is not usable
+        return False
+    return True

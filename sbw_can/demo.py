@@ -126,9 +126,11 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         for t in threads:
             t.start()
         send_live(emu_bus, frames, stop, on_sent)
-        # The last status frames reach the supervisor; not longer: with its inputs gone, the
-        # monitor goes INPUT_INVALID, and past the 100 ms coverage budget the supervisor degrades.
-        time.sleep(0.05)
+        # The scenario's outcome is the supervisor's mode once the last status frames are in:
+        # after that the inputs are gone, the monitor goes INPUT_INVALID and, past the 100 ms
+        # coverage budget, the supervisor rightly degrades; that is not the scenario's.
+        time.sleep(0.03)
+        final_mode = supervisor.logic.mode
     finally:
         stop.set()
         for t in threads:
@@ -146,7 +148,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
     switch = (change.t_s - onset_mono) if (change is not None and onset_mono is not None) else None
     return DemoResult(
         scenario=sc,
-        final_mode=supervisor.logic.mode,
+        final_mode=final_mode,
         diagnosis=engine.state.diagnosis,
         detection_delay_s=None if det is None or not math.isfinite(det) else round(det, 4),
         switch_delay_s=None if switch is None else round(switch, 4),

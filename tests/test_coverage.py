@@ -2,6 +2,8 @@
 monitor's engine (replay of real emulator logs, bad frames written into them) and the
 supervisor's logic on the status frames that come out."""
 
+import time
+
 import pytest
 
 from sbw_can.bus.codec import Transmitter
@@ -97,3 +99,51 @@ def test_a_2khz_flood_of_bad_actuator_frames_leaves_normal_within_the_budget(
     assert change is not None and change.new is Mode.MONITOR_DEGRADED
     assert 1.5 + BLIND_BUDGET_S <= change.t_s < 1.5 + 3 * BLIND_BUDGET_S  # a third of the steps blind or more
     assert eng.rx.counts["SBW_Actuator.WRONG_CRC"] == 2000
+
+
+def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_and_blind(cal, layout, ids):
+    """The same low-rate bad frames live: emulator, monitor loop and supervisor loop on one
+    python-can virtual bus, a rogue sender putting a bad-CRC ESC_Yaw frame after the genuine
+    one every 0.9 s. The supervisor ends diagnosed (REDUNDANT_YAW_RATE_SENSOR) or degraded,
+    never NORMAL with a blind monitor."""
+    import threading
+    import uuid
+
+    import can
+
+    from sbw_can.diag.daemon import run_monitor
+    from sbw_can.diag.engine import MonitorEngine
+    from sbw_can.diag.supervisor import Supervisor
+    from sbw_can.sim.emulator import frames_from, send_live
+
+    channel = f"cov-{uuid.uuid4().hex[:6]}"
+    emu, mon, sup_bus, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(4))
+    engine, supervisor, stop = MonitorEngine(cal, layout), Supervisor(layout), threading.Event()
+    threads = [
+        threading.Thread(target=run_monitor, args=(mon, engine, stop)),
+        threading.Thread(target=supervisor.run, args=(sup_bus, stop)),
+    ]
+    for th in threads:
+        th.start()
+    sc = Scenario(fault="yaw-rate-bias", onset_s=ONSET_S, duration_s=4.0)
+    frames = list(frames_from(measurements(sc, cal.T_s_s), layout, cal.T_s_s))
+    due = [round(1.2 + 0.9 * k, 3) for k in range(4)]
+
+    def rogue_yaw(frame, sent_at):
+        if frame.arbitration_id == ids.yaw and due and frame.t_s >= due[0]:
+            due.pop(0)
+            rogue.send(can.Message(arbitration_id=ids.yaw, data=b"\xff" + bytes(7), is_extended_id=False))
+
+    try:
+        send_live(emu, frames, on_sent=rogue_yaw)
+        time.sleep(0.03)
+    finally:
+        stop.set()
+        for th in threads:
+            th.join()
+        for b in (emu, mon, sup_bus, rogue):
+            b.shutdown()
+    assert engine.rx.counts["ESC_Yaw.WRONG_CRC"] == 4
+    assert supervisor.logic.mode in (Mode.MONITOR_DEGRADED, Mode.REDUNDANT_YAW_RATE_SENSOR), (
+        supervisor.logic.changes
+    )

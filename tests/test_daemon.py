@@ -122,7 +122,7 @@ def test_a_signal_a_library_swallows_during_startup_is_sent_again(tmp_path):
 
 def test_monitor_freezes_its_heap_after_startup(notify, start_monitor):
     """gc.freeze() once the engine and the bus are up: the start-up's ~110 k objects are
-    out of every later collection (a full one over them took 16-25 ms)."""
+    out of every later collection (a full one over them took 17-28 ms)."""
     proc = start_monitor("-i", "virtual", "-c", "freeze-test", env={"NOTIFY_SOCKET": notify.getsockname()})
     assert notify.recv(64) == b"READY=1"
     proc.send_signal(signal.SIGTERM)

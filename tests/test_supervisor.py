@@ -188,3 +188,24 @@ def test_sup_state_every_10ms_on_a_virtual_bus(contract, layout, ids):
     # no monitor on this bus, and within the start-up window: NORMAL, as the frames say
     mode = contract.message("SUP_State").decode(sup.state_frame().data)["Mode"]
     assert str(mode) == "NORMAL" and sup.logic.armed is False
+
+
+@pytest.mark.parametrize("step_s", [-100.0, 100.0])
+def test_a_stepped_frame_clock_is_no_silence(layout, step_s):
+    """Frames stamped by a realtime clock that steps by 100 s: the supervisor judges on its
+    own clock (the arrival times), so a healthy monitor stays NORMAL (before: a +100 s step
+    read as 100 s of silence and went SAFE_STOP at once)."""
+    sup = Supervisor(layout, start_s=0.0)
+    tx = Transmitter(layout)
+    for k in range(600):  # 3 s of status frames, the clock stepping at 1.5 s
+        stamp = 1_700_000_000.0 + 0.005 * k + (step_s if k >= 300 else 0.0)
+        _, data = tx.encode(
+            "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1}
+        )
+        arb = layout.frame_id("DIAG_FaultStatus")
+        sup.on_message(
+            can.Message(timestamp=stamp, arbitration_id=arb, data=data, is_extended_id=False), 0.005 * k
+        )
+        sup.logic.tick(0.005 * k + 0.001)
+    assert sup.logic.armed and sup.rx.counts["OK"] == 600
+    assert sup.logic.mode is Mode.NORMAL and sup.logic.changes == []

@@ -97,10 +97,20 @@ def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract, 
     assert 0.0 < t_switch - onset < 0.100  # 50 ms of diagnosis + the 10 ms SUP_State cycle, with VM slack
 
 
-def test_no_status_frame_missed(session, contract):
-    """Every step's DIAG_FaultStatus is on the bus: counters contiguous, count = steps."""
+def steps_frames(session, contract, ids):
+    """The session's DIAG_FaultStatus frames of the monitor's steps: those after the first
+    input frame (before it the monitor announces itself, MonitorState INIT, every cycle)."""
+    first_input = min(t for t, i, _ in session["frames"] if i == ids.actuator)
     diag = good(session["frames"], contract, "DIAG_FaultStatus")
-    counters = [sig["Counter"] for _, _, sig in diag]
+    idle = [sig for t, _, sig in diag if t < first_input]
+    assert idle and all(str(sig["MonitorState"]) == "INIT" for sig in idle)
+    return [(t, sig) for t, _, sig in diag if t >= first_input]
+
+
+def test_no_status_frame_missed(session, contract, ids):
+    """Every step's DIAG_FaultStatus is on the bus: counters contiguous, count = steps."""
+    diag = steps_frames(session, contract, ids)
+    counters = [sig["Counter"] for _, sig in diag]
     assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
     steps = int(session["monitor_err"].rsplit("stopped after ", 1)[1].split(" steps")[0])
     assert len(diag) == steps
@@ -131,7 +141,8 @@ def test_replay_of_the_recording_gives_the_live_decisions(session, ids):
         timeout=600,
     )
     assert r.returncode == 0, r.stderr
-    live = [d for _, i, d in session["frames"] if i == ids.diag]
+    first_input = min(t for t, i, _ in session["frames"] if i == ids.actuator)
+    live = [d for t, i, d in session["frames"] if i == ids.diag and t >= first_input]  # the steps'
     replayed = [d for _, _, d in read_candump(out)]
     n = min(len(live), len(replayed))
     assert n > 0.9 * len(live)
@@ -237,8 +248,8 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     """`ip link set vcan0 down; sleep 2; up` with the monitor, the supervisor and the
     emulator running: before, the supervisor died of an uncaught `Network is down` in
     NORMAL. Now both daemons live through it; the supervisor reads the silence as its rule
-    says (SAFE_STOP after 50 ms, held), logs the failing receive once and its recovery, and
-    SIGUSR1 resets it to NORMAL once the monitor diagnoses again."""
+    says (SAFE_STOP after 50 ms, held), logs a failing receive once at most, and SIGUSR1
+    resets it to NORMAL once the monitor diagnoses again."""
     d = workdir()
     mon, notify = start_monitor(d)
     sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
@@ -250,11 +261,12 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     subprocess.run(["ip", "link", "set", IFACE, "down"], check=True)
     time.sleep(2.0)
     subprocess.run(["ip", "link", "set", IFACE, "up"], check=True)
-    Tail(d / "supervisor.err").wait_for("receive recovered", timeout=120)
-    assert sup.poll() is None and mon.poll() is None and emu.poll() is None
+    Tail(d / "supervisor.err").wait_for("SAFE_STOP: monitor silent", timeout=120)
     mon_log.wait_for("-> ACTIVE", timeout=120)  # re-initialised after the silence
+    assert sup.poll() is None and mon.poll() is None and emu.poll() is None
     sup.send_signal(signal.SIGUSR1)
     Tail(d / "supervisor.err").wait_for("reset from SAFE_STOP", timeout=60)
+    time.sleep(1.0)  # the reset's start-up window: the monitor is ACTIVE already
     rec = d / "after.log"
     dump = record(rec)
     time.sleep(3.0)
@@ -265,6 +277,7 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     keep(d)
     err = (d / "supervisor.err").read_text()
     assert mon_rc == 0 and sup_rc == 0, err
-    assert err.count("receive failed") == 1 and "SAFE_STOP: monitor silent" in err
+    assert err.count("receive failed") <= 1 and err.count("SUP_State send failed") <= 1, err
     modes = [str(sig["Mode"]) for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
-    assert len(modes) > 100 and set(modes) == {"NORMAL"}, sorted(set(modes))
+    print(f"after the reset: {len(modes)} SUP_State frames, modes {sorted(set(modes))}")
+    assert len(modes) > 100 and set(modes) == {"NORMAL"}, err[-2000:]

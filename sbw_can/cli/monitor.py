@@ -78,7 +78,7 @@ def freeze_heap() -> int:
     """Everything loaded so far (modules, numba's dispatchers, the engine) moves to the
     collector's permanent generation: a full collection then skips it, and its pause
     stays short of the 20 ms late-frame allowance (a full pass over the monitor's start-up
-    heap takes 16-25 ms; scripts/bench_pauses.py). Collected first, so that the start-up's
+    heap takes 17-28 ms; scripts/bench_pauses.py). Collected first, so that the start-up's
     garbage is not frozen with it. Returns the number of objects frozen."""
     gc.collect()
     gc.freeze()

@@ -60,7 +60,6 @@ from sbw_can.diag.feed import (
     SPD_V,
     STEPS,
     T_S,
-    TX_COUNTER,
     YAW_R,
     Codec,
     Core,
@@ -172,6 +171,7 @@ class MonitorEngine:
         self.out = empty_out(capacity)
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
+        self._idle_counter = 0
         # The arrays are updated in place, so the argument list is built once: the fields
         # of Core, Codec, Rx, Lattice, Ring and Grid, in feed's order.
         core = Core(cal.buffer, self.state.s)
@@ -270,16 +270,18 @@ class MonitorEngine:
 
     def idle_frame(self) -> bytes:
         """A DIAG_FaultStatus frame for a cycle without a step (no input yet): residuals 0,
-        the latched diagnosis, MonitorState INIT, on the engine's own alive counter."""
-        lay, ei = self.layout, self.grid.ei
+        the latched diagnosis, MonitorState INIT. Its alive counter is its own: the steps'
+        frames start theirs at 0, as in a replay of the session, which has no idle cycles
+        (a receiver re-synchronises on the one jump between the two)."""
+        lay = self.layout
         m = lay.index("DIAG_FaultStatus")
         values = np.zeros(max(lay.max_signals, 1))
         values[lay.signal("DIAG_FaultStatus", "Diagnosis")] = int(self.state.diagnosis)
         values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
         data = np.zeros(8, dtype=np.uint8)
         frame_id, _, first, count = (int(v) for v in lay.msg_i[m])  # the M_* columns
-        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, int(ei[TX_COUNTER]), data)
-        ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
+        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, self._idle_counter, data)
+        self._idle_counter = (self._idle_counter + 1) % wire.COUNTER_MODULO
         return data.tobytes()
 
     def row(self, n: int) -> StatusFrame:
