@@ -103,7 +103,7 @@ def steps_frames(session, contract, ids):
     first_input = min(t for t, i, _ in session["frames"] if i == ids.actuator)
     diag = good(session["frames"], contract, "DIAG_FaultStatus")
     idle = [sig for t, _, sig in diag if t < first_input]
-    assert idle and all(str(sig["MonitorState"]) == "INIT" for sig in idle)
+    assert idle and all(sig["MonitorState"] == 0 for sig in idle)  # INIT (raw: good() keeps numbers)
     return [(t, sig) for t, _, sig in diag if t >= first_input]
 
 
@@ -278,6 +278,6 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     err = (d / "supervisor.err").read_text()
     assert mon_rc == 0 and sup_rc == 0, err
     assert err.count("receive failed") <= 1 and err.count("SUP_State send failed") <= 1, err
-    modes = [str(sig["Mode"]) for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
+    modes = [sig["Mode"] for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
     print(f"after the reset: {len(modes)} SUP_State frames, modes {sorted(set(modes))}")
-    assert len(modes) > 100 and set(modes) == {"NORMAL"}, err[-2000:]
+    assert len(modes) > 100 and set(modes) == {0}, err[-2000:]  # NORMAL
