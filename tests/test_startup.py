@@ -18,7 +18,8 @@ from sbw_can.sim.simulate import measurements
 def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
     """No input for 0.3 s: a DIAG_FaultStatus every cycle with MonitorState INIT; then the
     emulator starts and the engine's frames follow, their counter from 0 as in a replay:
-    the receiver re-synchronises on the one jump, every other frame is OK."""
+    the receiver re-synchronises on the one jump (or drops one frame as a repeat), every
+    other frame is OK."""
     channel = f"startup-{uuid.uuid4().hex[:6]}"
     mon, emu, rec = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     stop = threading.Event()
@@ -49,7 +50,7 @@ def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
     assert 0.3 / cal.T_s_s * 0.5 <= idle <= 0.3 / cal.T_s_s + 2  # one a cycle, a loaded machine may lag
     assert all(s == (E2EStatus.OK, fm.Status.INIT) for s in states[:idle])
     not_ok = [s[0] for s in states if s[0] is not E2EStatus.OK]
-    assert len(not_ok) <= 1 and set(not_ok) <= {E2EStatus.WRONG_SEQUENCE}, not_ok
+    assert len(not_ok) <= 1 and set(not_ok) <= {E2EStatus.WRONG_SEQUENCE, E2EStatus.REPEATED}, not_ok
     assert any(s[1] == fm.Status.ACTIVE for s in states[idle:])  # the engine took over after its warm-up
 
 

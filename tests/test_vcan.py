@@ -42,6 +42,11 @@ from tests.vcan_support import (
     workdir,
 )
 
+# The guest runs ~20x slower than the host and stalls now and then for tens of ms: its
+# monitor's steps go STALE for that long, which the 100 ms coverage budget (tested on the
+# host, tests/test_coverage.py) would read as blindness. Here the supervisor's silence
+# rule is what is measured, so the budget is wider.
+GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]
 REASON = vcan_reason()
 if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
     # CI runs these inside the VM and must not pass by skipping them.
@@ -57,7 +62,7 @@ def session(ids):
     rec = d / "candump.log"
     dump = record(rec)
     mon, notify = start_monitor(d)
-    sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
+    sup = start([*SBW, "supervise", *BUS, *GUEST_SUPERVISOR], d / "supervisor.err")
     notify.wait(b"READY=1", timeout=300)
     emu = start([*SBW, "emulate", *BUS, *emulate_args(SESSION)], d / "emulator.err")
     # The monitor runs until well after the fault; its SIGTERM is part of the record.
@@ -252,7 +257,7 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     resets it to NORMAL once the monitor diagnoses again."""
     d = workdir()
     mon, notify = start_monitor(d)
-    sup = start([*SBW, "supervise", *BUS, "--startup-grace", "600"], d / "supervisor.err")
+    sup = start([*SBW, "supervise", *BUS, *GUEST_SUPERVISOR], d / "supervisor.err")
     notify.wait(b"READY=1", timeout=300)
     emu = start([*SBW, "emulate", *BUS, *emulate_args(IFDOWN)], d / "emulator.err")
     mon_log = Tail(d / "monitor.err")

@@ -24,6 +24,14 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "included) before SAFE_STOP (default 10 s). SIGUSR1 resets a latched SAFE_STOP or "
         "MONITOR_DEGRADED to NORMAL with a new window",
     )
+    p.add_argument(
+        "--coverage-budget",
+        type=positive(float),
+        default=0.100,
+        metavar="S",
+        help="time the monitor may be not diagnosing within any 1 s before the supervisor "
+        "degrades (default 0.1 s, the fault-tolerant time interval of steering)",
+    )
     p.set_defaults(func=run)
 
 
@@ -42,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in SUPERVISED))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.
-        supervisor = Supervisor(layout, grace_s=args.startup_grace)
+        supervisor = Supervisor(layout, grace_s=args.startup_grace, budget_s=args.coverage_budget)
         # SIGUSR1: an operator's reset of the latched mode, taken by the loop at its next cycle
         signal.signal(signal.SIGUSR1, lambda signum, frame: supervisor.reset_requested.set())
         stop = signals.started()

@@ -207,7 +207,11 @@ class Supervisor:
     """The supervisor on a bus: checks DIAG_FaultStatus, sends SUP_State every cycle."""
 
     def __init__(
-        self, layout: Layout, start_s: float | None = None, grace_s: float = STARTUP_WINDOW_S
+        self,
+        layout: Layout,
+        start_s: float | None = None,
+        grace_s: float = STARTUP_WINDOW_S,
+        budget_s: float = BLIND_BUDGET_S,
     ) -> None:
         self.layout = layout
         self.rx = Receiver(layout, SUPERVISED)
@@ -217,6 +221,7 @@ class Supervisor:
             start_s=time.monotonic() if start_s is None else start_s,
             cycle_s=layout.cycle_s("DIAG_FaultStatus"),
             grace_s=grace_s,
+            budget_s=budget_s,
         )
         self.sent = 0
         self.reset_requested = threading.Event()  # set from a signal handler; taken by `run`
