@@ -90,7 +90,8 @@ def main() -> None:
     input_ids = {layout.frame_id(n) for n in INPUTS}
     inputs = sorted(t for t, i in seen if i in input_ids)
     actuator = sorted(t for t, i in seen if i == layout.frame_id("SBW_Actuator"))
-    diag = sorted(t for t, i in seen if i == layout.frame_id("DIAG_FaultStatus"))
+    # the steps' status frames: before the first input the monitor announces itself (INIT)
+    diag = sorted(t for t, i in seen if i == layout.frame_id("DIAG_FaultStatus") and t >= actuator[0])
     t_last_input = inputs[-1]
     proc, age = [], []
     for k, t in enumerate(diag):
