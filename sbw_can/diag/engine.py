@@ -171,7 +171,12 @@ class MonitorEngine:
         self.out = empty_out(capacity)
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
+        # idle_frame's encoding, laid out once: it runs every cycle until inputs come
         self._idle_counter = 0
+        self._diag_row = tuple(int(v) for v in lay.msg_i[lay.index("DIAG_FaultStatus")])  # the M_* columns
+        self._idle_values = np.zeros(max(lay.max_signals, 1))
+        self._idle_values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
+        self._idle_data = np.zeros(8, dtype=np.uint8)
         # The arrays are updated in place, so the argument list is built once: the fields
         # of Core, Codec, Rx, Lattice, Ring and Grid, in feed's order.
         core = Core(cal.buffer, self.state.s)
@@ -273,13 +278,9 @@ class MonitorEngine:
         the latched diagnosis, MonitorState INIT. Its alive counter is its own: the steps'
         frames start theirs at 0, as in a replay of the session, which has no idle cycles
         (a receiver re-synchronises on the one jump between the two)."""
-        lay = self.layout
-        m = lay.index("DIAG_FaultStatus")
-        values = np.zeros(max(lay.max_signals, 1))
+        lay, values, data = self.layout, self._idle_values, self._idle_data
         values[lay.signal("DIAG_FaultStatus", "Diagnosis")] = int(self.state.diagnosis)
-        values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
-        data = np.zeros(8, dtype=np.uint8)
-        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])  # the M_* columns
+        frame_id, _, first, count = self._diag_row
         wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, self._idle_counter, data)
         self._idle_counter = (self._idle_counter + 1) % wire.COUNTER_MODULO
         return data.tobytes()

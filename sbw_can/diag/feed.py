@@ -273,12 +273,13 @@ def _timebase(core, grid, lat, ring, out, e, ts):
     """Take a frame's time into the grid; returns (the time to use, events written)."""
     ef, ei = grid.ef, grid.ei
     ei[REANCHOR] = 0
-    if not ef[LAST_TS] - ts > ef[RESYNC]:
+    far_behind = ef[LAST_TS] - ts > ef[RESYNC]
+    if not far_behind:
         ei[BACK_RUN] = 0
     if ei[ANCHORED] == 0:
         ei[ANCHORED] = 1
         _anchor(grid, lat, ring, ts)
-    elif ef[LAST_TS] - ts > ef[RESYNC]:
+    elif far_behind:
         # Back by more than any input's timeout: not a reordering but a new session (a log
         # of sessions end to end) or a clock stepped back (NTP), once BACK_CONFIRM frames
         # in a row say so (one stray frame does not move the grid); until then the frame
