@@ -92,7 +92,10 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_pa
         t.join()
     for b in (emu, mon, rec):
         b.shutdown()
-    live = [bytes(m.data) for m in recorded if m.arbitration_id == ids.diag]
+    # the steps' status frames: before the first input the monitor announces itself (INIT),
+    # and one such frame may go out just after the input's timestamp, before the monitor read it
+    first_input = min(m.timestamp for m in recorded if m.arbitration_id == ids.actuator)
+    live = [bytes(m.data) for m in recorded if m.arbitration_id == ids.diag and m.timestamp >= first_input]
     assert engine.state.diagnosis.name == "YAW_RATE_SENSOR"
     path = tmp_path / "session.log"
     with open(path, "w") as f:
@@ -102,6 +105,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_pa
     replayed = [bytes.fromhex(p) for p in _payloads(tmp_path / "replayed.log")]
     # The recorder stops with the monitor: the last few live frames may not be on record,
     # and the replay steps on through the record's last timestamps. Compare what both have.
+    live = live[next(k for k in range(3) if live[k] == replayed[0]) :]
     n = min(len(live), len(replayed))
     assert n >= 2.0 / cal.T_s_s - 2
     assert live[:n] == replayed[:n]
