@@ -24,7 +24,7 @@ def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
     mon, emu, rec = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     stop = threading.Event()
     engine = MonitorEngine(cal, layout)
-    th = threading.Thread(target=run_monitor, args=(mon, engine, stop))
+    th = threading.Thread(target=run_monitor, args=(mon, engine, stop), kwargs={"announce": True})
     th.start()
     rx = Receiver(layout, ("DIAG_FaultStatus",))
     states = []
