@@ -324,10 +324,11 @@ def test_design_outside_the_grid(args):
     assert out.returncode == 2 and "outside the calibration grid, 3-40 m/s" in out.stderr
 
 
-def test_an_emulation_too_long_for_memory_is_refused(tmp_path):
-    out = sbw("emulate", "--duration", "1e7", "--output", tmp_path / "x.log")
+def test_a_simulation_too_long_for_memory_is_refused():
+    """simulate holds the run and the core's trace whole (the emulator streams instead:
+    tests/test_stream.py)."""
+    out = sbw("simulate", "--duration", "1e7")
     assert out.returncode == 2 and "GiB" in out.stderr and "limit is 4 GiB" in out.stderr
-    assert list(tmp_path.iterdir()) == []
 
 
 def test_a_motor_constant_drop_beyond_the_whole_constant_is_refused():

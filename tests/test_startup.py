@@ -1,5 +1,6 @@
 """Start-up order (issue 11): the monitor announces itself before its inputs come."""
 
+import itertools
 import threading
 import time
 import uuid
@@ -17,17 +18,16 @@ from sbw_can.sim.simulate import measurements
 
 def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
     """No input for 0.3 s: a DIAG_FaultStatus every cycle with MonitorState INIT; then the
-    emulator starts and the engine's frames follow, their counter from 0 as in a replay:
-    the receiver re-synchronises on the one jump (or drops one frame as a repeat), every
-    other frame is OK."""
+    emulator starts and the engine's frames follow, going on with the idle frames' alive
+    counter: one E2E stream, every frame OK at the receiver."""
     channel = f"startup-{uuid.uuid4().hex[:6]}"
     mon, emu, rec = (can.Bus(interface="virtual", channel=channel) for _ in range(3))
     stop = threading.Event()
     engine = MonitorEngine(cal, layout)
-    th = threading.Thread(target=run_monitor, args=(mon, engine, stop), kwargs={"announce": True})
+    th = threading.Thread(target=run_monitor, args=(mon, engine, stop))
     th.start()
     rx = Receiver(layout, ("DIAG_FaultStatus",))
-    states = []
+    states, counters = [], []
 
     def take(until):
         while time.monotonic() < until:
@@ -35,6 +35,7 @@ def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
             if m is not None and m.arbitration_id == ids.diag:
                 got = rx.check_message(m)
                 states.append((got.status, got.signals and int(got.signals["MonitorState"])))
+                counters.append(m.data[1] & 0x0F)
 
     take(time.monotonic() + 0.3)
     idle = len(states)
@@ -49,8 +50,8 @@ def test_monitor_sends_init_from_the_start_then_its_steps(cal, layout, ids):
         b.shutdown()
     assert 0.3 / cal.T_s_s * 0.5 <= idle <= 0.3 / cal.T_s_s + 2  # one a cycle, a loaded machine may lag
     assert all(s == (E2EStatus.OK, fm.Status.INIT) for s in states[:idle])
-    not_ok = [s[0] for s in states if s[0] is not E2EStatus.OK]
-    assert len(not_ok) <= 1 and set(not_ok) <= {E2EStatus.WRONG_SEQUENCE, E2EStatus.REPEATED}, not_ok
+    assert [s[0] for s in states if s[0] is not E2EStatus.OK] == []
+    assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
     assert any(s[1] == fm.Status.ACTIVE for s in states[idle:])  # the engine took over after its warm-up
 
 

@@ -113,9 +113,11 @@ def steps_frames(session, contract, ids):
 
 
 def test_no_status_frame_missed(session, contract, ids):
-    """Every step's DIAG_FaultStatus is on the bus: counters contiguous, count = steps."""
+    """Every step's DIAG_FaultStatus is on the bus: count = steps; counters contiguous
+    over the whole session, the announcements before the first input and the steps after."""
     diag = steps_frames(session, contract, ids)
-    counters = [sig["Counter"] for _, sig in diag]
+    every = good(session["frames"], contract, "DIAG_FaultStatus")
+    counters = [sig["Counter"] for _, _, sig in every]
     assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
     steps = int(session["monitor_err"].rsplit("stopped after ", 1)[1].split(" steps")[0])
     assert len(diag) == steps

@@ -118,17 +118,18 @@ def check_variant(variant: str | None) -> None:
 
 # Bytes held per 5 ms sample of a run that is simulated whole before it is used (peak
 # resident size over the run length, measured, rounded up): the truth plant's
-# measurements and the core's trace (simulate, emulate --output), and the frames
-# encoded up front for sending (emulate on a bus, demo).
+# measurements and the core's trace (simulate, thresholds), and the frames encoded up
+# front for sending (demo). The emulator streams (sbw_can.sim.stream).
 BYTES_PER_SAMPLE = {"offline": 320, "live": 640}
 MEMORY_BUDGET_BYTES = 4 << 30
 
 
-def check_run(sc: Scenario, live: bool, core: bool, workers: int = 1) -> None:
+def check_run(sc: Scenario, live: bool, core: bool, workers: int = 1, streamed: bool = False) -> None:
     """ValueError (exit 2) for a run that could only end in a silent NONE or a crash: a
     speed outside the calibrated range (the core is SUSPENDED throughout), a fault outside
     the run or within the core's warm-up, and (`core`: the core runs over it) a run no
-    longer than the warm-up; or a run too long to hold in memory."""
+    longer than the warm-up; or a run too long to hold in memory (unless `streamed`: the
+    emulator's runs go out in pieces)."""
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.params import load_settings, load_vehicle
 
@@ -154,6 +155,8 @@ def check_run(sc: Scenario, live: bool, core: bool, workers: int = 1) -> None:
                 f"{warmup:g} s warm-up (before, the observers start on the faulty sensor) and within "
                 f"the run; give {warmup:g} <= onset < duration ({sc.duration_s:g} s)"
             )
+    if streamed:
+        return
     per = BYTES_PER_SAMPLE["live" if live else "offline"] * workers
     need = (sc.duration_s / T_s + 1) * per
     if need > MEMORY_BUDGET_BYTES:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import itertools
+import shutil
 import sys
 from pathlib import Path
 
@@ -41,35 +43,43 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.sim import emulator
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.params import load_settings
-    from sbw_can.sim.simulate import measurements
 
     if args.info:
         print(emulator.info(load_contract(args.dbc)))
         return 0
     sc = scenario_of(args)
-    check_run(sc, live=not args.output, core=False)
+    check_run(sc, live=not args.output, core=False, streamed=True)
     with Outputs(inputs=(args.dbc,)) as outs:
         output = outs.add(args.output, "--output")
         contract = load_contract(args.dbc)
         T_s = float(load_settings(settings_path())["core"]["T_s_s"])
-        meas = measurements(sc, T_s, cache=True)
         if output:
+            need = emulator.log_bytes(contract.layout, sc.duration_s)
+            free = shutil.disk_usage(output.parent).free
+            if need > free:
+                raise ValueError(
+                    f"--duration {sc.duration_s:g} s: the log would take about {need / 2**30:.1f} GiB, "
+                    f"{output.parent} has {free / 2**30:.1f} GiB free"
+                )
             try:
                 channel = getattr(args, "channel", None) or "vcan0"
-                n = emulator.write_log(meas, contract.layout, T_s, output, channel=channel)
+                pieces = emulator.run_pieces(sc, T_s, cache=True)
+                n = emulator.write_log(pieces, contract.layout, T_s, output, channel=channel)
             except OSError as exc:
                 raise ValueError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     if args.output:
         print(f"wrote {n} frames ({args.duration:g} s of bus time) to {args.output}", file=sys.stderr)
         return 0
     setup_logging(args)
-    # Encoded up front: while sending, each cycle costs a send and nothing else.
-    frames = list(emulator.frames_from(meas, contract.layout, T_s))
     stop = stop_on_signals()
+    # Encoded ahead by a thread: while sending, each cycle costs a send and nothing else.
+    frames = emulator.frames_ahead(emulator.run_pieces(sc, T_s, cache=True), contract.layout, T_s, stop)
+    first = next(frames, None)  # the first piece before the bus opens: its frames go out on time
     bus = open_bus(args, receive=())
     try:
-        n = emulator.send_live(bus, frames, stop)
+        n = emulator.send_live(bus, itertools.chain((first,) if first else (), frames), stop)
     finally:
+        stop.set()  # the producer thread ends too
         bus.shutdown()
     print(f"sent {n} frames", file=sys.stderr)
     return 0

@@ -105,7 +105,6 @@ def run_monitor(
     notifier: SystemdNotifier | None = None,
     on_status: Callable[[StatusFrame], None] | None = None,
     on_batch: Callable[[], None] | None = None,
-    announce: bool = False,
 ) -> None:
     """Receive, step, send DIAG_FaultStatus, until `stop` is set. Never raises on input.
     `on_status` gets every status frame, `on_batch` is called after each batch."""
@@ -138,9 +137,7 @@ def run_monitor(
                 _send(reader, engine.diag_id, out.d[k].tobytes(), tx)
                 if on_status is not None:
                     on_status(engine.row(k))
-        # Off by default for now: the idle frames' alive counter jumps where the steps' take
-        # over (one E2E error at the supervisor), or the steps' frames differ from a replay's.
-        if announce and engine.next_step_t is None and time.monotonic() >= next_idle:
+        if engine.next_step_t is None and time.monotonic() >= next_idle:
             # Up, but no input has come yet: say so every cycle (MonitorState INIT), so a
             # supervisor knows the monitor is alive and not yet diagnosing.
             _send(reader, engine.diag_id, engine.idle_frame(), tx)

@@ -60,6 +60,7 @@ from sbw_can.diag.feed import (
     SPD_V,
     STEPS,
     T_S,
+    TX_COUNTER,
     YAW_R,
     Codec,
     Core,
@@ -172,7 +173,6 @@ class MonitorEngine:
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
         # idle_frame's encoding, laid out once: it runs every cycle until inputs come
-        self._idle_counter = 0
         self._diag_row = tuple(int(v) for v in lay.msg_i[lay.index("DIAG_FaultStatus")])  # the M_* columns
         self._idle_values = np.zeros(max(lay.max_signals, 1))
         self._idle_values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
@@ -275,14 +275,15 @@ class MonitorEngine:
 
     def idle_frame(self) -> bytes:
         """A DIAG_FaultStatus frame for a cycle without a step (no input yet): residuals 0,
-        the latched diagnosis, MonitorState INIT. Its alive counter is its own: the steps'
-        frames start theirs at 0, as in a replay of the session, which has no idle cycles
-        (a receiver re-synchronises on the one jump between the two)."""
-        lay, values, data = self.layout, self._idle_values, self._idle_data
+        the latched diagnosis, MonitorState INIT. It takes the next value of the alive
+        counter the steps' frames go on with: on the bus the message is one E2E stream.
+        (A replay has no idle cycles: its frames equal the live ones but for the counter,
+        shifted by the idle frames sent, and the CRC over it.)"""
+        lay, values, data, ei = self.layout, self._idle_values, self._idle_data, self.grid.ei
         values[lay.signal("DIAG_FaultStatus", "Diagnosis")] = int(self.state.diagnosis)
         frame_id, _, first, count = self._diag_row
-        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, self._idle_counter, data)
-        self._idle_counter = (self._idle_counter + 1) % wire.COUNTER_MODULO
+        wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, ei[TX_COUNTER], data)
+        ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
         return data.tobytes()
 
     def row(self, n: int) -> StatusFrame:

@@ -4,16 +4,18 @@ The frames carry exactly the measurements `sbw-can simulate` feeds the core (sam
 scenario, same seed, same samples), each message at its DBC cycle time, protected by
 E2E Profile 1. Live, frames go out on monotonic deadlines (start + n T_s, so the
 period does not drift with the time spent sending); to a file, they are written as a
-candump log on the simulated clock, as fast as the machine allows.
+candump log on the simulated clock, as fast as the machine allows. A long run streams:
+the plant runs in pieces (sbw_can.sim.stream) encoded and sent or written as they come.
 """
 
 from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from queue import Full, Queue
 
 import can
 import numpy as np
@@ -25,7 +27,11 @@ from sbw_can.bus.contract import INPUTS, Contract, bus_load
 from sbw_can.bus.frames import frame_io
 from sbw_can.bus.logs import write_frames
 from sbw_can.bus.wire import Layout
-from sbw_can.sim.scenario import Measurements
+from sbw_can.sim.scenario import Measurements, Scenario
+from sbw_can.sim.simulate import measurements
+
+# Runs up to this long are simulated whole and cached; longer ones stream in pieces.
+CACHED_S = 600.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -47,10 +53,11 @@ def _signals(meas: Measurements) -> dict[str, dict[str, np.ndarray]]:
 
 
 @kernel
-def _encode_rows(sig_i, sig_f, first, count, frame_id, values, data):
-    """Row r of values (n, count) into data[r], alive counter r mod 15."""
+def _encode_rows(sig_i, sig_f, first, count, frame_id, values, counter0, data):
+    """Row r of values (n, count) into data[r], alive counter (counter0 + r) mod 15."""
     for r in range(values.shape[0]):
-        wire.encode_into(sig_i, sig_f, first, count, frame_id, values[r], r % wire.COUNTER_MODULO, data[r])
+        counter = (counter0 + r) % wire.COUNTER_MODULO
+        wire.encode_into(sig_i, sig_f, first, count, frame_id, values[r], counter, data[r])
 
 
 def frame_arrays(
@@ -58,21 +65,27 @@ def frame_arrays(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(t, ids, data) of the emulated ECUs' frames in time order, within one instant by
     identifier (priority); each message every cycle, encoded (saturated at the DBC's
-    ranges) with counter and CRC by the compiled codec, all samples at once."""
+    ranges) with counter and CRC by the compiled codec, all samples at once.
+
+    `meas` may be a piece of a run (PlantStream): its steps are numbered from the time of
+    its first, so that the pieces' frames are the frames of the run whole."""
     lay = layout
     signals = _signals(meas)
     n_samples = meas.t_s.shape[0]
+    step0 = round(float(meas.t_s[0]) / T_s) if n_samples else 0
     parts = []
     for name in INPUTS:
         m = lay.index(name)
         frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
-        rows = np.arange(0, n_samples, round(lay.cycle_s(name) / T_s))
+        every = round(lay.cycle_s(name) / T_s)
+        rows = np.arange(-step0 % every, n_samples, every)  # the steps on the message's cycle
         values = np.empty((rows.shape[0], count))
         for q, sig in enumerate(lay.signal_names[m]):
             values[:, q] = np.asarray(signals[name][sig], dtype=np.float64)[rows]
         data = np.zeros((rows.shape[0], 8), dtype=np.uint8)
-        _encode_rows(lay.sig_i, lay.sig_f, first, count, frame_id, values, data)
-        parts.append((rows, np.full(rows.shape[0], frame_id, dtype=np.int64), data))
+        counter0 = -(-step0 // every)  # frames of this message before the piece
+        _encode_rows(lay.sig_i, lay.sig_f, first, count, frame_id, values, counter0, data)
+        parts.append((rows + step0, np.full(rows.shape[0], frame_id, dtype=np.int64), data))
     sample = np.concatenate([p[0] for p in parts])
     ids = np.concatenate([p[1] for p in parts])
     data = np.concatenate([p[2] for p in parts])
@@ -85,6 +98,55 @@ def frames_from(meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0)
     t, ids, data = frame_arrays(meas, layout, T_s, t0)
     for k in range(t.shape[0]):
         yield Frame(float(t[k]), int(ids[k]), data[k].tobytes())
+
+
+def run_pieces(sc: Scenario, T_s: float, cache: bool = False) -> Iterator[Measurements]:
+    """The scenario's measurements in pieces: a run of up to CACHED_S whole (kept on disk
+    with `cache`, so that a second start needs neither numba nor scipy), a longer one
+    streamed (PlantStream.pieces), with the same values either way."""
+    if sc.duration_s <= CACHED_S:
+        yield measurements(sc, T_s, cache=cache)
+        return
+    from sbw_can.sim.stream import PlantStream
+
+    yield from PlantStream(sc, T_s).pieces()
+
+
+def frames_ahead(
+    pieces: Iterator[Measurements], layout: Layout, T_s: float, stop: threading.Event, depth: int = 3
+) -> Iterator[Frame]:
+    """The pieces' frames, encoded by a thread up to `depth` pieces ahead of the consumer,
+    so that a sender on deadlines never waits for the plant. An error in the producer is
+    raised in the consumer."""
+    queue: Queue[list[Frame] | BaseException | None] = Queue(maxsize=depth)
+
+    def put(item: list[Frame] | BaseException | None) -> bool:
+        while not stop.is_set():
+            try:
+                queue.put(item, timeout=0.1)
+                return True
+            except Full:
+                continue
+        return False
+
+    def produce() -> None:
+        try:
+            for piece in pieces:
+                if not put(list(frames_from(piece, layout, T_s))):
+                    return
+        except BaseException as exc:  # handed to the consumer, which raises it
+            put(exc)
+            return
+        put(None)
+
+    threading.Thread(target=produce, name="emulator-plant", daemon=True).start()
+    while True:
+        item = queue.get()
+        if item is None:
+            return
+        if isinstance(item, BaseException):
+            raise item
+        yield from item
 
 
 def send_live(
@@ -151,17 +213,35 @@ def info(contract: Contract) -> str:
     return "\n".join(lines)
 
 
+# A candump -l line of an 8-byte classic frame on a 5-character channel, in bytes:
+# "(1700000000.123456) vcan0 0C0#0011223344556677\n".
+LOG_LINE_BYTES = 47
+
+
+def log_bytes(layout: Layout, duration_s: float) -> int:
+    """Size of the emulator's candump log of a run (channel names up to 5 characters)."""
+    per_s = sum(1.0 / layout.cycle_s(name) for name in INPUTS)
+    return int(per_s * duration_s * LOG_LINE_BYTES)
+
+
 def emulator_load(contract: Contract) -> float:
     """Worst-case bus load of the emulated messages, fraction of the bitrate."""
     return sum(r[4] for r in bus_load(contract, INPUTS))
 
 
 def write_log(
-    meas: Measurements, layout: Layout, T_s: float, path: Path, channel: str = "vcan0", t0: float = 0.0
+    meas: Measurements | Iterable[Measurements],
+    layout: Layout,
+    T_s: float,
+    path: Path,
+    channel: str = "vcan0",
+    t0: float = 0.0,
 ) -> int:
-    """The emulator's frames as a candump -l log at `path`; returns the frames written."""
+    """The emulator's frames as a candump -l log at `path`, from a run's measurements or
+    its pieces in order (written as they come); returns the frames written."""
+    pieces = (meas,) if isinstance(meas, Measurements) else meas
     with open(path, "wb") as out:
-        return write_frames(out, *frame_arrays(meas, layout, T_s, t0), channel)
+        return sum(write_frames(out, *frame_arrays(p, layout, T_s, t0), channel) for p in pieces)
 
 
 flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

@@ -55,23 +55,42 @@ def _program(name: str, t: np.ndarray) -> tuple[np.ndarray, float]:
     raise ValueError(f"unknown manoeuvre {name!r}; one of {MANEUVERS}")
 
 
-def road_wheel_command(
-    name: str,
-    p: VehicleParams,
-    V_m_s: float,
-    duration_s: float,
-    dt_s: float,
-    rng: np.random.Generator,
-    lat_accel_m_s2: float = 4.0,
-    driver_noise_deg: float = 0.1,
-) -> np.ndarray:
-    """Road-wheel command (rad) at dt_s for `duration_s`, peak lateral accel ~`lat_accel_m_s2`."""
-    n = round(duration_s / dt_s) + 1
-    t = np.arange(n) * dt_s
-    shape, f = _program(name, t)
-    amp = min(lat_accel_m_s2 / lat_accel_gain(p, V_m_s, f), MAX_ROAD_WHEEL_RAD)
-    # Driver corrections: white noise through a 1 Hz second-order low-pass.
-    b, a = scipy.signal.butter(2, 1.0, fs=1.0 / dt_s)
-    corr = scipy.signal.lfilter(b, a, rng.normal(0.0, 1.0, n))
-    corr *= math.radians(driver_noise_deg) / max(float(np.std(corr)), 1e-12)
-    return amp * shape + corr
+class RoadWheelCommand:
+    """The driver's road-wheel command (rad) at dt_s, peak lateral accel ~`lat_accel_m_s2`,
+    handed out in consecutive pieces (`take`): any split of a run gives the same samples.
+
+    The manoeuvre's shape is a function of time; the driver's corrections are white noise
+    (drawn in order from `rng`) through a 1 Hz second-order low-pass whose state carries
+    over between pieces, scaled to `driver_noise_deg` rms by the filter's stationary gain.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        p: VehicleParams,
+        V_m_s: float,
+        dt_s: float,
+        rng: np.random.Generator,
+        lat_accel_m_s2: float = 4.0,
+        driver_noise_deg: float = 0.1,
+    ) -> None:
+        _, f = _program(name, np.zeros(1))  # an unknown name fails here, before any work
+        self.name, self.dt_s, self.rng = name, dt_s, rng
+        self.amp = min(lat_accel_m_s2 / lat_accel_gain(p, V_m_s, f), MAX_ROAD_WHEEL_RAD)
+        self.b, self.a = scipy.signal.butter(2, 1.0, fs=1.0 / dt_s)
+        # rms of the filter's output for unit white noise: sqrt(sum h_k^2) of its impulse
+        # response, taken over 60 s (the 1 Hz poles have decayed by ~1e-160 by then).
+        impulse = np.zeros(round(60.0 / dt_s))
+        impulse[0] = 1.0
+        rms = math.sqrt(float(np.sum(scipy.signal.lfilter(self.b, self.a, impulse) ** 2)))
+        self.scale = math.radians(driver_noise_deg) / rms
+        self.zi = np.zeros(max(len(self.a), len(self.b)) - 1)
+        self.next_k = 0
+
+    def take(self, n: int) -> np.ndarray:
+        """The next n samples of the command."""
+        t = np.arange(self.next_k, self.next_k + n) * self.dt_s
+        self.next_k += n
+        shape, _ = _program(self.name, t)
+        corr, self.zi = scipy.signal.lfilter(self.b, self.a, self.rng.normal(0.0, 1.0, n), zi=self.zi)
+        return self.amp * shape + self.scale * corr

@@ -13,8 +13,9 @@ What differs from the observers' model, as on the real car:
 Sudden faults are injected at an onset: steer-angle sensor bias (deg), yaw-rate sensor
 bias (deg/s), current-sensor bias (A), motor-constant drop (fraction lost).
 
-The integration runs compiled (numba) at 1 ms with RK4; the sensors are sampled at
-the monitor's T_s and held at the message cycles.
+The integration runs compiled (numba) at 1 ms with RK4, in pieces that carry its state
+(sbw_can.sim.stream); the sensors are sampled at the monitor's T_s and held at the
+message cycles.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from numba import njit
 from firmware_model.kernel_cache import flush_stale
 from sbw_can._jit import KERNEL_SOURCES
 from sbw_can.sim.params import G_M_S2, VehicleParams
-from sbw_can.sim.scenario import FAULTS, Measurements
+from sbw_can.sim.scenario import FAULTS
 
 MISMATCHED = (
     "m_kg",
@@ -189,34 +190,43 @@ def _deriv(p, x, i_true, out):
     return (Ff + Fr) / m
 
 
-@njit(cache=True)
-def _integrate(p, cmd, steer_noise, x0, n_sub, x_log, i_log, ay_log, steer_meas_log):
-    """RK4 over the 1 kHz controller grid; logs every `n_sub`-th controller step.
+# The carried state of a run between pieces: the truth x, then the PID's integral.
+INTEG = N_X
+N_CARRY = N_X + 1
 
-    cmd: road-wheel command (rad) per controller step; steer_noise: noise of the
-    angle sensor as the controller reads it (rad). Faults acting here: FAULT_STEER_BIAS
-    on the angle the controller reads (rad), FAULT_MOTOR_CONSTANT_DROP on the torque
-    (fraction); the yaw-rate and current biases touch only the reported values.
+
+@njit(cache=True)
+def _integrate(p, cmd, s0, steer_noise, carry, n_sub, x_log, i_log, ay_log, steer_meas_log):
+    """RK4 over the 1 kHz controller grid from controller step s0, logging every
+    `n_sub`-th step into the logs' rows; `carry` holds x and the PID integral in and out,
+    so a run integrated in pieces is the run integrated whole.
+
+    cmd[j]: road-wheel command (rad) at controller step s0 - 1 + j (one neighbour each
+    side of the piece for the command's rate and acceleration, taken as 0 at step 0);
+    steer_noise[j]: noise of the angle sensor as the controller reads it at step s0 + j.
+    Faults acting here: FAULT_STEER_BIAS on the angle the controller reads (rad),
+    FAULT_MOTOR_CONSTANT_DROP on the torque (fraction); the yaw-rate and current biases
+    touch only the reported values.
     """
     dt = p.dt_s
     fault = int(p.fault)
-    x = x0.copy()
+    x = carry[:N_X].copy()
+    integ = carry[INTEG]
     k1 = np.empty(N_X)
     k2 = np.empty(N_X)
     k3 = np.empty(N_X)
     k4 = np.empty(N_X)
     xt = np.empty(N_X)
-    integ = 0.0
-    n = cmd.shape[0]
-    for s in range(min(n, x_log.shape[0] * n_sub)):
+    for j in range(x_log.shape[0] * n_sub):
+        s = s0 + j
         t = s * dt
         faulted = t >= p.onset_s
-        meas = x[DELTA] + steer_noise[s]
+        meas = x[DELTA] + steer_noise[j]
         if faulted and fault == FAULT_STEER_BIAS:
             meas += p.mag
-        c = cmd[s]
-        c_dot = (cmd[s + 1] - cmd[s - 1]) / (2.0 * dt) if 0 < s < n - 1 else 0.0
-        c_ddot = (cmd[s + 1] - 2.0 * c + cmd[s - 1]) / (dt * dt) if 0 < s < n - 1 else 0.0
+        c = cmd[j + 1]
+        c_dot = (cmd[j + 2] - cmd[j]) / (2.0 * dt) if s > 0 else 0.0
+        c_ddot = (cmd[j + 2] - 2.0 * c + cmd[j]) / (dt * dt) if s > 0 else 0.0
         e = c - meas
         # Rate from the motor's own encoder (not the diagnosed angle sensor).
         torque = (
@@ -246,15 +256,17 @@ def _integrate(p, cmd, steer_noise, x0, n_sub, x_log, i_log, ay_log, steer_meas_
         for q in range(N_X):
             xt[q] = x[q] + dt * k3[q]
         _deriv(p, xt, i_true * kt_scale, k4)
-        if s % n_sub == 0:
-            j = s // n_sub
+        if j % n_sub == 0:
+            r = j // n_sub
             for q in range(N_X):
-                x_log[j, q] = x[q]
-            i_log[j] = i_true
-            ay_log[j] = ay
-            steer_meas_log[j] = meas
+                x_log[r, q] = x[q]
+            i_log[r] = i_true
+            ay_log[r] = ay
+            steer_meas_log[r] = meas
         for q in range(N_X):
             x[q] += dt / 6.0 * (k1[q] + 2.0 * k2[q] + 2.0 * k3[q] + k4[q])
+    carry[:N_X] = x
+    carry[INTEG] = integ
 
 
 def mismatched(p: VehicleParams, rng: np.random.Generator, spread: float) -> VehicleParams:
@@ -262,54 +274,29 @@ def mismatched(p: VehicleParams, rng: np.random.Generator, spread: float) -> Veh
     return p.scaled(**{n: float(rng.uniform(1.0 - spread, 1.0 + spread)) for n in MISMATCHED})
 
 
-def _sample_hold(values: np.ndarray, T_s: float, cycle_s: float) -> np.ndarray:
-    every = round(cycle_s / T_s)
-    idx = (np.arange(values.shape[0]) // every) * every
-    return values[idx]
-
-
-def _quantise(x: np.ndarray, lsb: float) -> np.ndarray:
-    return np.round(x / lsb) * lsb
-
-
-def simulate_plant(
-    truth: VehicleParams,
-    nominal: VehicleParams,
-    cmd_road_rad: np.ndarray,
-    V_m_s: float,
-    T_s: float,
-    rng: np.random.Generator,
-    fault: str = "none",
-    magnitude: float = 0.0,
-    onset_s: float = math.inf,
-    extras: PlantExtras | None = None,
-    sensors: Sensors | None = None,
-) -> Measurements:
-    """Integrate the truth plant under `cmd_road_rad` (road-wheel command at 1/ctrl_dt_s).
-
-    The controller is tuned on the nominal parameters (it does not know the truth).
-    """
-    extras = extras or DEFAULT_EXTRAS
-    sensors = sensors or default_sensors()
+def fault_si(fault: str, magnitude: float) -> float:
+    """A fault's magnitude in SI units (rad, rad/s, A or fraction of k_m lost)."""
     if fault not in FAULTS:
         raise ValueError(f"unknown fault {fault!r}; one of {FAULTS}")
-    dt = extras.ctrl_dt_s
-    n_sub = round(T_s / dt)
-    if abs(n_sub * dt - T_s) > 1e-12:
-        raise ValueError("T_s must be a multiple of the controller period")
-    n_ctrl = cmd_road_rad.shape[0]
-    n = n_ctrl // n_sub
+    if fault in ("steer-angle-bias", "yaw-rate-bias"):
+        return math.radians(magnitude)
+    return 0.0 if fault == "none" else magnitude
+
+
+def plant_params(
+    truth: VehicleParams,
+    nominal: VehicleParams,
+    V_m_s: float,
+    fault: str,
+    magnitude: float,
+    onset_s: float,
+    extras: PlantExtras,
+) -> PlantParams:
+    """What the integrator reads: the truth vehicle, and a controller tuned on the nominal
+    parameters (it does not know the truth) to the extras' closed-loop bandwidth."""
     w, z = extras.ctrl_omega_rad_s, extras.ctrl_zeta
     J, bw = nominal.J_w_kg_m2, nominal.b_w_N_m_s_rad
     Kp = J * w * w
-    fault_code = FAULTS.index(fault)
-    mag_si = {
-        "none": 0.0,
-        "steer-angle-bias": math.radians(magnitude),
-        "yaw-rate-bias": math.radians(magnitude),
-        "current-sensor-bias": magnitude,
-        "motor-constant-drop": magnitude,
-    }[fault]
     values = {
         "m_kg": truth.m_kg,
         "a_m": truth.a_m,
@@ -333,61 +320,12 @@ def simulate_plant(
         "b_ff_N_m_s_rad": bw,
         "k_t_nom_N_m_A": nominal.torque_per_amp_N_m_A,
         "i_lim_A": extras.current_limit_A,
-        "dt_s": dt,
+        "dt_s": extras.ctrl_dt_s,
         "onset_s": onset_s,
-        "fault": fault_code,
-        "mag": mag_si,
+        "fault": FAULTS.index(fault),
+        "mag": fault_si(fault, magnitude),
     }
-    p = PlantParams(**{name: float(v) for name, v in values.items()})
-    steer_noise_ctrl = rng.normal(0.0, math.radians(sensors.steer_noise_deg), n_ctrl)
-    x_log = np.zeros((n, N_X))
-    i_log = np.zeros(n)
-    ay_log = np.zeros(n)
-    steer_log = np.zeros(n)
-    _integrate(
-        p,
-        np.ascontiguousarray(cmd_road_rad, dtype=np.float64),
-        steer_noise_ctrl,
-        np.zeros(N_X),
-        n_sub,
-        x_log,
-        i_log,
-        ay_log,
-        steer_log,
-    )
-
-    t = np.arange(n) * T_s
-    after = t >= onset_s
-    # The angle the controller read is the one the Actuator frame reports.
-    steer = steer_log
-    yaw = x_log[:, R] + rng.normal(0.0, math.radians(sensors.yaw_noise_deg_s), n)
-    cur = i_log + rng.normal(0.0, sensors.current_noise_A, n)
-    spd = V_m_s + rng.normal(0.0, sensors.speed_noise_m_s, n)
-    if fault == "yaw-rate-bias":
-        yaw = yaw + np.where(after, mag_si, 0.0)
-    elif fault == "current-sensor-bias":
-        cur = cur + np.where(after, mag_si, 0.0)
-    steer_q = np.radians(_quantise(np.degrees(steer), sensors.steer_lsb_deg))
-    cur_q = _quantise(cur, sensors.current_lsb_A)
-    yaw_q = np.radians(_quantise(np.degrees(yaw), sensors.yaw_lsb_deg_s))
-    spd_q = _quantise(spd, sensors.speed_lsb_m_s)
-    return Measurements(
-        t_s=t,
-        current_A=_sample_hold(cur_q, T_s, sensors.actuator_cycle_s),
-        yaw_rate_rad_s=_sample_hold(yaw_q, T_s, sensors.yaw_cycle_s),
-        steer_angle_rad=_sample_hold(steer_q, T_s, sensors.actuator_cycle_s),
-        speed_m_s=_sample_hold(spd_q, T_s, sensors.speed_cycle_s),
-        lat_accel_m_s2=_sample_hold(ay_log, T_s, sensors.yaw_cycle_s),
-        handwheel_rad=_sample_hold(
-            np.radians(
-                _quantise(np.degrees(cmd_road_rad[::n_sub][:n] * nominal.r_s), sensors.handwheel_lsb_deg)
-            ),
-            T_s,
-            sensors.driver_cycle_s,
-        ),
-        true_state=x_log,
-        true_current_A=i_log,
-    )
+    return PlantParams(**{name: float(v) for name, v in values.items()})
 
 
 flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes

@@ -12,7 +12,7 @@ import numpy as np
 import firmware_model as fm
 from sbw_can._cache import cache_dir, source_hash, store
 from sbw_can.sim.calibration import default_calibration
-from sbw_can.sim.params import VehicleParams, load_vehicle
+from sbw_can.sim.params import VehicleParams
 from sbw_can.sim.scenario import FAULT_UNITS, FAULTS, Measurements, Scenario
 
 if TYPE_CHECKING:
@@ -59,6 +59,7 @@ def measurements(
         code = source_hash(
             "sbw_can.sim.plant",
             "sbw_can.sim.maneuvers",
+            "sbw_can.sim.stream",
             "sbw_can.sim.simulate",
             "sbw_can.sim.model",
             data=("corvette_c5.toml", "sbw.dbc"),
@@ -70,26 +71,10 @@ def measurements(
                 return Measurements(**{f.name: z[f.name] for f in fields(Measurements)})
         except (OSError, KeyError, ValueError):
             pass
-    from sbw_can.sim import plant
-    from sbw_can.sim.maneuvers import road_wheel_command
+    from sbw_can.sim.stream import PlantStream
 
-    extras = extras or plant.DEFAULT_EXTRAS
-    nominal = nominal or load_vehicle()
-    rng = np.random.default_rng(sc.seed)
-    truth = plant.mismatched(nominal, rng, sc.mismatch)
-    cmd = road_wheel_command(
-        sc.maneuver,
-        nominal,
-        sc.speed_m_s,
-        sc.duration_s,
-        extras.ctrl_dt_s,
-        rng,
-        lat_accel_m_s2=sc.lat_accel_m_s2,
-    )
-    onset = sc.onset_s if sc.fault != "none" else math.inf
-    meas = plant.simulate_plant(
-        truth, nominal, cmd, sc.speed_m_s, T_s, rng, sc.fault, sc.magnitude_value, onset, extras, sensors
-    )
+    run = PlantStream(sc, T_s, nominal, extras, sensors)
+    meas = run.take(run.n_steps)  # the run whole: one piece
     if path is not None:
         arrays = {f.name: getattr(meas, f.name) for f in fields(Measurements)}
         store(path, lambda tmp: np.savez(tmp, **arrays))  # tmp ends in .npz: kept as named
