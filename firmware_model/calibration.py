@@ -104,8 +104,11 @@ class Calibration:
             self.threshold_gain2 or zeros,
         )
         thr = np.array(tables, dtype=np.float64)
-        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(thr))):
-            raise ValueError("calibration: tables hold non-finite values")
+        # NaN thresholds mark speeds without calibration data (the core is SUSPENDED there),
+        # in all four rows alike; infinities are never a threshold.
+        gap = np.isnan(thr)
+        if not (np.all(np.isfinite(obs)) and not np.any(np.isinf(thr)) and np.all(gap == gap[0])):
+            raise ValueError("calibration: tables hold non-finite values (NaN only for all four at a speed)")
         head = np.zeros(C_OBS)
         head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
         head[C_LOGV0] = math.log(self.v_min_m_s)

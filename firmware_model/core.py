@@ -264,6 +264,9 @@ def step_kernel(
         return _not_running(s, Status.INPUT_INVALID.value)
     if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
         return _not_running(s, Status.SUSPENDED.value)
+    n, k0, w, k = _grid(c, v)
+    if not math.isfinite(c[int(c[C_THR]) + k]):  # a speed the calibration had no data for
+        return _not_running(s, Status.SUSPENDED.value)
     if s[S_GAP] > 0.0:
         if s[S_STATUS] == Status.INPUT_INVALID.value and s[S_WARM] < c[C_SETTLE]:
             # back from a gap: the observers' correction of what they predicted is a
@@ -292,8 +295,6 @@ def step_kernel(
         s[S_GAP] = 0.0
         s[S_WARM] = c[C_WARMUP]
         s[S_PENDING] = 0.0
-
-    n, k0, w, k = _grid(c, v)
 
     rho1 = s[X1 + DELTA] - d
     rho2 = s[X2 + DELTA] - d
@@ -376,9 +377,10 @@ def step(
     rho1', rho2' are the residuals of eq. (5)-(6) after the high-pass filter H(s).
     `handwheel_angle_rad` (the driver's command) scales adaptive thresholds; when it
     is unknown (NaN) the calibration's worst-case excitation is assumed.
-    A non-finite input flags `INPUT_INVALID`; a speed outside the calibration range
-    flags `SUSPENDED`; in both cases no diagnosis is drawn and the observers are
-    re-initialised from the next valid sample.
+    A non-finite input flags `INPUT_INVALID`; a speed outside the calibration range, or
+    one its thresholds are NaN at (no calibration data there), flags `SUSPENDED`; in
+    both cases no diagnosis is drawn and the observers are re-initialised from the next
+    valid sample.
     """
     y1, y2, dg, st = step_kernel(
         cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad

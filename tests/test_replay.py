@@ -13,7 +13,6 @@ import uuid
 
 import can
 import pytest
-from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
 
 from sbw_can.bus.logs import LogError, candump_line
 from sbw_can.diag.daemon import run_monitor
@@ -22,6 +21,7 @@ from sbw_can.diag.replay import replay, summary
 from sbw_can.sim.emulator import frames_from, send_live, write_log
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements, run_scenario
+from tests.e2e_support import aligned, contiguous
 
 
 def _time(line: str) -> float:
@@ -36,14 +36,6 @@ def _restamped(line: str, t: float) -> str:
 
 def _times(path) -> list[float]:
     return [_time(line) for line in path.read_text().splitlines()]
-
-
-def counter_zero(data: bytes, frame_id: int) -> bytes:
-    """The frame with its E2E Profile 1 alive counter set to 0 and the CRC over that."""
-    out = bytearray(data)
-    out[1] &= 0xF0
-    e2e_p01_protect(out, frame_id, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
-    return bytes(out)
 
 
 def _payloads(path) -> list[str]:
@@ -104,8 +96,7 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_pa
     # the steps' status frames: before the first input the monitor announces itself (INIT),
     # and one such frame may go out just after the input's timestamp, before the monitor read it
     first_input = min(m.timestamp for m in recorded if m.arbitration_id == ids.actuator)
-    diag = [bytes(m.data) for m in recorded if m.arbitration_id == ids.diag]
-    assert all(((b[1] & 15) - (a[1] & 15)) % 15 == 1 for a, b in itertools.pairwise(diag))  # one E2E stream
+    assert contiguous([bytes(m.data) for m in recorded if m.arbitration_id == ids.diag])  # one E2E stream
     live = [bytes(m.data) for m in recorded if m.arbitration_id == ids.diag and m.timestamp >= first_input]
     assert engine.state.diagnosis.name == "YAW_RATE_SENSOR"
     path = tmp_path / "session.log"
@@ -115,13 +106,12 @@ def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_pa
     eng2, _, _ = replay(path, cal, layout, tmp_path / "replayed.log")
     replayed = [bytes.fromhex(p) for p in _payloads(tmp_path / "replayed.log")]
     # The replay has no idle cycles: its alive counter starts at 0, the live one goes on from
-    # the announcements'. Both run contiguously; with the counter set to one value (and the
-    # CRC taken over it, by autosar-e2e) the frames are equal.
-    assert all(((b[1] & 15) - (a[1] & 15)) % 15 == 1 for a, b in itertools.pairwise(replayed))
-    live, replayed = [counter_zero(d, ids.diag) for d in live], [counter_zero(d, ids.diag) for d in replayed]
+    # the announcements'. Both run contiguously, and but for the counter (and the CRC over
+    # it) the frames are equal (tests/e2e_support.py).
+    assert contiguous(replayed)
+    live, replayed = aligned(live, replayed, ids.diag)
     # The recorder stops with the monitor: the last few live frames may not be on record,
     # and the replay steps on through the record's last timestamps. Compare what both have.
-    live = live[next(k for k in range(3) if live[k : k + 3] == replayed[:3]) :]
     n = min(len(live), len(replayed))
     assert n >= 2.0 / cal.T_s_s - 2
     assert live[:n] == replayed[:n]

@@ -23,6 +23,7 @@ import time
 import pytest
 
 from sbw_can.bus.codec import Transmitter
+from tests.e2e_support import aligned, contiguous
 from tests.vcan_scenarios import CANPLAYER, FLOOD, IFDOWN, SESSION, emulate_args
 from tests.vcan_support import (
     BUS,
@@ -139,7 +140,8 @@ def test_emulator_periods_hold_on_the_kernel_bus(session, contract):
 
 
 def test_replay_of_the_recording_gives_the_live_decisions(session, ids):
-    """`sbw-can replay` of candump's record: the same DIAG_FaultStatus frames, step by step."""
+    """`sbw-can replay` of candump's record: the same DIAG_FaultStatus frames, step by step
+    (but for the alive counter, which live goes on from the announcements')."""
     out = session["dir"] / "replayed.log"
     r = subprocess.run(
         [*SBW, "replay", str(session["record"]), "--output", str(out), "--json"],
@@ -151,6 +153,8 @@ def test_replay_of_the_recording_gives_the_live_decisions(session, ids):
     first_input = min(t for t, i, _ in session["frames"] if i == ids.actuator)
     live = [d for t, i, d in session["frames"] if i == ids.diag and t >= first_input]  # the steps'
     replayed = [d for _, _, d in read_candump(out)]
+    assert contiguous(replayed)
+    live, replayed = aligned(live, replayed, ids.diag)
     n = min(len(live), len(replayed))
     assert n > 0.9 * len(live)
     assert live[:n] == replayed[:n]

@@ -19,12 +19,15 @@ import zlib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import BinaryIO
+from typing import TYPE_CHECKING, BinaryIO
 
 import numpy as np
 
 from sbw_can.bus import candump
 from sbw_can.bus.frames import Frames
+
+if TYPE_CHECKING:
+    from sbw_can.bus.wire import Layout
 
 CANDUMP_SUFFIXES = (".log", ".candump", ".txt")
 STDIN = "-"
@@ -310,3 +313,26 @@ def write_frames(
         n = min(writer.rows, t.shape[0] - a)
         writer.write(t[a : a + n], ids[a : a + n], data[a : a + n], n)
     return int(t.shape[0])
+
+
+def signal_series(path: Path, layout: Layout, message: str, signal: str) -> tuple[np.ndarray, np.ndarray]:
+    """(t, value in DBC units) of one signal over a log: the frames of `message` with its
+    length and a good E2E Profile 1 CRC, in log order."""
+    from sbw_can.bus import wire
+
+    m = layout.index(message)
+    frame_id, length, first, count = (int(v) for v in layout.msg_i[m])
+    col = layout.signal(message, signal)
+    out = np.zeros(max(count, 1))
+    ts: list[float] = []
+    vals: list[float] = []
+    fr = Frames.empty(BLOCK_FRAMES)
+    reader = open_log(path)
+    while k := reader.read(fr):
+        for j in np.flatnonzero((fr.ids[:k] == frame_id) & (fr.dlen[:k] == length) & (fr.flags[:k] == 0)):
+            data = fr.data[j, :8]
+            if wire.crc_p01(data, frame_id) == data[0]:
+                wire.decode_into(layout.sig_i, layout.sig_f, first, count, data, out, 0)
+                ts.append(float(fr.ts[j]))
+                vals.append(float(out[col]))
+    return np.array(ts), np.array(vals)

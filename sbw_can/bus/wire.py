@@ -71,7 +71,7 @@ def _crc_table() -> np.ndarray:
 CRC_TABLE = _crc_table()
 
 
-def _bit_positions(start: int, length: int, byte_order: str) -> list[int]:
+def bit_positions(start: int, length: int, byte_order: str) -> list[int]:
     """Positions (byte * 8 + bit) of a signal's bits, least significant first, as cantools
     numbers them: Intel counts up from the LSB at `start`; Motorola starts at the MSB
     and walks the DBC's sawtooth (down a byte's bits, then to bit 7 of the next byte)."""
@@ -145,7 +145,7 @@ def compile_layout(contract: Contract) -> Layout:
         for s in sigs:
             if s.is_float or s.length > 63:
                 raise ValueError(f"{msg.name}.{s.name}: float or >63-bit signals are not supported")
-            pos = _bit_positions(s.start, s.length, s.byte_order)
+            pos = bit_positions(s.start, s.length, s.byte_order)
             if max(pos) >= 8 * min(msg.length, 8) or min(pos) < 0:
                 raise ValueError(f"{msg.name}.{s.name} lies outside the first 8 bytes of the frame")
             intel = pos == list(range(pos[0], pos[0] + s.length))

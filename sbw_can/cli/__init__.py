@@ -29,6 +29,9 @@ COMMANDS = (
     "simulate",
     "emulate",
     "replay",
+    "calibrate",
+    "inject",
+    "profile",
     "monitor",
     "supervise",
     "design",
@@ -80,6 +83,14 @@ def add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> N
     p.add_argument("--duration", type=positive(float), default=duration, help=f"s (default {duration:g})")
     p.add_argument("--seed", type=int, default=0, help="random seed of noise and plant spread (default 0)")
     p.add_argument("--mismatch", type=float, default=0.10, help="truth-plant parameter spread (default 0.10)")
+    p.add_argument(
+        "--yaw-noise", type=positive(float), default=None, metavar="DEG_S",
+        help="yaw-rate sensor noise, deg/s rms (default the plant's 0.05)",
+    )  # fmt: skip
+    p.add_argument(
+        "--steer-noise", type=positive(float), default=None, metavar="DEG",
+        help="steer-angle sensor noise, deg rms (default the plant's 0.01)",
+    )  # fmt: skip
 
 
 def scenario_of(args: argparse.Namespace) -> Scenario:
@@ -93,6 +104,8 @@ def scenario_of(args: argparse.Namespace) -> Scenario:
         duration_s=args.duration,
         seed=args.seed,
         mismatch=args.mismatch,
+        yaw_noise_deg_s=args.yaw_noise,
+        steer_noise_deg=args.steer_noise,
     )
 
 
@@ -102,6 +115,45 @@ def add_variant(p: argparse.ArgumentParser) -> None:
         default=None,
         help="calibration variant of calibration.toml (shipped, paper, ...; $SBW_CAN_SETTINGS: another file)",
     )
+
+
+def add_calibration(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="a calibration file (sbw-can calibrate, thresholds --write) instead of $SBW_CAN_SETTINGS "
+        "or the bundled one; refused when made for another vehicle profile",
+    )
+
+
+def use_calibration(args: argparse.Namespace) -> None:
+    """Run with the calibration file of --calibration (as $SBW_CAN_SETTINGS would name it),
+    after checking it reads and was made for the profile in use (its [calibrated] record)."""
+    import tomllib
+
+    from sbw_can.sim.calibration import SETTINGS_ENV
+
+    path = getattr(args, "calibration", None)
+    if path is None:
+        return
+    try:
+        made = tomllib.loads(path.read_text()).get("calibrated")
+    except OSError as exc:
+        raise ValueError(f"--calibration {path}: cannot read it: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"--calibration {path}: not TOML: {exc}") from exc
+    if made is not None:
+        from sbw_can.bus.profile import load_profile
+
+        profile = load_profile(getattr(args, "profile", None))
+        if made.get("profile_fingerprint") != profile.fingerprint:
+            raise ValueError(
+                f"--calibration {path} was made for the profile {made.get('profile')!r}, this run's is "
+                f"{profile.name!r} ({profile.path}): calibrate for it (sbw-can calibrate LOG... --profile P)"
+            )
+    os.environ[SETTINGS_ENV] = str(path)
 
 
 def check_variant(variant: str | None) -> None:

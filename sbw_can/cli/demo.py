@@ -6,7 +6,15 @@ import argparse
 import json
 from pathlib import Path
 
-from sbw_can.cli import add_scenario, add_variant, check_run, check_variant, scenario_of
+from sbw_can.cli import (
+    add_calibration,
+    add_scenario,
+    add_variant,
+    check_run,
+    check_variant,
+    scenario_of,
+    use_calibration,
+)
 
 SHOWN = (
     "final_mode",
@@ -24,6 +32,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     add_scenario(p, onset=3.0, duration=4.5)
     p.set_defaults(fault="steer-angle-bias")
     add_variant(p)
+    add_calibration(p)
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
     p.add_argument("--json", action="store_true", help="print one JSON summary (no live transcript)")
     p.set_defaults(func=run)
@@ -36,6 +45,7 @@ def run(args: argparse.Namespace) -> int:
 
     sc = scenario_of(args)
     check_run(sc, live=True, core=True)
+    use_calibration(args)
     check_variant(args.variant)
     result = run_demo(sc, default_calibration(args.variant), load_layout(args.dbc), echo=not args.json)
     summary = result.summary()

@@ -15,7 +15,15 @@ import time
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
-from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, setup_logging
+from sbw_can.cli import (
+    add_bus,
+    add_calibration,
+    add_variant,
+    exit_now,
+    open_bus,
+    setup_logging,
+    use_calibration,
+)
 
 if TYPE_CHECKING:
     import can
@@ -117,6 +125,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     if with_bus:
         add_bus(p)
     add_variant(p)
+    add_calibration(p)
     p.set_defaults(func=run)
 
 
@@ -133,6 +142,7 @@ def run(args: argparse.Namespace) -> int:
         from sbw_can.diag.engine import MonitorEngine
         from sbw_can.sim.calibration import default_calibration
 
+        use_calibration(args)
         layout = load_layout(args.dbc)
         engine = MonitorEngine(default_calibration(args.variant), layout)
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in INPUTS))

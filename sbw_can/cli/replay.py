@@ -9,7 +9,7 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sbw_can.cli import Outputs, add_variant, check_variant
+from sbw_can.cli import Outputs, add_calibration, add_variant, check_variant, use_calibration
 
 if TYPE_CHECKING:
     from sbw_can.bus.logs import LogReport
@@ -72,6 +72,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     )
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
     add_variant(p)
+    add_calibration(p)
     p.set_defaults(func=run)
 
 
@@ -81,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.diag.replay import replay, summary
     from sbw_can.sim.calibration import default_calibration
 
+    use_calibration(args)
     check_variant(args.variant)
     stdin = str(args.input) == STDIN
     name = "standard input" if stdin else args.input.name
@@ -144,7 +146,10 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
             return None
         cal = engine.cal
         warm = cal.warmup_steps
-        gloss = {"SUSPENDED": f"speed outside the calibrated {cal.v_min_m_s:g}-{cal.v_max_m_s:g} m/s"}
+        gloss = {
+            "SUSPENDED": f"speed outside the calibrated {cal.v_min_m_s:g}-{cal.v_max_m_s:g} m/s, or in a "
+            "speed bin the calibration had no data for"
+        }
         seen = list(
             dict.fromkeys(
                 f"{tr.new} ({tr.cause or gloss[tr.new]})" if tr.cause or tr.new in gloss else tr.new

@@ -21,7 +21,7 @@ import numpy as np
 from firmware_model.core import reset_kernel, step_kernel
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
-from firmware_model.layout import THR1, THR2
+from firmware_model.layout import EXC, THR1, THR2
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.sampling import (
@@ -80,7 +80,7 @@ LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
 # events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
 EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
 # Out.f columns
-O_T, O_RHO1, O_RHO2, O_THR1, O_THR2 = range(5)
+O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, N_OF = range(8)
 # Out.i columns
 O_STEP, O_DIAG, O_STATUS = range(3)
 
@@ -126,7 +126,7 @@ class Grid(NamedTuple):
 class Out(NamedTuple):
     """Preallocated status-frame rows and events of one call of the kernel."""
 
-    f: np.ndarray  # (cap, 5) float64: t, rho1, rho2, thr1, thr2 (deg)
+    f: np.ndarray  # (cap, N_OF) float64: t, rho1, rho2, thr1, thr2 (deg), excitation E (deg), speed (m/s)
     i: np.ndarray  # (cap, 3) int64: step, diagnosis, status
     d: np.ndarray  # (cap, 8) uint8: the DIAG_FaultStatus bytes
     ev_f: np.ndarray  # (2 cap + 1, 3)
@@ -135,7 +135,7 @@ class Out(NamedTuple):
 
 def empty_out(cap: int) -> Out:
     return Out(
-        np.zeros((cap, 5)),
+        np.zeros((cap, N_OF)),
         np.zeros((cap, 3), dtype=np.int64),
         np.zeros((cap, 8), dtype=np.uint8),
         np.zeros((2 * cap + 1, 3)),
@@ -212,6 +212,8 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     o_f[n, O_RHO2] = rho2
     o_f[n, O_THR1] = math.degrees(core.s[THR1])
     o_f[n, O_THR2] = math.degrees(core.s[THR2])
+    o_f[n, O_EXC] = math.degrees(core.s[EXC])
+    o_f[n, O_V] = v
     o_i[n, O_STEP] = step
     o_i[n, O_DIAG] = dg
     o_i[n, O_STATUS] = status

@@ -24,7 +24,7 @@ from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
-from sbw_can.diag.feed import O_RHO1, O_RHO2, O_T, O_THR1, O_THR2
+from sbw_can.diag.feed import N_OF, O_EXC, O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, O_V
 
 
 class _Progress:
@@ -62,6 +62,8 @@ class StatusTrace:
     threshold_deg: np.ndarray  # (n, 2)
     diagnosis: np.ndarray
     status: np.ndarray
+    excitation_deg: np.ndarray  # E, the driver's filtered steering activity the thresholds grow with
+    speed_m_s: np.ndarray  # the speed the core stepped with (NaN: no valid input)
 
 
 class _Sink:
@@ -87,9 +89,10 @@ class _Sink:
     def trace(self) -> StatusTrace | None:
         if self.chunks is None:
             return None
-        f = np.concatenate([c[0] for c in self.chunks]) if self.chunks else np.zeros((0, 5))
+        f = np.concatenate([c[0] for c in self.chunks]) if self.chunks else np.zeros((0, N_OF))
         i = np.concatenate([c[1] for c in self.chunks]) if self.chunks else np.zeros((0, 3), dtype=np.int64)
-        return StatusTrace(f[:, O_T], f[:, [O_RHO1, O_RHO2]], f[:, [O_THR1, O_THR2]], i[:, 1], i[:, 2])
+        rho, thr = f[:, [O_RHO1, O_RHO2]], f[:, [O_THR1, O_THR2]]
+        return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V])
 
     def close(self) -> None:
         if self.file is not None:

@@ -43,6 +43,9 @@ class Scenario:
     seed: int = 0
     mismatch: float = 0.10
     lat_accel_m_s2: float = 4.0
+    # sensor noise (1 sigma) in place of the plant's (sbw_can.sim.plant.Sensors); None: its own
+    yaw_noise_deg_s: float | None = None
+    steer_noise_deg: float | None = None
 
     @property
     def magnitude_value(self) -> float:

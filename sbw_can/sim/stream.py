@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
+from dataclasses import replace
 
 import numpy as np
 
@@ -50,6 +51,8 @@ class PlantStream:
     ) -> None:
         self.extras = extras or plant.DEFAULT_EXTRAS
         self.sensors = sensors or plant.default_sensors()
+        noise = {"yaw_noise_deg_s": sc.yaw_noise_deg_s, "steer_noise_deg": sc.steer_noise_deg}
+        self.sensors = replace(self.sensors, **{k: v for k, v in noise.items() if v is not None})
         self.nominal = nominal or load_vehicle()
         dt = self.extras.ctrl_dt_s
         self.n_sub = round(T_s / dt)

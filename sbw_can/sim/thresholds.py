@@ -11,16 +11,21 @@ only from a campaign at least as large as the one the shipped thresholds come fr
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import re
 import tomllib
+from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+
+import numpy as np
 
 from sbw_can.sim.calibration import settings_path
 from sbw_can.sim.campaign import (
     CAL_SEEDS,
+    GAIN_GRID,
     MARGIN,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
@@ -82,7 +87,7 @@ def render_section(variant: str, thr: Thresholds) -> str:
     return (
         f"# BEGIN thresholds.{variant}\n"
         f"[thresholds.{variant}]\n"
-        f"speeds_m_s = [{fmt(f'{v:g}' for v in thr.speeds)}]\n"
+        f"speeds_m_s = [{fmt(f'{v:.10g}' for v in thr.speeds)}]\n"
         f"rho1_deg = [{fmt(f'{deg(t):.4f}' for t in thr.thr0[:, 0])}]\n"
         f"rho2_deg = [{fmt(f'{deg(t):.4f}' for t in thr.thr0[:, 1])}]\n"
         f"gain1 = [{fmt(f'{g:.4f}' for g in thr.gain[:, 0])}]\n"
@@ -112,15 +117,26 @@ def in_package(path: Path) -> bool:
     return Path(os.path.realpath(path)).is_relative_to(package)
 
 
-def write_section(path: Path, variant: str, thr: Thresholds, base: Path | None = None) -> None:
+def write_section(
+    path: Path,
+    variant: str,
+    thr: Thresholds,
+    base: Path | None = None,
+    provenance: str | None = None,
+    fresh: bool = False,
+    ratios: tuple[float, float] | None = None,
+) -> None:
     """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
     missing file starts as a copy of `base` (default: the bundled calibration.toml).
-    Written whole under a temporary name, then renamed. Refuses the package's own files."""
+    Written whole under a temporary name, then renamed. Refuses the package's own files.
+    `provenance`: the marked [calibrated] block (`sbw-can calibrate`), replaced or appended;
+    `fresh`: start from `base` even where `path` exists; `ratios`: the variant's noise
+    ratios (observer 1, observer 2) written in its [variant.<variant>] table."""
     path = Path(path)
     if in_package(path):
         raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
     try:
-        text = (path if path.exists() else (base or bundled_settings_path())).read_text()
+        text = (path if path.exists() and not fresh else (base or bundled_settings_path())).read_text()
     except OSError as exc:
         raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from exc
     pattern = re.compile(
@@ -129,6 +145,21 @@ def write_section(path: Path, variant: str, thr: Thresholds, base: Path | None =
     if not pattern.search(text):
         raise ValueError(f"{path}: no marked block for thresholds.{variant}")
     text = pattern.sub(lambda _: render_section(variant, thr), text)
+    if ratios is not None:
+        table = re.compile(rf"(\[variant\.{re.escape(variant)}\]\n(?:[^\[].*\n|\n)*)")
+        match = table.search(text)
+        if match is None:
+            raise ValueError(f"{path}: no [variant.{variant}] table")
+        body = match.group(1)
+        for j, r in zip((1, 2), ratios, strict=True):
+            body = re.sub(
+                rf"^ratio{j}_A2_per_rad2_s2 = .*$", f"ratio{j}_A2_per_rad2_s2 = {r:.6g}", body, flags=re.M
+            )
+        text = text[: match.start(1)] + body + text[match.end(1) :]
+    if provenance is not None:
+        made = re.compile(r"# BEGIN calibrated\n.*?# END calibrated\n?", re.S)
+        block = f"# BEGIN calibrated\n{provenance.strip()}\n# END calibrated\n"
+        text = made.sub(lambda _: block, text) if made.search(text) else text.rstrip("\n") + "\n\n" + block
     tomllib.loads(text)  # what is written reads back
     real = Path(os.path.realpath(path))
     tmp = real.with_name(f".{real.name}.{os.getpid()}.part")
@@ -139,3 +170,95 @@ def write_section(path: Path, variant: str, thr: Thresholds, base: Path | None =
     except OSError as exc:
         tmp.unlink(missing_ok=True)
         raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from exc
+
+
+# --- Thresholds from the user's own fault-free logs (`sbw-can calibrate`) -------------
+# A log's steps are binned by speed around the breakpoints (edges at the geometric
+# midpoints), each bin's thresholds fit as the campaign's are, and written as a
+# staircase, flat over each bin, NaN (the core: SUSPENDED) over a bin without data.
+MIN_BIN_S = 60.0  # ACTIVE seconds a bin needs before thresholds are set from it
+MIN_LOG_ACTIVE_S = 10.0  # a log diagnosed for less is too short to calibrate on
+# Logs whose driver's filtered steering activity E never exceeds this hold no manoeuvre:
+# the driver's corrections alone reach 0.08 deg (straight driving or a steady turn), every
+# manoeuvre of the set exceeds 0.13 deg, up to 39 m/s. Thresholds set on such logs alone
+# stand on noise and false-alarm at the first manoeuvre.
+QUIET_EXCITATION_DEG = 0.1
+EDGE_GAP = 1e-9  # relative step between a bin's last breakpoint and the next bin's first
+
+
+@dataclass(frozen=True)
+class LogSamples:
+    """A log's ACTIVE steps: the speed row the core used (m/s), |rho1'|, |rho2'| and E (rad)."""
+
+    name: str
+    row_speed_m_s: np.ndarray
+    rho_abs_rad: np.ndarray  # (n, 2)
+    excitation_rad: np.ndarray
+
+
+def bin_edges(speeds: tuple[float, ...], v_min: float, v_max: float) -> np.ndarray:
+    """Edges of the bins around the breakpoints: v_min, geometric midpoints, v_max."""
+    mids = [math.sqrt(a * b) for a, b in itertools.pairwise(speeds)]
+    return np.array([v_min, *mids, v_max])
+
+
+def row_speeds(grid_m_s: tuple[float, ...], speed_m_s: np.ndarray) -> np.ndarray:
+    """The speed of the grid row the core reads its thresholds from (nearest in log speed)."""
+    grid = np.asarray(grid_m_s)
+    pos = np.log(speed_m_s / grid[0]) / math.log(grid[1] / grid[0])
+    k0 = np.clip(np.floor(pos).astype(np.int64), 0, grid.size - 2)
+    k = np.where(pos - k0 >= 0.5, k0 + 1, k0)
+    return grid[np.clip(k, 0, grid.size - 1)]
+
+
+def log_stats(
+    samples: list[LogSamples], speeds: tuple[float, ...], edges: np.ndarray, T_s: float
+) -> tuple[NoFaultStats, np.ndarray]:
+    """The campaign's statistics (NaN where a bin has no sample) from logs' samples, and
+    the ACTIVE seconds per bin."""
+    nb = len(speeds)
+    peak = np.full((nb, 4), np.nan)
+    bound = np.full((nb, 2, GAIN_GRID.size), np.nan)
+    mean_e = np.zeros(nb)
+    seconds = np.zeros(nb)
+    v = np.concatenate([s.row_speed_m_s for s in samples]) if samples else np.zeros(0)
+    rho = np.concatenate([s.rho_abs_rad for s in samples]) if samples else np.zeros((0, 2))
+    e = np.concatenate([s.excitation_rad for s in samples]) if samples else np.zeros(0)
+    which = np.searchsorted(edges[1:-1], v)
+    for b in range(nb):
+        sel = which == b
+        if not sel.any():
+            continue
+        seconds[b] = sel.sum() * T_s
+        peak[b, :2] = rho[sel].max(axis=0)
+        for j in (0, 1):
+            bound[b, j] = (rho[sel, j, None] - e[sel, None] * GAIN_GRID[None, :]).max(axis=0)
+        mean_e[b] = e[sel].mean()
+    stats = NoFaultStats(speeds, ("logs",), peak, bound, mean_e, peak[:, None, :])
+    return stats, seconds
+
+
+def staircase(thr: Thresholds, edges: np.ndarray, covered: np.ndarray) -> Thresholds:
+    """Each bin's fitted values held flat across it (two breakpoints per bin), NaN over the
+    bins not covered, so that the core's linear schedule reads a bin's own values at
+    every speed row inside it."""
+    speeds, thr0, gain = [], [], []
+    for b in range(len(thr.speeds)):
+        lo = edges[b] if b == 0 else edges[b] * (1.0 + EDGE_GAP)
+        for v in (lo, edges[b + 1]):
+            speeds.append(float(v))
+            thr0.append(thr.thr0[b] if covered[b] else (math.nan, math.nan))
+            gain.append(thr.gain[b] if covered[b] else (math.nan, math.nan))
+    raw = np.full((len(speeds), 2), np.nan)
+    return Thresholds(tuple(speeds), np.array(thr0), np.array(gain), raw, thr.margin)
+
+
+def white_noise_rms(values: np.ndarray) -> float:
+    """The rms of a sampled signal's white noise (its quantisation included), from its
+    second differences: var(x[k+1] - 2 x[k] + x[k-1]) = 6 sigma^2 for white noise, while a
+    vehicle's motion, slow beside the sample rate, adds little to them (a 0.4 Hz, 15 deg/s
+    slalom sampled at 100 Hz: 0.01 deg/s)."""
+    if values.size < 3:
+        return math.nan
+    d2 = values[2:] - 2.0 * values[1:-1] + values[:-2]
+    return float(np.sqrt(np.mean(d2 * d2) / 6.0))

@@ -1,0 +1,242 @@
+"""`sbw-can calibrate`: thresholds set from the user's own fault-free logs, as the paper did."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sbw_can.cli import add_variant, check_variant, positive
+
+HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
+
+
+def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="set the thresholds from your own fault-free logs; test them on logs held out",
+        description="Measure the yaw-rate sensor's noise on fault-free logs of the vehicle (it "
+        "scales both observers' noise ratios Q/R from the design's reference noise), replay the "
+        "logs, collect the filtered residuals and the driver's excitation per speed bin, and set "
+        "each bin's thresholds a margin above its worst sample (the paper's procedure; adaptive or "
+        f"fixed as the variant says). Every {HOLDOUT_EVERY}th log (at least one) is held out: fit "
+        "without it, it is replayed with that fit and its false diagnoses are reported; the file "
+        "written holds the fit on all logs. A bin with less than a minute of data stays "
+        "uncalibrated (the core is SUSPENDED there). Logs too short (under 10 s diagnosed), or a "
+        "set with no manoeuvre (too quiet), are refused. replay and monitor take the file with "
+        "--calibration.",
+    )
+    p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="fault-free candump logs of the vehicle")
+    p.add_argument(
+        "--profile", type=Path, default=None, help="vehicle profile (default: the bundled sbw profile)"
+    )
+    p.add_argument(
+        "--output", type=Path, required=True, metavar="FILE.toml", help="the calibration file to write"
+    )
+    p.add_argument(
+        "--margin", type=positive(float), default=None, help="thresholds over the worst sample (default 1.25)"
+    )
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    add_variant(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from sbw_can.cli import Outputs
+
+    check_variant(args.variant)
+    for log in args.logs:
+        if not log.is_file():
+            raise ValueError(f"cannot read {log}: no such file")
+    if len(args.logs) < 2:
+        raise ValueError("give at least two logs: one or more are held out to test the fit")
+    with Outputs(inputs=tuple(args.logs)) as outs:
+        out = outs.add(args.output, "--output")
+        report = calibrate(args, out)
+    if args.json:
+        print(json.dumps(report))
+    else:
+        print(format_report(report, args.output))
+    return 0
+
+
+def calibrate(args: argparse.Namespace, out: Path) -> dict:
+    """Fit, test on the held-out logs, write the file; the report as a dict."""
+    import dataclasses
+    import json
+    import math
+
+    import numpy as np
+
+    import firmware_model as fm
+    from sbw_can.bus.contract import load_layout
+    from sbw_can.bus.logs import signal_series
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.diag.replay import replay
+    from sbw_can.sim.calibration import settings_path
+    from sbw_can.sim.campaign import MARGIN, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
+    from sbw_can.sim.design import choice_from_settings, design
+    from sbw_can.sim.params import load_settings, load_vehicle
+    from sbw_can.sim.thresholds import (
+        MIN_BIN_S,
+        MIN_LOG_ACTIVE_S,
+        QUIET_EXCITATION_DEG,
+        LogSamples,
+        bin_edges,
+        log_stats,
+        row_speeds,
+        staircase,
+        white_noise_rms,
+        write_section,
+    )
+
+    profile = load_profile(args.profile)
+    if profile.fingerprint != load_profile().fingerprint:
+        raise ValueError(
+            f"profile {profile.name!r}: the monitor engine samples today's contract (profiles/sbw.toml) "
+            "only; foreign vehicles' inputs at their own rates are the next step of issue 12"
+        )
+    settings = load_settings(settings_path())
+    variant = args.variant or settings["default_variant"]
+    choice = choice_from_settings(settings, variant)
+    # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R.
+    yaw = profile.quantities["yaw_rate"]
+    layout = load_layout(None)
+    noise = []
+    for log in args.logs:
+        _, values = signal_series(log, layout, yaw.message, yaw.signals[0])
+        noise.append((white_noise_rms(values * yaw.to_si), values.size))
+    n_yaw = sum(n for _, n in noise)
+    if n_yaw < 3:
+        raise ValueError(
+            f"cannot calibrate: no {yaw.message} frames in the logs to measure the yaw-rate noise on"
+        )
+    yaw_noise = math.sqrt(sum(s * s * n for s, n in noise if n >= 3) / n_yaw)
+    ref = math.radians(float(settings["core"].get("yaw_noise_deg_s", math.degrees(yaw_noise))))
+    scale = (ref / yaw_noise) ** 2 if yaw_noise > 0 else 1.0
+    choice = dataclasses.replace(choice, ratio1=choice.ratio1 * scale, ratio2=choice.ratio2 * scale)
+    adaptive = bool(settings["variant"][variant].get("adaptive_thresholds", False))
+    margin = args.margin or MARGIN
+    vehicle = load_vehicle()
+    speeds = THRESHOLD_SPEEDS_M_S
+    edges = bin_edges(speeds, vehicle.v_min_m_s, vehicle.v_max_m_s)
+    # The probe: the variant's observers with thresholds no residual reaches, so that
+    # nothing latches and every step's residuals, excitation and speed come out.
+    never = (1e3,) * len(choice.threshold_speeds_m_s)
+    zero = (0.0,) * len(never)
+    probe = design(vehicle, dataclasses.replace(choice, threshold1_rad=never, threshold2_rad=never,
+                                                threshold_gain1=zero, threshold_gain2=zero))  # fmt: skip
+    T_s = probe.T_s_s
+    samples, problems, e_max = [], [], 0.0
+    for log in args.logs:
+        _, rep, trace = replay(log, probe, layout, keep=True)
+        act = trace.status == fm.Status.ACTIVE
+        active_s = float(act.sum()) * T_s
+        e_max = max(e_max, float(trace.excitation_deg[act].max()) if act.any() else 0.0)
+        if active_s < MIN_LOG_ACTIVE_S:
+            problems.append(
+                f"{log}: diagnosed (ACTIVE) for {active_s:.1f} s of {trace.t_s.size * T_s:.1f} s, fewer than "
+                f"{MIN_LOG_ACTIVE_S:g} s: too short to calibrate on ({rep.frames} frames read)"
+            )
+        rows = row_speeds(probe.speed_grid_m_s(), trace.speed_m_s[act])
+        rho = np.radians(np.abs(trace.rho_deg[act]))
+        samples.append(LogSamples(str(log), rows, rho, np.radians(trace.excitation_deg[act])))
+    if not problems and e_max < QUIET_EXCITATION_DEG:
+        problems.append(
+            f"the driver's filtered steering activity never exceeds {e_max:.3f} deg in these logs "
+            f"(< {QUIET_EXCITATION_DEG:g}): no manoeuvre, too quiet to calibrate on (thresholds set on "
+            "noise alone false-alarm at the first lane change); add logs with steering"
+        )
+    if problems:
+        raise ValueError("cannot calibrate:\n  " + "\n  ".join(problems))
+
+    def fit(chosen: list[LogSamples]):
+        stats, seconds = log_stats(chosen, speeds, edges, T_s)
+        covered = seconds >= MIN_BIN_S
+        return staircase(fit_thresholds(stats, adaptive, margin), edges, covered), covered, seconds, stats
+
+    held = [k for k in range(len(samples)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(samples) - 1]
+    kept = [s for k, s in enumerate(samples) if k not in held]
+    thr_kept, _, _, _ = fit(kept)
+    cal_kept = design(vehicle, with_thresholds(choice, thr_kept))
+    holdout = []
+    for k in held:
+        engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True)
+        act = trace.status == fm.Status.ACTIVE
+        over = np.abs(trace.rho_deg[act]) > trace.threshold_deg[act]
+        holdout.append({
+            "log": str(args.logs[k]),
+            "diagnosis": engine.state.diagnosis.name,
+            "active_s": float(act.sum()) * T_s,
+            "steps_over_threshold": int(over.any(axis=1).sum()),
+        })  # fmt: skip
+    thr, covered, seconds, stats = fit(samples)
+    deg = math.degrees
+    bins = [
+        {
+            "speed_m_s": v, "from_m_s": float(edges[b]), "to_m_s": float(edges[b + 1]),
+            "active_s": float(seconds[b]), "calibrated": bool(covered[b]),
+            "rho1_deg": deg(thr.thr0[2 * b, 0]) if covered[b] else None,
+            "rho2_deg": deg(thr.thr0[2 * b, 1]) if covered[b] else None,
+            "gain1": float(thr.gain[2 * b, 0]) if covered[b] else None,
+            "gain2": float(thr.gain[2 * b, 1]) if covered[b] else None,
+            "worst_rho1_deg": deg(stats.peak[b, 0]) if seconds[b] else None,
+            "worst_rho2_deg": deg(stats.peak[b, 1]) if seconds[b] else None,
+        }
+        for b, v in enumerate(speeds)
+    ]  # fmt: skip
+    false = sum(h["diagnosis"] != "NONE" for h in holdout)
+    quote = json.dumps  # a JSON string or list of strings is a TOML one
+    provenance = "\n".join([
+        "[calibrated]",
+        f"profile = {quote(profile.name)}",
+        f'profile_fingerprint = "{profile.fingerprint}"',
+        f'variant = "{variant}"',
+        f"margin = {margin:g}",
+        f"yaw_noise_deg_s = {math.degrees(yaw_noise):.4g}",
+        f"noise_ratio_scale = {scale:.4g}",
+        f"logs = {quote([str(p) for p in args.logs])}",
+        f"held_out = {quote([h['log'] for h in holdout])}",
+        f"held_out_false_diagnoses = {false}",
+        f"bins_m_s = [{', '.join(f'{v:g}' for v in speeds)}]",
+        f"bin_active_s = [{', '.join(f'{s:.1f}' for s in seconds)}]",
+    ])  # fmt: skip
+    ratios = (choice.ratio1, choice.ratio2)
+    write_section(out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios)
+    return {
+        "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
+        "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
+        "yaw_noise_reference_deg_s": math.degrees(ref), "ratio1": choice.ratio1, "ratio2": choice.ratio2,
+        "held_out": holdout, "held_out_false_diagnoses": false,
+        "min_bin_s": MIN_BIN_S, "output": str(args.output),
+    }  # fmt: skip
+
+
+def format_report(r: dict, output: Path) -> str:
+    lines = [
+        f"{r['logs']} logs, variant {r['variant']} ({'adaptive' if r['adaptive'] else 'fixed'} thresholds), "
+        f"margin {r['margin']:g} over the worst sample",
+        f"yaw-rate noise on the logs {r['yaw_noise_deg_s']:.3f} deg/s rms (the design's "
+        f"{r['yaw_noise_reference_deg_s']:g}): noise ratios {r['ratio1']:.3g}, {r['ratio2']:.3g}",
+        f"{'bin m/s':>14s} {'data s':>8s}  thresholds (deg: thr0 + g E)",
+    ]
+    for b in r["bins"]:
+        span = f"{b['from_m_s']:.1f}-{b['to_m_s']:.1f}"
+        if b["calibrated"]:
+            what = f"rho1 {b['rho1_deg']:.3f} + {b['gain1']:.3f} E"
+            what += f"   rho2 {b['rho2_deg']:.3f} + {b['gain2']:.3f} E"
+        else:
+            what = (
+                f"no data enough (< {r['min_bin_s']:g} s): SUSPENDED"
+                if b["active_s"]
+                else "no data: SUSPENDED"
+            )
+        lines.append(f"{span:>14s} {b['active_s']:8.1f}  {what}")
+    for h in r["held_out"]:
+        lines.append(
+            f"held out {h['log']}: {h['diagnosis']} over {h['active_s']:.1f} s diagnosed, "
+            f"{h['steps_over_threshold']} steps over a threshold"
+        )
+    lines.append(f"wrote {output}; use it with --calibration {output}")
+    return "\n".join(lines)

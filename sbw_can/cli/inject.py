@@ -1,0 +1,84 @@
+"""`sbw-can inject`: a sensor fault written into a recorded log, at the bus level."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from sbw_can.cli import finite
+
+
+def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
+    from sbw_can.bus.inject import FAULTS
+
+    p = sub.add_parser(
+        "inject",
+        help="write a sensor fault into a recorded candump log (bias or drift), checksums recomputed",
+        description="Copy a candump -l log with a fault in one mapped signal from --onset on: the "
+        "signal re-encoded in the vehicle's own frames, their checksum or E2E CRC recomputed, the "
+        "counter and every other byte and line as recorded. The magnitude is in the monitor's "
+        "terms (road-wheel deg, deg/s, A or N m; per second for a drift), converted through the "
+        "profile's mapping. A report goes to standard error.",
+    )
+    p.add_argument("log", type=Path, help="candump -l log (.gz too; - for standard input)")
+    p.add_argument(
+        "--profile", type=Path, default=None, help="vehicle profile (default: the bundled sbw profile)"
+    )
+    p.add_argument("--fault", choices=tuple(FAULTS), required=True, help="the fault to write")
+    p.add_argument(
+        "--magnitude",
+        type=finite,
+        required=True,
+        help="; ".join(f"{name}: {unit}" for name, (_, unit, _, _) in FAULTS.items()),
+    )
+    p.add_argument("--onset", type=finite, required=True, help="s after the log's first frame")
+    p.add_argument("--output", type=Path, default=None, help="the faulty log (default: standard output)")
+    p.add_argument("--json", action="store_true", help="the report as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import gzip
+    import json
+    import sys
+
+    from sbw_can.bus.inject import inject
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.cli import Outputs
+
+    prof = load_profile(args.profile)
+    stdin = str(args.log) == "-"
+    if not stdin and not args.log.is_file():
+        raise ValueError(f"cannot read {args.log}: no such file")
+    to_stdout = args.output is None or str(args.output) == "-"
+    with Outputs(inputs=() if stdin else (args.log,)) as outs:
+        out_path = None if to_stdout else outs.add(args.output, "--output")
+        src = sys.stdin.buffer if stdin else (gzip.open if args.log.suffix == ".gz" else open)(args.log, "rb")
+        try:
+            out = sys.stdout.buffer if out_path is None else open(out_path, "wb")
+            try:
+                report = inject(src, out, prof, args.fault, args.magnitude, args.onset)
+            except (OSError, EOFError) as exc:
+                raise ValueError(f"cannot read {args.log}: {exc}") from exc
+            finally:
+                if out is not sys.stdout.buffer:
+                    out.close()
+        finally:
+            if src is not sys.stdin.buffer:
+                src.close()
+    s = report.summary()
+    if args.json:
+        print(json.dumps(s), file=sys.stderr)
+    else:
+        print(
+            f"{s['fault']} {args.magnitude:g} into {s['message']} ({s['id']}) from {args.onset:g} s: "
+            f"{s['frames_changed']} frames changed, {s['frames_before_onset']} before the onset, "
+            f"{s['frames_clipped']} clipped at the signal's range, {s['lines_not_frames']} lines not frames",
+            file=sys.stderr,
+        )
+    if report.changed == 0:
+        print(
+            f"sbw-can inject: no {s['message']} frame after the onset: nothing was injected", file=sys.stderr
+        )
+        return 3
+    return 0

@@ -1,0 +1,164 @@
+"""`sbw-can calibrate`: thresholds from the user's own fault-free logs, tested on others.
+
+A plant whose yaw-rate and steer-angle sensors are twice as noisy as ours (0.1 deg/s,
+0.02 deg rms): the shipped calibration, fit to our own sensors, false-alarms on it;
+calibrated on its own logs, it does not, and still isolates the paper's faults."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import firmware_model as fm
+from sbw_can.bus.contract import load_layout
+from sbw_can.sim.calibration import default_calibration
+from sbw_can.sim.emulator import run_pieces, write_log
+from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.thresholds import bin_edges, row_speeds, staircase, white_noise_rms
+
+NOISY = {"yaw_noise_deg_s": 0.10, "steer_noise_deg": 0.02}
+
+
+def log(path, **kw):
+    sc = Scenario(**{"duration_s": 60.0, **NOISY, **kw})
+    write_log(run_pieces(sc, 0.005), load_layout(None), 0.005, path)
+    return path
+
+
+def sbw(*args, **kw):
+    return subprocess.run(
+        [sys.executable, "-m", "sbw_can", *map(str, args)], capture_output=True, text=True, **kw
+    )
+
+
+@pytest.fixture(scope="module")
+def noisy(tmp_path_factory):
+    """Six fault-free minutes at 15 m/s over the manoeuvre set to calibrate on, three
+    others to test with, and the calibration written from the six."""
+    d = tmp_path_factory.mktemp("noisy")
+    train = [
+        log(d / f"t{k}.log", speed_m_s=15.0, maneuver=NO_FAULT_SET[k % 4], seed=200 + k) for k in range(6)
+    ]
+    test = [
+        log(d / f"v{k}.log", speed_m_s=15.0, maneuver=NO_FAULT_SET[k % 4], seed=300 + k) for k in range(3)
+    ]
+    out = d / "noisy.toml"
+    r = sbw("calibrate", *train, "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    return {"dir": d, "train": train, "test": test, "file": out, "report": json.loads(r.stdout)}
+
+
+def test_the_shipped_calibration_false_alarms_on_a_noisier_plant(noisy):
+    cal, layout = default_calibration(), load_layout(None)
+    from sbw_can.diag.replay import replay
+
+    false = [replay(p, cal, layout)[0].state.diagnosis.name for p in noisy["test"]]
+    assert sum(d != "NONE" for d in false) >= 2, false
+
+
+def test_calibrated_on_its_own_logs_it_does_not(noisy):
+    """The yaw-rate noise is measured (0.1 deg/s, within 5 %), the noise ratios scaled by
+    (0.05 / 0.1)^2; the held-out log and three others stay NONE; only the 15 m/s bin has data."""
+    r = noisy["report"]
+    assert r["yaw_noise_deg_s"] == pytest.approx(0.10, rel=0.05)
+    assert r["ratio2"] == pytest.approx(3e7 * (0.05 / r["yaw_noise_deg_s"]) ** 2, rel=1e-6)
+    assert r["held_out_false_diagnoses"] == 0 and len(r["held_out"]) == 1
+    assert [b["speed_m_s"] for b in r["bins"] if b["calibrated"]] == [15.0]
+    for p in noisy["test"]:
+        out = sbw("replay", p, "--calibration", noisy["file"], "--json")
+        assert out.returncode == 0 and json.loads(out.stdout)["diagnosis"] == "NONE", out.stderr
+
+
+@pytest.mark.parametrize(
+    ("fault", "expect", "deadline_s"),
+    [("steer-angle-bias", "STEER_ANGLE_SENSOR", 0.020), ("yaw-rate-bias", "YAW_RATE_SENSOR", 0.050),
+     ("current-sensor-bias", "MOTOR_OR_CURRENT_SENSOR", 0.060)],
+)  # fmt: skip
+def test_the_calibrated_monitor_isolates_the_papers_faults(noisy, fault, expect, deadline_s):
+    for seed in range(3):
+        onset = 5.0 + 0.8 * seed
+        p = log(noisy["dir"] / f"{fault}-{seed}.log", speed_m_s=15.0, fault=fault, onset_s=onset,
+                duration_s=onset + 2.0, seed=400 + seed)  # fmt: skip
+        s = json.loads(sbw("replay", p, "--calibration", noisy["file"], "--json").stdout)
+        assert s["diagnosis"] == expect and 0.0 <= s["detection_time_s"] - onset <= deadline_s, s
+
+
+def test_a_speed_the_logs_did_not_cover_is_suspended(noisy):
+    p = log(noisy["dir"] / "fast.log", speed_m_s=30.0, duration_s=5.0)
+    out = sbw("replay", p, "--calibration", noisy["file"])
+    assert out.returncode == 3 and "SUSPENDED" in out.stderr and "no data for" in out.stderr
+
+
+def test_a_calibration_for_another_profile_is_refused(noisy, tmp_path):
+    other = tmp_path / "other.toml"
+    text = noisy["file"].read_text()
+    other.write_text(text.replace('profile_fingerprint = "', 'profile_fingerprint = "0'))
+    out = sbw("replay", noisy["test"][0], "--calibration", other)
+    assert out.returncode == 2 and "was made for the profile" in out.stderr
+
+
+def test_too_short_too_quiet_and_a_single_log_are_refused(tmp_path):
+    short = log(tmp_path / "short.log", speed_m_s=15.0, duration_s=5.0)
+    quiet = [log(tmp_path / f"q{k}.log", speed_m_s=15.0, maneuver="straight", duration_s=30.0, seed=k)
+             for k in range(2)]  # fmt: skip
+    r = sbw("calibrate", short, quiet[0], "--output", tmp_path / "c.toml")
+    assert r.returncode == 2 and "short.log: diagnosed (ACTIVE) for 4.0 s" in r.stderr
+    r = sbw("calibrate", *quiet, "--output", tmp_path / "c.toml")
+    assert r.returncode == 2 and "too quiet" in r.stderr
+    r = sbw("calibrate", quiet[0], "--output", tmp_path / "c.toml")
+    assert r.returncode == 2 and "at least two logs" in r.stderr
+    assert not (tmp_path / "c.toml").exists()
+
+
+def test_the_noise_estimate_against_known_noise():
+    """White noise of 0.1 on a 0.4 Hz sine of amplitude 15 at 100 Hz, then quantised at
+    0.05: sqrt(0.1^2 + 0.05^2 / 12), within 3 %."""
+    rng = np.random.default_rng(1)
+    t = np.arange(60_000) * 0.01
+    x = 15.0 * np.sin(2 * math.pi * 0.4 * t) + rng.normal(0.0, 0.1, t.size)
+    assert white_noise_rms(x) == pytest.approx(0.1, rel=0.03)
+    q = np.round(x / 0.05) * 0.05
+    assert white_noise_rms(q) == pytest.approx(math.hypot(0.1, 0.05 / math.sqrt(12)), rel=0.03)
+
+
+def test_the_staircase_gives_each_grid_row_its_bins_values(cal):
+    """Designed from a staircase, every grid row inside a covered bin reads that bin's
+    thresholds; rows of an uncovered bin read NaN, where the core is SUSPENDED."""
+    from sbw_can.sim.campaign import THRESHOLD_SPEEDS_M_S, Thresholds
+
+    speeds = THRESHOLD_SPEEDS_M_S
+    nb = len(speeds)
+    thr = Thresholds(speeds, np.arange(2 * nb, dtype=float).reshape(nb, 2) * 1e-3 + 1e-3,
+                     np.full((nb, 2), 0.1), np.zeros((nb, 2)), 1.25)  # fmt: skip
+    covered = np.array([b % 2 == 0 for b in range(nb)])
+    edges = bin_edges(speeds, cal.v_min_m_s, cal.v_max_m_s)
+    st = staircase(thr, edges, covered)
+    grid = np.array(cal.speed_grid_m_s())
+    rows = row_speeds(cal.speed_grid_m_s(), grid)
+    assert np.array_equal(rows, grid)
+    values = np.interp(grid, st.speeds, st.thr0[:, 0])
+    which = np.searchsorted(edges[1:-1], grid)
+    for k, b in enumerate(which):
+        if covered[b]:
+            assert values[k] == thr.thr0[b, 0]
+        else:
+            assert math.isnan(values[k])
+
+
+def test_the_core_is_suspended_where_its_thresholds_are_nan(cal):
+    import dataclasses
+
+    grid = np.array(cal.speed_grid_m_s())
+    holes = tuple(math.nan if 10 < v < 20 else t for v, t in zip(grid, cal.threshold1_rad, strict=True))
+    same = lambda values: tuple(math.nan if 10 < v < 20 else t for v, t in zip(grid, values, strict=True))  # noqa: E731
+    gappy = dataclasses.replace(
+        cal, threshold1_rad=holes, threshold2_rad=same(cal.threshold2_rad),
+        threshold_gain1=same(cal.threshold_gain1), threshold_gain2=same(cal.threshold_gain2),
+    )  # fmt: skip
+    n = 400
+    for v, status in ((15.0, fm.Status.SUSPENDED), (25.0, fm.Status.ACTIVE)):
+        tr = fm.run(gappy, fm.State(), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, v), np.zeros(n))
+        assert fm.Status(int(tr.status[-1])) is status
