@@ -7,6 +7,7 @@ supervisor's transitions are printed as they happen.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import threading
@@ -20,6 +21,7 @@ import firmware_model as fm
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
+from sbw_can.diag.episodes import freeze_heap
 from sbw_can.diag.supervisor import MODE_FOR, Mode, Supervisor
 from sbw_can.sim.emulator import Frame, frames_from, send_live
 from sbw_can.sim.scenario import Scenario
@@ -122,6 +124,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
     ]
     frames = list(frames_from(meas, layout, cal.T_s_s))  # encoded before the clock starts
+    freeze_heap()  # as the daemons do: a full collection over the loaded heap would stall them
     try:
         for t in threads:
             t.start()
@@ -140,6 +143,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         sup_log.removeHandler(handler)
         sup_log.setLevel(saved[0])
         sup_log.propagate = saved[1]
+        gc.unfreeze()  # the demo may run inside a longer process (the tests)
     onset = onset_wall
     # Bus time (frame timestamps), onset to the first diagnosing status frame. Not the
     # step's own time: a step runs as soon as its frames are in, before its sampling instant.

@@ -60,7 +60,7 @@ def write_frames(path: Path, minutes: float) -> None:
 
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = measurements(Scenario(duration_s=60.0 * minutes, seed=21), T_s, cache=False)
-    t, ids, data = frame_arrays(meas, load_layout(), T_s)
+    t, ids, data, _ = frame_arrays(meas, load_layout(), T_s)
     np.savez(path, t=t, ids=ids, data=data)
 
 

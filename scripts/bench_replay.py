@@ -120,7 +120,7 @@ def main() -> None:
     meas = measurements(
         Scenario(fault="steer-angle-bias", onset_s=duration / 2, duration_s=duration, seed=1), cal.T_s_s
     )
-    t, ids, data = frame_arrays(meas, load_layout(), cal.T_s_s)
+    t, ids, data, _ = frame_arrays(meas, load_layout(), cal.T_s_s)
     log = work / "bench.log"
     frames = write_copies(t, ids, data, duration, 1, log)
     long_log = work / "bench-long.log"

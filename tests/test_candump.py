@@ -212,9 +212,11 @@ def test_writer_equals_candump_line():
     data = rng.integers(0, 256, (t.shape[0], 8), dtype=np.uint8)
     chan = np.frombuffer(b"vcan0", dtype=np.uint8)
     out = np.zeros(t.shape[0] * 64, dtype=np.uint8)
-    n = candump.format_lines(t, ids, data, t.shape[0], chan, len(chan), out)
+    lens = rng.integers(0, 9, t.shape[0])  # frames of every classic length, 0 to 8 bytes
+    n = candump.format_lines(t, ids, data, lens, t.shape[0], chan, len(chan), out)
     ours = out[:n].tobytes().decode().splitlines(keepends=True)
     assert ours == [
-        candump_line(float(x), "vcan0", int(i), d.tobytes()) for x, i, d in zip(t, ids, data, strict=True)
+        candump_line(float(x), "vcan0", int(i), d[:k].tobytes())
+        for x, i, d, k in zip(t, ids, data, lens, strict=True)
     ]
     assert not any(math.isnan(x) for x in t)

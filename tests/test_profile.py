@@ -32,6 +32,7 @@ def test_the_default_profile_is_todays_contract(contract):
         "yaw_rate": ("ESC_Yaw", "YawRate", DEG),
         "speed": ("ESC_Speed", "VehicleSpeed", 1.0),
         "handwheel": ("SBW_DriverCmd", "HandwheelAngle", DEG),
+        "lat_accel": ("ESC_Yaw", "LatAccel", 1.0),
     }
     for q, (msg, sig, to_si) in expect.items():
         m = prof.quantities[q]
@@ -68,7 +69,7 @@ def test_the_ford_profile_maps_the_readme_signal_map():
     )
     assert q["yaw_rate"].quality == ("VehYawWActl_D_Qf", (3,))
     assert (q["speed"].frame_id, q["speed"].to_si) == (0x415, pytest.approx(1 / 3.6))
-    assert prof.missing == ("actuator",)
+    assert prof.missing == ("actuator", "lat_accel")
     assert {n: s.cycle_s for n, s in prof.messages.items()} == {
         "Steering_Wheel_Data_CG1": 0.02, "Yaw_Data_FD1": 0.01, "BrakeSysFeatures": 0.02,
     }  # fmt: skip

@@ -99,9 +99,9 @@ def test_frames_ahead_raises_the_producers_error_in_the_consumer(cal, layout):
 
 def test_frame_arrays_of_a_piece_number_its_steps_from_its_time(cal, layout):
     whole = measurements(FAULTY, cal.T_s_s)
-    t, ids, data = frame_arrays(whole, layout, cal.T_s_s)
+    t, ids, data, _ = frame_arrays(whole, layout, cal.T_s_s)
     piece = Measurements(**{f.name: getattr(whole, f.name)[400:800] for f in fields(Measurements)})
-    tp, idp, datap = frame_arrays(piece, layout, cal.T_s_s)
+    tp, idp, datap, _ = frame_arrays(piece, layout, cal.T_s_s)
     inside = (t >= 2.0 - 1e-9) & (t < 4.0 - 1e-9)
     assert np.array_equal(tp, t[inside]) and np.array_equal(idp, ids[inside])
     assert np.array_equal(datap, data[inside])

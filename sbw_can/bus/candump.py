@@ -217,9 +217,10 @@ def parse_block(buf, n, final, chan, ci, ts, ids, flags, dlen, data, mal, slow):
 
 
 @kernel
-def format_lines(t, ids, d, n, chan, chan_len, out):
+def format_lines(t, ids, d, lens, n, chan, chan_len, out):
     """`(t) chan ID#DATA` lines, as `logs.candump_line` writes them, for rows 0..n-1 of
-    (t, ids, d) into out; returns the bytes written. `t` >= 0 is printed as Python's %.6f."""
+    (t, ids, d), row r's first lens[r] data bytes, into out; returns the bytes written.
+    `t` >= 0 is printed as Python's %.6f."""
     p = 0
     for r in range(n):
         arbitration_id = ids[r]
@@ -264,7 +265,7 @@ def format_lines(t, ids, d, n, chan, chan_len, out):
         p += nd
         out[p] = 35
         p += 1
-        for j in range(d.shape[1]):
+        for j in range(lens[r]):
             out[p] = _HEX_UPPER[d[r, j] >> 4]
             out[p + 1] = _HEX_UPPER[d[r, j] & 0xF]
             p += 2

@@ -81,7 +81,7 @@ def _put(data: bytearray, positions: list[int], value: int) -> None:
 
 
 @dataclass(frozen=True)
-class _Field:
+class Field:
     """One signal of the mapped sum: its bits and the raw values it may take."""
 
     positions: list[int]
@@ -92,8 +92,10 @@ class _Field:
     hi: int
 
     @classmethod
-    def of(cls, sig: Any) -> _Field:
-        from sbw_can.bus.wire import bit_positions  # numba's import only when a log is written
+    def of(cls, sig: Any) -> Field:
+        """The signal's bits, and its raw range: the bits' within the physical range the
+        codec saturates at (sbw_can.bus.wire.physical_range)."""
+        from sbw_can.bus.wire import bit_positions, physical_range  # numba's import only when needed
 
         lo, hi = (
             (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1)
@@ -101,9 +103,8 @@ class _Field:
             else (0, (1 << sig.length) - 1)
         )
         scale, offset = float(sig.scale), float(sig.offset)
-        if sig.minimum is not None and sig.maximum is not None and sig.minimum < sig.maximum:
-            raws = sorted(((sig.minimum - offset) / scale, (sig.maximum - offset) / scale))
-            lo, hi = max(lo, math.ceil(raws[0] - 1e-9)), min(hi, math.floor(raws[1] + 1e-9))
+        raws = sorted((v - offset) / scale for v in physical_range(sig))
+        lo, hi = max(lo, math.ceil(raws[0] - 1e-9)), min(hi, math.floor(raws[1] + 1e-9))
         return cls(bit_positions(sig.start, sig.length, sig.byte_order), sig.is_signed, scale, offset, lo, hi)
 
     def value(self, data: bytes) -> float:
@@ -113,6 +114,28 @@ class _Field:
         """The raw value nearest `phys` within range, and whether it was clipped."""
         r = round((phys - self.offset) / self.scale)
         return min(max(r, self.lo), self.hi), not self.lo <= r <= self.hi
+
+
+def split_sum(target: float, c: Field, f: Field) -> tuple[int, int, bool]:
+    """Coarse + fine raw values whose sum is nearest `target` (the fine part smallest
+    among equals), as a sensor reporting coarse steps and a fraction would; clipped or
+    not (the sum off by more than half the fine step)."""
+    best = None
+    centre = round((target - f.offset - c.offset) / c.scale)
+    for rc in range(centre - 2, centre + 3):
+        if not c.lo <= rc <= c.hi:
+            continue
+        rf, _ = f.raw_for(target - (rc * c.scale + c.offset))
+        err = abs(rc * c.scale + c.offset + rf * f.scale + f.offset - target)
+        key = (round(err, 12), abs(rf))
+        if best is None or key < best[0]:
+            best = (key, rc, rf)
+    if best is None:
+        rc, _ = c.raw_for(target)
+        rf, _ = f.raw_for(target - (rc * c.scale + c.offset))
+        return rc, rf, True
+    (err, _), rc, rf = best
+    return rc, rf, err > abs(f.scale) / 2 + 1e-9
 
 
 class Injector:
@@ -136,7 +159,7 @@ class Injector:
         msg = profile.db.get_message_by_name(mapped.message)
         self.length = msg.length
         self.fields = sorted(
-            (_Field.of(msg.get_signal_by_name(s)) for s in mapped.signals), key=lambda f: -abs(f.scale)
+            (Field.of(msg.get_signal_by_name(s)) for s in mapped.signals), key=lambda f: -abs(f.scale)
         )
         if len(self.fields) > 2:
             raise ValueError(f"{mapped.quantity}: inject writes a sum of at most two signals (coarse + fine)")
@@ -151,32 +174,11 @@ class Injector:
             raw, clipped = self.fields[0].raw_for(target)
             _put(out, self.fields[0].positions, raw)
         else:
-            raw_c, raw_f, clipped = self._split(target)
+            raw_c, raw_f, clipped = split_sum(target, *self.fields)
             _put(out, self.fields[0].positions, raw_c)
             _put(out, self.fields[1].positions, raw_f)
         self.protection.seal(self.mapped.frame_id, out)
         return bytes(out), clipped
-
-    def _split(self, target: float) -> tuple[int, int, bool]:
-        """Coarse + fine raw values whose sum is nearest `target` (the fine part smallest
-        among equals), as a sensor reporting coarse steps and a fraction would."""
-        c, f = self.fields
-        best = None
-        centre = round((target - f.offset - c.offset) / c.scale)
-        for rc in range(centre - 2, centre + 3):
-            if not c.lo <= rc <= c.hi:
-                continue
-            rf, _ = f.raw_for(target - (rc * c.scale + c.offset))
-            err = abs(rc * c.scale + c.offset + rf * f.scale + f.offset - target)
-            key = (round(err, 12), abs(rf))
-            if best is None or key < best[0]:
-                best = (key, rc, rf)
-        if best is None:
-            rc, _ = c.raw_for(target)
-            rf, _ = f.raw_for(target - (rc * c.scale + c.offset))
-            return rc, rf, True
-        (err, _), rc, rf = best
-        return rc, rf, err > abs(f.scale) / 2 + 1e-9
 
 
 def inject_lines(

@@ -297,21 +297,33 @@ class CandumpWriter:
         self._chan = np.frombuffer(channel.encode()[: candump.MAX_CHANNEL], dtype=np.uint8)
         self.rows = rows
         self._buf = np.zeros(rows * (LINE_OVERHEAD + len(self._chan) + 2 * data_bytes), np.uint8)
+        self._full = np.full(rows, data_bytes, dtype=np.int64)
 
-    def write(self, t: np.ndarray, ids: np.ndarray, data: np.ndarray, n: int) -> None:
-        """Rows 0..n-1 of (t, ids, data), n <= self.rows."""
-        nb = candump.format_lines(t, ids, data, n, self._chan, len(self._chan), self._buf)
+    def write(
+        self, t: np.ndarray, ids: np.ndarray, data: np.ndarray, n: int, lens: np.ndarray | None = None
+    ) -> None:
+        """Rows 0..n-1 of (t, ids, data), n <= self.rows; `lens`: each row's data length
+        (default: every byte of the writer's width)."""
+        lens = self._full if lens is None else lens
+        nb = candump.format_lines(t, ids, data, lens, n, self._chan, len(self._chan), self._buf)
         self.out.write(memoryview(self._buf)[:nb])
 
 
 def write_frames(
-    out: BinaryIO, t: np.ndarray, ids: np.ndarray, data: np.ndarray, channel: str = "vcan0"
+    out: BinaryIO,
+    t: np.ndarray,
+    ids: np.ndarray,
+    data: np.ndarray,
+    channel: str = "vcan0",
+    lens: np.ndarray | None = None,
 ) -> int:
-    """Frames (t, ids, data rows) as candump -l lines into a binary file; returns the count."""
+    """Frames (t, ids, data rows; `lens`: data lengths, default the rows' width) as
+    candump -l lines into a binary file; returns the count."""
     writer = CandumpWriter(out, channel, data_bytes=data.shape[1])
     for a in range(0, t.shape[0], writer.rows):
         n = min(writer.rows, t.shape[0] - a)
-        writer.write(t[a : a + n], ids[a : a + n], data[a : a + n], n)
+        part = None if lens is None else lens[a : a + n]
+        writer.write(t[a : a + n], ids[a : a + n], data[a : a + n], n, part)
     return int(t.shape[0])
 
 

@@ -29,6 +29,8 @@ from sbw_can.bus.protection import Protection, protection_of
 if TYPE_CHECKING:
     import cantools.database
 
+    from sbw_can.bus.wire import Layout
+
 DEG = math.pi / 180.0
 # Units a quantity may come in: name -> factor to SI. Spellings a DBC may use map onto them.
 UNITS = {
@@ -37,6 +39,7 @@ UNITS = {
     "speed": {"km/h": 1 / 3.6, "m/s": 1.0, "mph": 0.44704},
     "current": {"A": 1.0},
     "torque": {"N·m": 1.0},
+    "accel": {"m/s^2": 1.0, "g": 9.80665},
 }
 SPELLINGS = {
     "deg": "deg", "°": "deg", "degree": "deg", "degrees": "deg", "rad": "rad",
@@ -44,6 +47,7 @@ SPELLINGS = {
     "km/h": "km/h", "kph": "km/h", "kmh": "km/h", "m/s": "m/s", "mph": "mph",
     "a": "A", "amp": "A", "amps": "A",
     "n·m": "N·m", "nm": "N·m", "n.m": "N·m", "n m": "N·m", "n*m": "N·m",
+    "m/s^2": "m/s^2", "m/s2": "m/s^2", "m/s²": "m/s^2", "g": "g",
 }  # fmt: skip
 
 
@@ -62,6 +66,7 @@ QUANTITIES = {
     "speed": QuantitySpec(("speed",), True, "vehicle speed"),
     "actuator": QuantitySpec(("current", "torque"), False, "actuator effort (motor current or torque)"),
     "handwheel": QuantitySpec(("angle",), False, "handwheel angle (driver command)"),
+    "lat_accel": QuantitySpec(("accel",), False, "lateral acceleration (not read: the emulator sends it)"),
 }
 TOP_KEYS = {"name", "dbc", "channel", "vehicle", "step_s", "messages", "output", *QUANTITIES}
 QUANTITY_KEYS = {"message", "signal", "unit", "sign", "quality", "from", "steering_ratio"}
@@ -114,6 +119,12 @@ class Profile:
     status_id: int
     supervisor_id: int
     fingerprint: str  # sha256 of the profile's and its DBCs' bytes: what a calibration was made for
+
+    def layout(self) -> Layout:
+        """The compiled layout of the messages the quantities come in (sbw_can.bus.wire)."""
+        from sbw_can.bus.wire import compile_messages
+
+        return compile_messages(self.db.get_message_by_name(n) for n in self.messages)
 
     @property
     def missing(self) -> tuple[str, ...]:

@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
 from e2e.p01 import (
     E2E_P01_DATAID_ALT,
     E2E_P01_DATAID_BOTH,
@@ -93,6 +94,36 @@ class Protection:
             e2e_p01_protect(data, self._p01_id(frame_id), data_id_mode=mode, increment_counter=False)
         elif self.name == "e2e-p02":
             e2e_p02_protect(data, bytes(self.data_id_list), length=len(data), increment_counter=False)
+
+    def seal_rows(self, frame_id: int, data: np.ndarray, counters: np.ndarray | None = None) -> None:
+        """`seal` over rows of frames (data: (n, length) uint8, in place); an E2E header's
+        alive counter is set from `counters` first (the sender's, as `counter_modulo` wraps)."""
+        if self.name.startswith("e2e") and counters is not None:
+            data[:, 1] = (data[:, 1] & 0xF0) | (counters & 0x0F)
+        if self.name == "toyota":
+            ident = sum((frame_id >> (8 * b)) & 0xFF for b in range(4))
+            data[:, -1] = (data.shape[1] + ident + data[:, :-1].sum(axis=1, dtype=np.int64)) & 0xFF
+        elif self.name == "e2e-p01" and (self.data_id, self.data_id_mode, data.shape[1]) == (None, "both", 8):
+            from sbw_can.bus.wire import seal_p01_rows  # the compiled CRC: our own contract's case
+
+            seal_p01_rows(data, frame_id)
+        elif self.name.startswith("e2e"):
+            for r in range(data.shape[0]):
+                row = bytearray(data[r].tobytes())
+                self.seal(frame_id, row)
+                data[r] = np.frombuffer(bytes(row), dtype=np.uint8)
+
+    def counter_modulo(self, counter_signal: Any | None) -> int:
+        """How the alive counter wraps: E2E P01 0..14, P02 0..15; a plain counter over its
+        DBC range (or its bits)."""
+        if self.name == "e2e-p01":
+            return 15
+        if self.name == "e2e-p02":
+            return 16
+        if counter_signal is None:
+            return 1
+        hi = counter_signal.maximum
+        return int(hi) + 1 if hi else 1 << counter_signal.length
 
     def _p01_id(self, frame_id: int) -> int:
         return frame_id if self.data_id is None else self.data_id

@@ -16,6 +16,7 @@ Receiver state per message lives in two arrays (see `RX_*`), so that the one che
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -26,6 +27,8 @@ from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE
 
 if TYPE_CHECKING:
+    import cantools.database
+
     from sbw_can.bus.contract import Contract
 
 COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
@@ -127,12 +130,29 @@ class Layout:
         return rx_i, rx_f
 
 
+def physical_range(s: cantools.database.can.Signal) -> tuple[float, float]:
+    """The range encoding saturates at: the DBC's minimum and maximum where the signal's
+    bits can carry them, else (a raw-style annotation, as opendbc's [0|65535] on a 10-bit
+    signal) what its bits carry."""
+    raw = (-(1 << (s.length - 1)), (1 << (s.length - 1)) - 1) if s.is_signed else (0, (1 << s.length) - 1)
+    lo, hi = sorted(r * float(s.scale) + float(s.offset) for r in raw)
+    if s.minimum is not None and s.maximum is not None and lo <= s.minimum < s.maximum <= hi:
+        return float(s.minimum), float(s.maximum)
+    return lo, hi
+
+
 def compile_layout(contract: Contract) -> Layout:
-    """The contract's messages as arrays. Raises ValueError for what the compiled codec
-    does not carry (float or multiplexed signals, signals longer than 63 bits)."""
+    """The contract's messages as arrays (compile_messages)."""
+    return compile_messages(contract.db.messages)
+
+
+def compile_messages(messages: Iterable[cantools.database.can.Message]) -> Layout:
+    """cantools messages as arrays; the E2E header's CRC and Counter signals are the
+    codec's, not values. Raises ValueError for what the compiled codec does not carry
+    (float or multiplexed signals, signals longer than 63 bits)."""
     names, sig_names, msg_i, msg_f, sig_i, sig_f = [], [], [], [], [], []
     id_map = np.full(2048, -1, dtype=np.int64)
-    for msg in contract.db.messages:
+    for msg in messages:
         if msg.is_extended_frame or msg.is_multiplexed():
             raise ValueError(f"{msg.name}: extended or multiplexed messages are not supported")
         sigs = [s for s in msg.signals if s.name not in ("CRC", "Counter")]
@@ -152,14 +172,7 @@ def compile_layout(contract: Contract) -> Layout:
             sig_i.append(
                 [s.length, int(s.is_signed), pos[0] if intel else -1, *pos, *([0] * (MAX_BITS - len(pos)))]
             )
-            sig_f.append(
-                (
-                    float(s.scale),
-                    float(s.offset),
-                    np.nan if s.minimum is None else float(s.minimum),
-                    np.nan if s.maximum is None else float(s.maximum),
-                )
-            )
+            sig_f.append((float(s.scale), float(s.offset), *physical_range(s)))
     return Layout(
         tuple(names),
         tuple(sig_names),
@@ -209,9 +222,8 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
 
 
 @kernel
-def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
-    """Pack physical values (DBC units) of a message's signals, the alive counter and the
-    Profile 1 CRC into the 8 bytes `data`."""
+def pack_word(sig_i, sig_f, first, count, values):
+    """Physical values (DBC units) of a message's signals packed into one 64-bit word."""
     w = np.uint64(0)
     for q in range(count):
         row = first + q
@@ -236,10 +248,34 @@ def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
         else:
             for j in range(n):
                 w |= ((bits >> np.uint64(j)) & np.uint64(1)) << np.uint64(sig_i[row, S_POS0 + j])
+    return w
+
+
+@kernel
+def encode_into(sig_i, sig_f, first, count, frame_id, values, counter, data):
+    """Pack physical values (DBC units) of a message's signals, the alive counter and the
+    Profile 1 CRC into the 8 bytes `data`."""
+    w = pack_word(sig_i, sig_f, first, count, values)
     w = (w & ~np.uint64(0xFFF)) | np.uint64((counter & 0x0F) << 8)  # CRC byte, counter nibble
     for b in range(8):
         data[b] = (w >> np.uint64(8 * b)) & np.uint64(0xFF)
     data[0] = crc_p01(data, frame_id)
+
+
+@kernel
+def seal_p01_rows(data, frame_id):
+    """The E2E Profile 1 CRC (Data ID = frame ID, mode BOTH) of each 8-byte row, in byte 0."""
+    for r in range(data.shape[0]):
+        data[r, 0] = crc_p01(data[r], frame_id)
+
+
+@kernel
+def pack_rows(sig_i, sig_f, first, count, values, data):
+    """Row r of values (n, count) packed into data[r] (8 bytes), no header: the signals only."""
+    for r in range(values.shape[0]):
+        w = pack_word(sig_i, sig_f, first, count, values[r])
+        for b in range(8):
+            data[r, b] = (w >> np.uint64(8 * b)) & np.uint64(0xFF)
 
 
 @kernel

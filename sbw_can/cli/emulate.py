@@ -34,6 +34,12 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         metavar="FILE.log",
         help="write a candump log on the simulated clock instead of using a bus",
     )
+    p.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="send in this vehicle profile's messages, rates and protections (default: today's contract)",
+    )
     p.add_argument("--info", action="store_true", help="print the bus load computed from the DBC and exit")
     p.set_defaults(func=run)
 
@@ -49,12 +55,21 @@ def run(args: argparse.Namespace) -> int:
         return 0
     sc = scenario_of(args)
     check_run(sc, live=not args.output, core=False, streamed=True)
+    profile = layout = None
+    if args.profile is not None:
+        from sbw_can.bus.profile import load_profile
+
+        if args.dbc is not None:
+            raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
+        profile = load_profile(args.profile)
+        layout = profile.layout()
     with Outputs(inputs=(args.dbc,)) as outs:
         output = outs.add(args.output, "--output")
         contract = load_contract(args.dbc)
+        layout = layout or contract.layout
         T_s = float(load_settings(settings_path())["core"]["T_s_s"])
         if output:
-            need = emulator.log_bytes(contract.layout, sc.duration_s)
+            need = emulator.log_bytes(layout, sc.duration_s, profile)
             free = shutil.disk_usage(output.parent).free
             if need > free:
                 raise ValueError(
@@ -62,9 +77,9 @@ def run(args: argparse.Namespace) -> int:
                     f"{output.parent} has {free / 2**30:.1f} GiB free"
                 )
             try:
-                channel = getattr(args, "channel", None) or "vcan0"
+                channel = getattr(args, "channel", None) or (profile and profile.channel) or "vcan0"
                 pieces = emulator.run_pieces(sc, T_s, cache=True)
-                n = emulator.write_log(pieces, contract.layout, T_s, output, channel=channel)
+                n = emulator.write_log(pieces, layout, T_s, output, channel=channel, profile=profile)
             except OSError as exc:
                 raise ValueError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     if args.output:
@@ -73,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args)
     stop = stop_on_signals()
     # Encoded ahead by a thread: while sending, each cycle costs a send and nothing else.
-    frames = emulator.frames_ahead(emulator.run_pieces(sc, T_s, cache=True), contract.layout, T_s, stop)
+    pieces = emulator.run_pieces(sc, T_s, cache=True)
+    frames = emulator.frames_ahead(pieces, layout, T_s, stop, profile=profile)
     first = next(frames, None)  # the first piece before the bus opens: its frames go out on time
     bus = open_bus(args, receive=())
     try:

@@ -7,7 +7,6 @@ first, and the heap is frozen once everything is loaded.
 from __future__ import annotations
 
 import argparse
-import gc
 import logging
 import signal
 import threading
@@ -24,6 +23,7 @@ from sbw_can.cli import (
     setup_logging,
     use_calibration,
 )
+from sbw_can.diag.episodes import freeze_heap
 
 if TYPE_CHECKING:
     import can
@@ -80,17 +80,6 @@ class DaemonSignals:
         start-up has ended, well or by a signal (before anything else is done then)."""
         self._starting = False
         return self.stop
-
-
-def freeze_heap() -> int:
-    """Everything loaded so far (modules, numba's dispatchers, the engine) moves to the
-    collector's permanent generation: a full collection then skips it, and its pause
-    stays short of the 20 ms late-frame allowance (a full pass over the monitor's start-up
-    heap takes 17-28 ms; scripts/bench_pauses.py). Collected first, so that the start-up's
-    garbage is not frozen with it. Returns the number of objects frozen."""
-    gc.collect()
-    gc.freeze()
-    return gc.get_freeze_count()
 
 
 def stopped_in_startup(

@@ -71,6 +71,13 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--channel", default=None, help="bus of a multi-bus log to replay (default: the first seen)"
     )
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
+    p.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="vehicle profile (default: today's contract); one the monitor cannot diagnose yet is "
+        "surveyed: its messages checked and decoded, and why it is not diagnosed (exit 3)",
+    )
     add_variant(p)
     add_calibration(p)
     p.set_defaults(func=run)
@@ -82,6 +89,14 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.diag.replay import replay, summary
     from sbw_can.sim.calibration import default_calibration
 
+    if args.profile is not None:
+        from sbw_can.bus.profile import load_profile
+
+        if args.dbc is not None:
+            raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
+        profile = load_profile(args.profile)
+        if profile.fingerprint != load_profile().fingerprint:
+            return survey_only(args, profile)
     use_calibration(args)
     check_variant(args.variant)
     stdin = str(args.input) == STDIN
@@ -204,3 +219,42 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
         held += " (identifiers not listed: the input cannot be read twice)"
     lines.append(held)
     return "\n".join(lines)
+
+
+def survey_only(args: argparse.Namespace, profile) -> int:
+    """A profile the monitor cannot diagnose: what the log holds of it, and why (exit 3)."""
+    from sbw_can.bus.logs import LogError
+    from sbw_can.diag.survey import survey
+
+    if "actuator" in profile.missing:
+        why = (
+            "no actuator effort (motor current or torque) on this vehicle's bus: both observers are "
+            "driven by it, so the monitor cannot diagnose this vehicle"
+        )
+    else:
+        why = (
+            "the monitor engine samples today's contract only (profiles/sbw.toml); this vehicle's "
+            "inputs at their own rates are the next step of issue 12"
+        )
+    try:
+        result = survey(args.input, profile)
+    except LogError as exc:
+        raise ValueError(str(exc)) from exc
+    s = {"profile": profile.name, "diagnosis": "NONE", "diagnosable": False, "reason": why,
+         **result.summary(profile)}  # fmt: skip
+    if args.json:
+        print(json.dumps(s))
+    else:
+        print(f"{'profile':>18s}: {profile.name}")
+        print(f"{'frames':>18s}: {s['frames']} ({s['other_frames']} of other messages)")
+        for n, m in s["messages"].items():
+            bad = ", ".join(
+                f"{m[k]} {k.replace('_', ' ')}" for k in ("wrong_length", "bad_checksum", "counter_jumps")
+            )
+            print(f"{n:>18s}: {m['frames']} frames ({m['id']}); {bad}")
+        for q, r in s["quantities"].items():
+            span = f"{r['min_si']:.4g} .. {r['max_si']:.4g} (SI)" if r["decoded"] else "-"
+            print(f"{q:>18s}: {r['decoded']} decoded, {r['quality_not_valid']} flagged not valid; {span}")
+        print(f"{'missing':>18s}: {', '.join(s['missing']) or '-'}")
+    print(f"sbw-can replay: {args.input}: not diagnosed: {why}", file=sys.stderr)
+    return EXIT_NOT_DIAGNOSED

@@ -8,7 +8,8 @@ import signal
 import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
-from sbw_can.cli.monitor import DaemonSignals, freeze_heap, stopped_in_startup
+from sbw_can.cli.monitor import DaemonSignals, stopped_in_startup
+from sbw_can.diag.episodes import freeze_heap
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:

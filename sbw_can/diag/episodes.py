@@ -1,7 +1,9 @@
-"""A failing operation logged once when it starts failing and once when it recovers."""
+"""Daemon housekeeping: a failing operation logged once when it starts failing and once
+when it recovers; the heap frozen once started, so that collections stay short."""
 
 from __future__ import annotations
 
+import gc
 import logging
 
 
@@ -23,3 +25,14 @@ class Episodes:
             elapsed = now - self.since
             self.log.warning("%s recovered after %d failures in %.2f s", self.what, self.failures, elapsed)
             self.failures = 0
+
+
+def freeze_heap() -> int:
+    """Everything loaded so far (modules, numba's dispatchers, the engine) moves to the
+    collector's permanent generation: a full collection then skips it, and its pause
+    stays short of the 20 ms late-frame allowance (a full pass over the monitor's start-up
+    heap takes 17-28 ms; scripts/bench_pauses.py). Collected first, so that the start-up's
+    garbage is not frozen with it. Returns the number of objects frozen."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()

@@ -10,23 +10,27 @@ the plant runs in pieces (sbw_can.sim.stream) encoded and sent or written as the
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from queue import Full, Queue
+from typing import NamedTuple
 
 import can
 import numpy as np
 
-from firmware_model.kernel_cache import flush_stale
-from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.bus.contract import INPUTS, Contract, bus_load
 from sbw_can.bus.frames import frame_io
+from sbw_can.bus.inject import Field, split_sum
 from sbw_can.bus.logs import write_frames
+from sbw_can.bus.profile import Profile, load_profile
 from sbw_can.bus.wire import Layout
+from sbw_can.sim.params import load_vehicle
 from sbw_can.sim.scenario import Measurements, Scenario
 from sbw_can.sim.simulate import measurements
 
@@ -41,63 +45,128 @@ class Frame:
     data: bytes
 
 
-def _signals(meas: Measurements) -> dict[str, dict[str, np.ndarray]]:
-    """Physical values of every sample, per message and signal (DBC units)."""
-    deg = np.degrees
+class FrameArrays(NamedTuple):
+    """Frames as arrays, in time order: time (s), identifier, data rows and lengths."""
+
+    t: np.ndarray
+    ids: np.ndarray
+    data: np.ndarray  # (n, 8) uint8; row r's first lens[r] bytes are the frame's
+    lens: np.ndarray
+
+
+@lru_cache(maxsize=1)
+def _default_profile() -> Profile:
+    return load_profile()
+
+
+def _quantities(meas: Measurements, kind: str) -> dict[str, np.ndarray]:
+    """The plant's measurements as the profile's quantities, SI. An actuator reporting
+    torque reports the nominal torque per ampere times the current."""
+    effort = meas.current_A
+    if kind == "torque":
+        effort = meas.current_A * load_vehicle().torque_per_amp_N_m_A
     return {
-        "SBW_Actuator": {"SteerAngle": deg(meas.steer_angle_rad), "MotorCurrent": meas.current_A},
-        "SBW_DriverCmd": {"HandwheelAngle": deg(meas.handwheel_rad)},
-        "ESC_Yaw": {"YawRate": deg(meas.yaw_rate_rad_s), "LatAccel": meas.lat_accel_m_s2},
-        "ESC_Speed": {"VehicleSpeed": meas.speed_m_s},
-    }
+        "steer_angle": meas.steer_angle_rad, "yaw_rate": meas.yaw_rate_rad_s, "speed": meas.speed_m_s,
+        "actuator": effort, "handwheel": meas.handwheel_rad, "lat_accel": meas.lat_accel_m_s2,
+    }  # fmt: skip
 
 
-@kernel
-def _encode_rows(sig_i, sig_f, first, count, frame_id, values, counter0, data):
-    """Row r of values (n, count) into data[r], alive counter (counter0 + r) mod 15."""
-    for r in range(values.shape[0]):
-        counter = (counter0 + r) % wire.COUNTER_MODULO
-        wire.encode_into(sig_i, sig_f, first, count, frame_id, values[r], counter, data[r])
+def _message_values(prof: Profile, lay: Layout, name: str, q: dict[str, np.ndarray], rows, ks) -> np.ndarray:
+    """Physical values (DBC units) of message `name`'s signals for the frames sampling
+    steps `rows` (frame numbers `ks`): its quantities, quality flags valid, counter."""
+    m = lay.index(name)
+    values = np.zeros((rows.shape[0], int(lay.msg_i[m, wire.M_COUNT])))
+    msg = prof.db.get_message_by_name(name)
+    taken: set[tuple[str, ...]] = set()
+    # the steer angle first: where it is the handwheel's signal, the sensor it stands for wins
+    for quantity in sorted(prof.quantities, key=lambda x: x != "steer_angle"):
+        mapped = prof.quantities[quantity]
+        if mapped.message != name or mapped.signals in taken:
+            continue
+        taken.add(mapped.signals)
+        target = q[quantity][rows] / mapped.to_si
+        if len(mapped.signals) == 1:
+            values[:, lay.signal(name, mapped.signals[0])] = target
+        else:
+            fields = sorted(
+                (Field.of(msg.get_signal_by_name(s)) for s in mapped.signals), key=lambda f: -abs(f.scale)
+            )
+            coarse, fine = (lay.signal(name, s) for s in sorted(mapped.signals, key=lambda s: -abs(
+                msg.get_signal_by_name(s).scale)))  # fmt: skip
+            for r, v in enumerate(target):
+                rc, rf, _ = split_sum(float(v), *fields)
+                values[r, coarse] = rc * fields[0].scale + fields[0].offset
+                values[r, fine] = rf * fields[1].scale + fields[1].offset
+        if mapped.quality is not None:
+            sig = msg.get_signal_by_name(mapped.quality[0])
+            values[:, lay.signal(name, sig.name)] = mapped.quality[1][0] * float(sig.scale) + float(
+                sig.offset
+            )
+    prot = prof.messages[name].protection
+    if prot.name == "counter":
+        sig = msg.get_signal_by_name(prot.counter)
+        values[:, lay.signal(name, sig.name)] = (ks % prot.counter_modulo(sig)) * float(sig.scale) + float(
+            sig.offset
+        )
+    return values
 
 
 def frame_arrays(
-    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(t, ids, data) of the emulated ECUs' frames in time order, within one instant by
-    identifier (priority); each message every cycle, encoded (saturated at the DBC's
-    ranges) with counter and CRC by the compiled codec, all samples at once.
+    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0, profile: Profile | None = None
+) -> FrameArrays:
+    """The emulated ECUs' frames in time order, within one instant by identifier
+    (priority): each message of the profile (default: today's contract) every cycle, its
+    quantities encoded by the compiled codec (saturated at the DBC's ranges), its counter
+    counting and its checksum or CRC sealed, all samples at once. A message whose cycle
+    is not a whole number of steps samples the step it falls in.
 
-    `meas` may be a piece of a run (PlantStream): its steps are numbered from the time of
-    its first, so that the pieces' frames are the frames of the run whole."""
+    `layout` holds the profile's messages; `meas` may be a piece of a run (PlantStream):
+    its steps are numbered from the time of its first, so that the pieces' frames are the
+    frames of the run whole."""
+    prof = profile or _default_profile()
     lay = layout
-    signals = _signals(meas)
     n_samples = meas.t_s.shape[0]
     step0 = round(float(meas.t_s[0]) / T_s) if n_samples else 0
+    kinds = {m.kind for q, m in prof.quantities.items() if q == "actuator"}
+    q = _quantities(meas, kinds.pop() if kinds else "current")
     parts = []
-    for name in INPUTS:
+    for name, spec in prof.messages.items():
         m = lay.index(name)
-        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])
-        every = round(lay.cycle_s(name) / T_s)
-        rows = np.arange(-step0 % every, n_samples, every)  # the steps on the message's cycle
-        values = np.empty((rows.shape[0], count))
-        for q, sig in enumerate(lay.signal_names[m]):
-            values[:, q] = np.asarray(signals[name][sig], dtype=np.float64)[rows]
-        data = np.zeros((rows.shape[0], 8), dtype=np.uint8)
-        counter0 = -(-step0 // every)  # frames of this message before the piece
-        _encode_rows(lay.sig_i, lay.sig_f, first, count, frame_id, values, counter0, data)
-        parts.append((rows + step0, np.full(rows.shape[0], frame_id, dtype=np.int64), data))
-    sample = np.concatenate([p[0] for p in parts])
+        frame_id, length = int(lay.msg_i[m, wire.M_ID]), int(lay.msg_i[m, wire.M_LEN])
+        every = spec.cycle_s / T_s
+        if abs(every - round(every)) < 1e-9:  # frames on steps: times from the step number
+            every = round(every)
+            steps = np.arange(-step0 % every, n_samples, every) + step0
+            ks, t = steps // every, steps * T_s
+        else:
+            k0 = math.ceil(step0 * T_s / spec.cycle_s - 1e-9)
+            k1 = math.ceil((step0 + n_samples) * T_s / spec.cycle_s - 1e-9)
+            ks = np.arange(k0, k1)
+            t = ks * spec.cycle_s
+            steps = np.floor(t / T_s + 1e-9).astype(np.int64)
+        values = _message_values(prof, lay, name, q, steps - step0, ks)
+        data = np.zeros((ks.shape[0], 8), dtype=np.uint8)
+        first, count = int(lay.msg_i[m, wire.M_FIRST]), int(lay.msg_i[m, wire.M_COUNT])
+        wire.pack_rows(lay.sig_i, lay.sig_f, first, count, values, data)
+        counters = ks % spec.protection.counter_modulo(None)
+        spec.protection.seal_rows(frame_id, data[:, :length], counters)
+        parts.append((t, np.full(ks.shape[0], frame_id, dtype=np.int64), data, np.full(ks.shape[0], length)))
+    t = np.concatenate([p[0] for p in parts])
     ids = np.concatenate([p[1] for p in parts])
-    data = np.concatenate([p[2] for p in parts])
-    order = np.lexsort((ids, sample))
-    return t0 + sample[order] * T_s, ids[order], data[order]
+    order = np.lexsort((ids, t))
+    return FrameArrays(
+        t0 + t[order], ids[order], np.concatenate([p[2] for p in parts])[order],
+        np.concatenate([p[3] for p in parts])[order],
+    )  # fmt: skip
 
 
-def frames_from(meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0) -> Iterator[Frame]:
+def frames_from(
+    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0, profile: Profile | None = None
+) -> Iterator[Frame]:
     """Frames of the emulated ECUs in time order; within one instant by identifier (priority)."""
-    t, ids, data = frame_arrays(meas, layout, T_s, t0)
-    for k in range(t.shape[0]):
-        yield Frame(float(t[k]), int(ids[k]), data[k].tobytes())
+    f = frame_arrays(meas, layout, T_s, t0, profile)
+    for k in range(f.t.shape[0]):
+        yield Frame(float(f.t[k]), int(f.ids[k]), f.data[k, : f.lens[k]].tobytes())
 
 
 def run_pieces(sc: Scenario, T_s: float, cache: bool = False) -> Iterator[Measurements]:
@@ -113,7 +182,12 @@ def run_pieces(sc: Scenario, T_s: float, cache: bool = False) -> Iterator[Measur
 
 
 def frames_ahead(
-    pieces: Iterator[Measurements], layout: Layout, T_s: float, stop: threading.Event, depth: int = 3
+    pieces: Iterator[Measurements],
+    layout: Layout,
+    T_s: float,
+    stop: threading.Event,
+    depth: int = 3,
+    profile: Profile | None = None,
 ) -> Iterator[Frame]:
     """The pieces' frames, encoded by a thread up to `depth` pieces ahead of the consumer,
     so that a sender on deadlines never waits for the plant. An error in the producer is
@@ -132,7 +206,7 @@ def frames_ahead(
     def produce() -> None:
         try:
             for piece in pieces:
-                if not put(list(frames_from(piece, layout, T_s))):
+                if not put(list(frames_from(piece, layout, T_s, profile=profile))):
                     return
         except BaseException as exc:  # handed to the consumer, which raises it
             put(exc)
@@ -218,9 +292,12 @@ def info(contract: Contract) -> str:
 LOG_LINE_BYTES = 47
 
 
-def log_bytes(layout: Layout, duration_s: float) -> int:
+def log_bytes(layout: Layout, duration_s: float, profile: Profile | None = None) -> int:
     """Size of the emulator's candump log of a run (channel names up to 5 characters)."""
-    per_s = sum(1.0 / layout.cycle_s(name) for name in INPUTS)
+    if profile is None:
+        per_s = sum(1.0 / layout.cycle_s(name) for name in INPUTS)
+    else:
+        per_s = sum(1.0 / spec.cycle_s for spec in profile.messages.values())
     return int(per_s * duration_s * LOG_LINE_BYTES)
 
 
@@ -236,12 +313,14 @@ def write_log(
     path: Path,
     channel: str = "vcan0",
     t0: float = 0.0,
+    profile: Profile | None = None,
 ) -> int:
     """The emulator's frames as a candump -l log at `path`, from a run's measurements or
     its pieces in order (written as they come); returns the frames written."""
     pieces = (meas,) if isinstance(meas, Measurements) else meas
+    n = 0
     with open(path, "wb") as out:
-        return sum(write_frames(out, *frame_arrays(p, layout, T_s, t0), channel) for p in pieces)
-
-
-flush_stale(globals(), KERNEL_SOURCES)  # cached kernels are stale when what they compile in changes
+        for p in pieces:
+            f = frame_arrays(p, layout, T_s, t0, profile)
+            n += write_frames(out, f.t, f.ids, f.data, channel, f.lens)
+    return n
