@@ -91,8 +91,9 @@ _CLI = (
 )
 
 
-def replay_process(log: Path, out: Path) -> tuple[dict, float, float]:
-    """`sbw-can replay` in a fresh process: (its JSON, wall seconds, peak RSS in MiB)."""
+def replay_process(log: Path, out: Path, ok: tuple[int, ...] = (0,)) -> tuple[dict, float, float]:
+    """`sbw-can replay` in a fresh process: (its JSON, wall seconds, peak RSS in MiB); `ok`:
+    the exit codes that are no failure."""
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-c", _CLI, "replay", str(log), "--output", str(out), "--json"],
@@ -100,7 +101,7 @@ def replay_process(log: Path, out: Path) -> tuple[dict, float, float]:
         text=True,
     )
     wall = time.perf_counter() - t0
-    if proc.returncode:
+    if proc.returncode not in ok:
         raise SystemExit(f"replay failed: {proc.stderr}")
     rss_kib = next(int(line.split()[1]) for line in proc.stderr.splitlines() if line.startswith("maxrss_kib"))
     return json.loads(proc.stdout), wall, rss_kib / 1024
@@ -134,7 +135,8 @@ def main() -> None:
     tiny = work / "tiny.log"
     cycle = t < 0.020  # one cycle of the slowest message: every input once
     write_copies(t[cycle], ids[cycle], data[cycle], duration, 1, tiny)
-    startup = min(replay_process(tiny, work / "tiny-out.log")[1] for _ in range(3))
+    # 4 steps, all warm-up: replay says so with exit 3 (never ACTIVE), which is no failure here
+    startup = min(replay_process(tiny, work / "tiny-out.log", ok=(0, 3))[1] for _ in range(3))
     print(f"start-up: {startup:.3f} s (best of 3 replays of a {int(cycle.sum())}-frame log)")
     rep, wall, rss = replay_process(log, work / "out.log")
     print(
