@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import sys
 import threading
 import time
 import uuid
@@ -125,6 +126,10 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
     ]
     frames = list(frames_from(meas, layout, cal.T_s_s))  # encoded before the clock starts
     freeze_heap()  # as the daemons do: a full collection over the loaded heap would stall them
+    # Three programs in one interpreter take turns at its lock: switching every 1 ms, not
+    # Python's 5 ms, keeps each one's latency near what it has in a process of its own.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(0.001)
     try:
         for t in threads:
             t.start()
@@ -144,6 +149,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         sup_log.setLevel(saved[0])
         sup_log.propagate = saved[1]
         gc.unfreeze()  # the demo may run inside a longer process (the tests)
+        sys.setswitchinterval(switch)
     onset = onset_wall
     # Bus time (frame timestamps), onset to the first diagnosing status frame. Not the
     # step's own time: a step runs as soon as its frames are in, before its sampling instant.

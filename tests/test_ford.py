@@ -50,3 +50,13 @@ def test_a_steer_angle_bias_injected_into_a_clip(tmp_path):
     assert rc == 3 and not s["diagnosable"]
     shift = s["quantities"]["steer_angle"]["max_si"] - clean["quantities"]["steer_angle"]["max_si"]
     assert shift == pytest.approx(0.0174533, abs=0.1 * 0.0174533 / 14.8 + 1e-9)
+
+
+def test_calibrating_on_the_ford_is_refused_with_the_reason(tmp_path):
+    """Issue 12's acceptance command: no motor current, so no residuals to calibrate on."""
+    args = ["calibrate", CLIPS / "car_50km.log", CLIPS / "car_60km.log", "--profile", PROFILE,
+            "--output", tmp_path / "ford.toml"]  # fmt: skip
+    out = subprocess.run([sys.executable, "-m", "sbw_can", *map(str, args)], capture_output=True, text=True)
+    assert (
+        out.returncode == 2 and "no actuator effort" in out.stderr and not (tmp_path / "ford.toml").exists()
+    )

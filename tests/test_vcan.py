@@ -92,7 +92,9 @@ def test_fault_in_emulator_moves_supervisor_to_matching_mode(session, contract, 
     frames = session["frames"]
     modes = [(t, sig["Mode"]) for t, _, sig in good(frames, contract, "SUP_State")]
     seq = [m for i, (_, m) in enumerate(modes) if i == 0 or modes[i - 1][1] != m]
-    assert seq[:2] == [0, 2], seq  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
+    logs = f"supervisor:\n{session['supervisor_err'][-2500:]}\nmonitor:\n{session['monitor_err'][-4000:]}"
+    why = f"{seq}\n{logs}"
+    assert seq[:2] == [0, 2], why  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
     t0 = next(t for t, i, _ in frames if i == ids.actuator)  # bus time of the emulator's first frame
     onset = t0 + SESSION["onset"]
     t_switch = next(t for t, m in modes if m == 2)
@@ -293,4 +295,4 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     print(f"after the reset: {len(modes)} SUP_State frames, modes {sorted(set(modes))}")
     # NORMAL again for a second at least (the guest stalls now and then for over the 50 ms
     # silence limit, and the supervisor rightly goes SAFE_STOP then)
-    assert modes.count(0) > 100, err[-2000:]
+    assert modes.count(0) > 100, f"{err[-2000:]}\nmonitor:\n{(d / 'monitor.err').read_text()[-3000:]}"

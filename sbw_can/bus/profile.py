@@ -118,7 +118,7 @@ class Profile:
     messages: dict[str, MessageSpec]  # the messages the quantities come in
     status_id: int
     supervisor_id: int
-    fingerprint: str  # sha256 of the profile's and its DBCs' bytes: what a calibration was made for
+    fingerprint: str  # sha256 of the profile, its DBCs and its vehicle file: what a calibration was made for
 
     def layout(self) -> Layout:
         """The compiled layout of the messages the quantities come in (sbw_can.bus.wire)."""
@@ -249,7 +249,7 @@ class _Builder:
         if self.problems or db is None:
             return None
         h = hashlib.sha256(self.path.read_bytes())
-        for p in dbc_paths:
+        for p in (*dbc_paths, vehicle):  # what a calibration made for this profile stands on
             h.update(p.read_bytes())
         return Profile(
             str(raw.get("name", self.path.stem)), self.path, dbc_paths, db, channel, vehicle,

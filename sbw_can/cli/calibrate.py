@@ -92,6 +92,12 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )
 
     profile = load_profile(args.profile)
+    if "actuator" in profile.missing:
+        raise ValueError(
+            f"profile {profile.name!r}: no actuator effort (motor current or torque) on this vehicle's "
+            "bus; both observers are driven by it, so there are no residuals to set thresholds on "
+            "(sbw-can replay LOG --profile P shows what the logs hold)"
+        )
     if profile.fingerprint != load_profile().fingerprint:
         raise ValueError(
             f"profile {profile.name!r}: the monitor engine samples today's contract (profiles/sbw.toml) "
