@@ -222,3 +222,18 @@ def test_the_profile_command_prints_the_map():
     s = json.loads(out.stdout)
     assert out.returncode == 0 and s["quantities"]["yaw_rate"]["id"] == "0x0C0"
     assert math.isclose(s["quantities"]["yaw_rate"]["to_si"], DEG)
+
+
+def test_commands_that_diagnose_refuse_a_profile_the_monitor_cannot_diagnose():
+    """monitor and demo take --profile; today's contract runs, a foreign one is refused
+    with the reason, before any bus is opened."""
+    foreign = ROOT / "tests" / "data" / "foreign.toml"
+    for args in (["monitor", "-i", "virtual", "-c", "refused"], ["demo", "--duration", "2", "--json"]):
+        out = subprocess.run([sys.executable, "-m", "sbw_can", *args, "--profile", str(foreign)],
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert out.returncode == 2 and "samples today's contract only" in out.stderr, out.stderr
+    ok = subprocess.run(
+        [sys.executable, "-m", "sbw_can", "demo", "--onset", "1.5", "--duration", "2", "--json",
+         "--profile", str(PROFILES / "sbw.toml")], capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert ok.returncode == 0 and json.loads(ok.stdout)["diagnosis"] == "STEER_ANGLE_SENSOR", ok.stderr

@@ -117,6 +117,43 @@ def add_variant(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_profile(p: argparse.ArgumentParser, more: str = "") -> None:
+    p.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="vehicle profile (default: today's contract, profiles/sbw.toml)" + (f"; {more}" if more else ""),
+    )
+
+
+def not_diagnosed_reason(profile) -> str:
+    """Why the monitor cannot diagnose a vehicle of this profile (not today's contract)."""
+    if "actuator" in profile.missing:
+        return (
+            "no actuator effort (motor current or torque) on this vehicle's bus: both observers are "
+            "driven by it, so the monitor cannot diagnose this vehicle"
+        )
+    return (
+        "the monitor engine samples today's contract only (profiles/sbw.toml); this vehicle's "
+        "inputs at their own rates are the next step of issue 12"
+    )
+
+
+def profile_of(args: argparse.Namespace, diagnosing: bool = True):
+    """The profile of --profile (None: not given, today's contract); `diagnosing`: a
+    ValueError unless the monitor can diagnose with it."""
+    if getattr(args, "profile", None) is None:
+        return None
+    from sbw_can.bus.profile import load_profile
+
+    if getattr(args, "dbc", None) is not None:
+        raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
+    profile = load_profile(args.profile)
+    if diagnosing and profile.fingerprint != load_profile().fingerprint:
+        raise ValueError(f"--profile {args.profile}: {not_diagnosed_reason(profile)}")
+    return profile
+
+
 def add_calibration(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--calibration",

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbw_can.cli import add_variant, check_variant, positive
+from sbw_can.cli import add_profile, add_variant, check_variant, not_diagnosed_reason, positive
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
 
@@ -26,9 +26,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--calibration.",
     )
     p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="fault-free candump logs of the vehicle")
-    p.add_argument(
-        "--profile", type=Path, default=None, help="vehicle profile (default: the bundled sbw profile)"
-    )
+    add_profile(p)
     p.add_argument(
         "--output", type=Path, required=True, metavar="FILE.toml", help="the calibration file to write"
     )
@@ -92,16 +90,10 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )
 
     profile = load_profile(args.profile)
-    if "actuator" in profile.missing:
-        raise ValueError(
-            f"profile {profile.name!r}: no actuator effort (motor current or torque) on this vehicle's "
-            "bus; both observers are driven by it, so there are no residuals to set thresholds on "
-            "(sbw-can replay LOG --profile P shows what the logs hold)"
-        )
     if profile.fingerprint != load_profile().fingerprint:
         raise ValueError(
-            f"profile {profile.name!r}: the monitor engine samples today's contract (profiles/sbw.toml) "
-            "only; foreign vehicles' inputs at their own rates are the next step of issue 12"
+            f"profile {profile.name!r}: {not_diagnosed_reason(profile)}; without residuals there are "
+            "no thresholds to set (sbw-can replay LOG --profile P shows what the logs hold)"
         )
     settings = load_settings(settings_path())
     variant = args.variant or settings["default_variant"]

@@ -8,10 +8,12 @@ from pathlib import Path
 
 from sbw_can.cli import (
     add_calibration,
+    add_profile,
     add_scenario,
     add_variant,
     check_run,
     check_variant,
+    profile_of,
     scenario_of,
     use_calibration,
 )
@@ -33,6 +35,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.set_defaults(fault="steer-angle-bias")
     add_variant(p)
     add_calibration(p)
+    add_profile(p)
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
     p.add_argument("--json", action="store_true", help="print one JSON summary (no live transcript)")
     p.set_defaults(func=run)
@@ -43,6 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.demo import run_demo
     from sbw_can.sim.calibration import default_calibration
 
+    profile_of(args)
     sc = scenario_of(args)
     check_run(sc, live=True, core=True)
     use_calibration(args)

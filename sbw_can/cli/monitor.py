@@ -17,9 +17,11 @@ from typing import TYPE_CHECKING, NoReturn
 from sbw_can.cli import (
     add_bus,
     add_calibration,
+    add_profile,
     add_variant,
     exit_now,
     open_bus,
+    profile_of,
     setup_logging,
     use_calibration,
 )
@@ -115,6 +117,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         add_bus(p)
     add_variant(p)
     add_calibration(p)
+    add_profile(p)
     p.set_defaults(func=run)
 
 
@@ -131,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
         from sbw_can.diag.engine import MonitorEngine
         from sbw_can.sim.calibration import default_calibration
 
+        profile_of(args)
         use_calibration(args)
         layout = load_layout(args.dbc)
         engine = MonitorEngine(default_calibration(args.variant), layout)

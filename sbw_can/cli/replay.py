@@ -9,7 +9,16 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sbw_can.cli import Outputs, add_calibration, add_variant, check_variant, use_calibration
+from sbw_can.cli import (
+    Outputs,
+    add_calibration,
+    add_profile,
+    add_variant,
+    check_variant,
+    not_diagnosed_reason,
+    profile_of,
+    use_calibration,
+)
 
 if TYPE_CHECKING:
     from sbw_can.bus.logs import LogReport
@@ -71,13 +80,8 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--channel", default=None, help="bus of a multi-bus log to replay (default: the first seen)"
     )
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
-    p.add_argument(
-        "--profile",
-        type=Path,
-        default=None,
-        help="vehicle profile (default: today's contract); one the monitor cannot diagnose yet is "
-        "surveyed: its messages checked and decoded, and why it is not diagnosed (exit 3)",
-    )
+    add_profile(p, "one the monitor cannot diagnose is surveyed: its messages checked and decoded, "
+                "and why it is not diagnosed (exit 3)")  # fmt: skip
     add_variant(p)
     add_calibration(p)
     p.set_defaults(func=run)
@@ -89,12 +93,10 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.diag.replay import replay, summary
     from sbw_can.sim.calibration import default_calibration
 
-    if args.profile is not None:
+    profile = profile_of(args, diagnosing=False)
+    if profile is not None:
         from sbw_can.bus.profile import load_profile
 
-        if args.dbc is not None:
-            raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
-        profile = load_profile(args.profile)
         if profile.fingerprint != load_profile().fingerprint:
             return survey_only(args, profile)
     use_calibration(args)
@@ -226,16 +228,7 @@ def survey_only(args: argparse.Namespace, profile) -> int:
     from sbw_can.bus.logs import LogError
     from sbw_can.diag.survey import survey
 
-    if "actuator" in profile.missing:
-        why = (
-            "no actuator effort (motor current or torque) on this vehicle's bus: both observers are "
-            "driven by it, so the monitor cannot diagnose this vehicle"
-        )
-    else:
-        why = (
-            "the monitor engine samples today's contract only (profiles/sbw.toml); this vehicle's "
-            "inputs at their own rates are the next step of issue 12"
-        )
+    why = not_diagnosed_reason(profile)
     try:
         result = survey(args.input, profile)
     except LogError as exc:
