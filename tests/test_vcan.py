@@ -68,7 +68,14 @@ def session(ids):
     emu = start([*SBW, "emulate", *BUS, *emulate_args(SESSION)], d / "emulator.err")
     # The monitor runs until well after the fault; its SIGTERM is part of the record.
     Tail(rec).wait_for(f" {ids.actuator:03X}#", timeout=400)  # the emulator's first frame
-    time.sleep(SESSION["stop_monitor_at_s"])
+    time.sleep(SESSION["stop_monitor_at_s"] - 2.0)
+    # A stall of the guest over the 50 ms silence limit SAFE_STOPs the supervisor, rightly,
+    # and the mode holds: reset it then (SIGUSR1, as an operator would), so that what the
+    # monitor's SIGTERM does is measured from a live supervisor.
+    if "-> SAFE_STOP" in (d / "supervisor.err").read_text():
+        sup.send_signal(signal.SIGUSR1)
+        Tail(d / "supervisor.err").wait_for("reset from SAFE_STOP", timeout=30)
+    time.sleep(2.0)
     mon_rc, mon_stop_s = stop(mon)
     time.sleep(1.0)  # the supervisor notices the silence
     emu.wait(timeout=SESSION["duration"] + 120)
@@ -123,7 +130,8 @@ def test_no_status_frame_missed(session, contract, ids):
     counters = [sig["Counter"] for _, _, sig in every]
     assert all((b - a) % 15 == 1 for a, b in itertools.pairwise(counters))
     steps = int(session["monitor_err"].rsplit("stopped after ", 1)[1].split(" steps")[0])
-    assert len(diag) == steps
+    # one announcement may go out after the first input's timestamp, before it was read
+    assert steps <= len(diag) <= steps + 1
     assert steps * 0.005 >= 30.0  # a 30 s session at least
 
 
@@ -167,7 +175,9 @@ def test_sigterm_stops_monitor_and_supervisor_goes_safe_stop(session, contract, 
     assert session["monitor_stop_s"] < 1.0
     last_diag = max(t for t, i, _ in session["frames"] if i == ids.diag)
     modes = [(t, sig["Mode"]) for t, _, sig in good(session["frames"], contract, "SUP_State")]
-    t_stop = next(t for t, m in modes if m == 4)
+    # the supervisor was live when the monitor stopped (a guest stall before: reset, above)
+    assert [m for t, m in modes if t <= last_diag][-1] != 4, session["supervisor_err"][-3000:]
+    t_stop = next(t for t, m in modes if m == 4 and t > last_diag)
     # 50 ms silence limit + one 10 ms SUP_State cycle + slack; on failure, the supervisor's why
     assert 0.0 < t_stop - last_diag < 0.100, session["supervisor_err"][-3000:]
     assert "silent or failing E2E" in session["supervisor_err"]

@@ -46,6 +46,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sbw_can.bus.contract import load_contract
+    from sbw_can.diag.episodes import freeze_heap
     from sbw_can.sim import emulator
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.params import load_settings
@@ -92,6 +93,10 @@ def run(args: argparse.Namespace) -> int:
     frames = emulator.frames_ahead(pieces, layout, T_s, stop, profile=profile)
     first = next(frames, None)  # the first piece before the bus opens: its frames go out on time
     bus = open_bus(args, receive=())
+    # As the daemons do: the loaded heap (two parses of the DBC, the run's frames) frozen, so
+    # that a full collection, set off by the garbage of failed sends while an interface is
+    # down, does not hold the frames back for tens of ms in a slow guest.
+    freeze_heap()
     try:
         n = emulator.send_live(bus, itertools.chain((first,) if first else (), frames), stop)
     finally:
