@@ -14,9 +14,8 @@ from __future__ import annotations
 
 import math
 import re
-from collections import Counter
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, BinaryIO
 
 from sbw_can.bus.profile import DEG, Mapped, Profile
@@ -53,7 +52,7 @@ class InjectReport:
     clipped: int = 0
     bad_length: int = 0
     lines: int = 0
-    other: Counter = field(default_factory=Counter)
+    not_frames: int = 0
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -61,7 +60,7 @@ class InjectReport:
             "id": f"0x{self.frame_id:03X}", "onset_s": self.onset_s, "log_start_s": self.t0_s,
             "frames_changed": self.changed, "frames_before_onset": self.before_onset,
             "frames_clipped": self.clipped, "frames_wrong_length": self.bad_length,
-            "lines": self.lines, "lines_not_frames": int(self.other["not a frame"]),
+            "lines": self.lines, "lines_not_frames": self.not_frames,
         }  # fmt: skip
 
 
@@ -97,14 +96,9 @@ class Field:
         codec saturates at (sbw_can.bus.wire.physical_range)."""
         from sbw_can.bus.wire import bit_positions, physical_range  # numba's import only when needed
 
-        lo, hi = (
-            (-(1 << (sig.length - 1)), (1 << (sig.length - 1)) - 1)
-            if sig.is_signed
-            else (0, (1 << sig.length) - 1)
-        )
         scale, offset = float(sig.scale), float(sig.offset)
-        raws = sorted((v - offset) / scale for v in physical_range(sig))
-        lo, hi = max(lo, math.ceil(raws[0] - 1e-9)), min(hi, math.floor(raws[1] + 1e-9))
+        raws = sorted((v - offset) / scale for v in physical_range(sig))  # within the bits' range
+        lo, hi = math.ceil(raws[0] - 1e-9), math.floor(raws[1] + 1e-9)
         return cls(bit_positions(sig.start, sig.length, sig.byte_order), sig.is_signed, scale, offset, lo, hi)
 
     def value(self, data: bytes) -> float:
@@ -190,7 +184,7 @@ def inject_lines(
         report.lines += 1
         m = LINE.match(line)
         if m is None:
-            report.other["not a frame"] += 1
+            report.not_frames += 1
             yield line
             continue
         t = float(m["t"])

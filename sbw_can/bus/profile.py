@@ -127,6 +127,12 @@ class Profile:
         return compile_messages(self.db.get_message_by_name(n) for n in self.messages)
 
     @property
+    def is_default(self) -> bool:
+        """Whether this is today's contract, the bundled profile (same bytes, same DBC, same
+        vehicle): the one the monitor engine diagnoses with."""
+        return self.fingerprint == load_profile().fingerprint
+
+    @property
     def missing(self) -> tuple[str, ...]:
         """The optional quantities the vehicle does not have on its bus."""
         return tuple(q for q in QUANTITIES if q not in self.quantities)

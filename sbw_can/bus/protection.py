@@ -47,14 +47,14 @@ E2E_CRC_BITS = (0, 8)
 E2E_COUNTER_BITS = (8, 4)
 
 
+def _id_bytes(frame_id: int) -> int:
+    """The sum of an identifier's bytes (11 or 29 bits)."""
+    return sum((frame_id >> (8 * b)) & 0xFF for b in range(4))
+
+
 def toyota_checksum(frame_id: int, data: bytes) -> int:
     """Toyota's checksum of a frame (its last byte excluded from the sum)."""
-    s = len(data)
-    a = frame_id
-    while a:
-        s += a & 0xFF
-        a >>= 8
-    return (s + sum(data[:-1])) & 0xFF
+    return (len(data) + _id_bytes(frame_id) + sum(data[:-1])) & 0xFF
 
 
 @dataclass(frozen=True)
@@ -101,8 +101,8 @@ class Protection:
         if self.name.startswith("e2e") and counters is not None:
             data[:, 1] = (data[:, 1] & 0xF0) | (counters & 0x0F)
         if self.name == "toyota":
-            ident = sum((frame_id >> (8 * b)) & 0xFF for b in range(4))
-            data[:, -1] = (data.shape[1] + ident + data[:, :-1].sum(axis=1, dtype=np.int64)) & 0xFF
+            rows = data[:, :-1].sum(axis=1, dtype=np.int64)
+            data[:, -1] = (data.shape[1] + _id_bytes(frame_id) + rows) & 0xFF
         elif self.name == "e2e-p01" and (self.data_id, self.data_id_mode, data.shape[1]) == (None, "both", 8):
             from sbw_can.bus.wire import seal_p01_rows  # the compiled CRC: our own contract's case
 

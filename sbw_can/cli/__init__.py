@@ -149,7 +149,7 @@ def profile_of(args: argparse.Namespace, diagnosing: bool = True):
     if getattr(args, "dbc", None) is not None:
         raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
     profile = load_profile(args.profile)
-    if diagnosing and profile.fingerprint != load_profile().fingerprint:
+    if diagnosing and not profile.is_default:
         raise ValueError(f"--profile {args.profile}: {not_diagnosed_reason(profile)}")
     return profile
 

@@ -90,7 +90,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )
 
     profile = load_profile(args.profile)
-    if profile.fingerprint != load_profile().fingerprint:
+    if not profile.is_default:
         raise ValueError(
             f"profile {profile.name!r}: {not_diagnosed_reason(profile)}; without residuals there are "
             "no thresholds to set (sbw-can replay LOG --profile P shows what the logs hold)"

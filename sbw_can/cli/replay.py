@@ -94,11 +94,8 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.sim.calibration import default_calibration
 
     profile = profile_of(args, diagnosing=False)
-    if profile is not None:
-        from sbw_can.bus.profile import load_profile
-
-        if profile.fingerprint != load_profile().fingerprint:
-            return survey_only(args, profile)
+    if profile is not None and not profile.is_default:
+        return survey_only(args, profile)
     use_calibration(args)
     check_variant(args.variant)
     stdin = str(args.input) == STDIN

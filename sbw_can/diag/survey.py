@@ -26,6 +26,7 @@ class MessageCount:
     bad_checksum: int = 0
     counter_jumps: int = 0
     last_counter: int | None = None
+    modulo: int = 1  # how its alive counter wraps
 
 
 @dataclass
@@ -73,9 +74,8 @@ class Survey:
 def survey(path: Path, profile: Profile) -> Survey:
     """Read the log's frames of the profile's channel and decode its mapped messages."""
     by_id = {spec.frame_id: name for name, spec in profile.messages.items()}
-    out = Survey(
-        {n: MessageCount() for n in profile.messages}, {q: QuantityRange() for q in profile.quantities}
-    )
+    counts = {n: MessageCount(modulo=_modulo(profile, n)) for n in profile.messages}
+    out = Survey(counts, {q: QuantityRange() for q in profile.quantities})
     reader = open_log(path, profile.channel)
     fr = Frames.empty(BLOCK_FRAMES)
     while k := reader.read(fr):
@@ -102,7 +102,7 @@ def _take(out: Survey, profile: Profile, name: str, data: bytes) -> None:
     prot = spec.protection
     if prot.counter is not None:
         c = int(values[prot.counter])
-        if count.last_counter is not None and c != (count.last_counter + 1) % _modulo(profile, name):
+        if count.last_counter is not None and c != (count.last_counter + 1) % count.modulo:
             count.counter_jumps += 1
         count.last_counter = c
     for q, mapped in profile.quantities.items():

@@ -127,8 +127,8 @@ def frame_arrays(
     lay = layout
     n_samples = meas.t_s.shape[0]
     step0 = round(float(meas.t_s[0]) / T_s) if n_samples else 0
-    kinds = {m.kind for q, m in prof.quantities.items() if q == "actuator"}
-    q = _quantities(meas, kinds.pop() if kinds else "current")
+    actuator = prof.quantities.get("actuator")
+    q = _quantities(meas, actuator.kind if actuator else "current")
     parts = []
     for name, spec in prof.messages.items():
         m = lay.index(name)
