@@ -36,7 +36,7 @@ _ROOT = Path(__file__).resolve().parent
 KERNEL_SOURCES = (
     *(_ROOT.parent / "firmware_model").glob("*.py"),
     _ROOT / "_jit.py",
-    *(_ROOT / "bus" / m for m in ("wire.py", "frames.py", "candump.py", "contract.py")),
-    *(_ROOT / "diag" / m for m in ("feed.py", "sampling.py")),
+    *(_ROOT / "bus" / m for m in ("wire.py", "crc.py", "frames.py", "candump.py", "contract.py")),
+    *(_ROOT / "diag" / m for m in ("feed.py", "sampling.py", "inputs.py")),
     *(_ROOT / "sim" / m for m in ("emulator.py", "plant.py", "scenario.py", "params.py")),
 )

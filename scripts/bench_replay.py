@@ -14,7 +14,12 @@ of a loaded bus). Then in the same run it times
 Last line: {"frames": ..., "replay_frames_per_s": ..., "baseline_frames_per_s": ..., "ratio": ...}
 for the long log; the 1 M-frame figures are printed above it and carried in the JSON too.
 
-Usage: python scripts/bench_replay.py [--frames 1000000] [--repeat 16] [--keep DIR]
+With --profile P (a vehicle profile the emulator can speak, e.g. tests/data/foreign.toml)
+the logs are in that vehicle's layout and rates, with frames of two identifiers the
+profile does not map (a quarter of the bus) among them; replay runs with --profile P and
+the baseline decodes with the profile's DBC and steps on its clock message.
+
+Usage: python scripts/bench_replay.py [--frames 1000000] [--repeat 16] [--keep DIR] [--profile P]
 """
 
 from __future__ import annotations
@@ -32,44 +37,73 @@ import can
 import numpy as np
 
 import firmware_model as fm
-from sbw_can.bus.contract import load_contract, load_layout
+from sbw_can.bus.contract import load_layout
 from sbw_can.bus.logs import write_frames
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.emulator import frame_arrays
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements
 
-FRAMES_PER_S = 450.0  # of the emulator's bus
-SEAMLESS_S = 3.0  # 15 counter values of the slowest message (20 ms): copies join without a gap
+# Copies join without a gap when a log is a whole number of every counter's turn: 15 values
+# of our slowest message (20 ms: 3 s); 16 of the foreign vehicle's 50 Hz counter and every
+# cycle of its 80 and 40 Hz messages (1.6 s)
+SEAMLESS_S = 24.0
+UNMAPPED = ((0x1A4, 0.010), (0x3B7, 0.020))  # identifiers no profile here maps, and their cycles
 
 
-def baseline(path: Path) -> tuple[int, float, str]:
-    """What one writes today: LogReader, cantools decode, hold the values, step the core."""
-    contract = load_contract()
-    db = contract.db
-    cal = default_calibration()
+def baseline(path: Path, profile=None) -> tuple[int, float, str]:
+    """What one writes today: LogReader, cantools decode, hold the values, step the core on
+    each frame of the clock message (today's contract: SBW_Actuator)."""
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.sim.params import load_vehicle
+
+    prof = profile or load_profile()
+    db = prof.db
+    cal = default_calibration(None, prof.vehicle_path, prof.step_s) if profile else default_calibration()
+    per_amp = load_vehicle(prof.vehicle_path).torque_per_amp_N_m_A
+    q = prof.quantities
+    clock = next(q[k].frame_id for k in ("actuator", "steer_angle", "yaw_rate", "speed") if math.isclose(
+        prof.messages[q[k].message].cycle_s, prof.step_s))  # fmt: skip
     state = fm.State()
     held: dict[str, float] = {}
     n = 0
     t0 = time.perf_counter()
     diag = fm.Diagnosis.NONE
+    need = {q[k].signals[0] for k in ("steer_angle", "actuator", "yaw_rate", "speed")}
+
+    def si(k: str) -> float:
+        m = q[k]
+        x = sum(held[s] for s in m.signals) * m.to_si
+        return x / per_amp if m.kind == "torque" else x
+
     for msg in can.LogReader(str(path)):
         n += 1
         try:
             held.update(db.decode_message(msg.arbitration_id, msg.data))
         except (KeyError, ValueError):
             continue
-        if msg.arbitration_id == 0xA0 and {"YawRate", "VehicleSpeed"} <= held.keys():
+        if msg.arbitration_id == clock and need <= held.keys():
+            hw = si("handwheel") if "handwheel" in q and q["handwheel"].signals[0] in held else math.nan
             _, _, diag, _ = fm.step(
-                cal,
-                state,
-                held["MotorCurrent"],
-                math.radians(held["YawRate"]),
-                math.radians(held["SteerAngle"]),
-                held["VehicleSpeed"],
-                math.radians(held.get("HandwheelAngle", math.nan)),
+                cal, state, si("actuator"), si("yaw_rate"), si("steer_angle"), si("speed"), hw
             )
     return n, time.perf_counter() - t0, diag.name
+
+
+def with_unmapped(t: np.ndarray, ids: np.ndarray, data: np.ndarray, duration: float):
+    """The frames with those of UNMAPPED merged in by time (random payloads)."""
+    rng = np.random.default_rng(5)
+    parts = [(t, ids, data)]
+    for ident, cycle in UNMAPPED:
+        tt = np.arange(round(duration / cycle)) * cycle + 0.0007
+        parts.append((tt, np.full(tt.size, ident), rng.integers(0, 256, (tt.size, 8), dtype=np.uint8)))
+    tt = np.concatenate([p[0] for p in parts])
+    order = np.argsort(tt, kind="stable")
+    return (
+        tt[order],
+        np.concatenate([p[1] for p in parts])[order],
+        np.concatenate([p[2] for p in parts])[order],
+    )
 
 
 def write_copies(
@@ -91,12 +125,15 @@ _CLI = (
 )
 
 
-def replay_process(log: Path, out: Path, ok: tuple[int, ...] = (0,)) -> tuple[dict, float, float]:
+def replay_process(
+    log: Path, out: Path, ok: tuple[int, ...] = (0,), profile: Path | None = None
+) -> tuple[dict, float, float]:
     """`sbw-can replay` in a fresh process: (its JSON, wall seconds, peak RSS in MiB); `ok`:
     the exit codes that are no failure."""
     t0 = time.perf_counter()
+    more = ["--profile", str(profile)] if profile else []
     proc = subprocess.run(
-        [sys.executable, "-c", _CLI, "replay", str(log), "--output", str(out), "--json"],
+        [sys.executable, "-c", _CLI, "replay", str(log), "--output", str(out), "--json", *more],
         capture_output=True,
         text=True,
     )
@@ -112,16 +149,30 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--repeat", type=int, default=16, help="copies in the long log (0: none)")
     ap.add_argument("--keep", type=Path, default=None, help="directory to keep the generated logs in")
+    ap.add_argument("--profile", type=Path, default=None, help="a vehicle profile (default today's contract)")
     args = ap.parse_args()
-    cal = default_calibration()
-    duration = math.ceil(args.frames / FRAMES_PER_S / SEAMLESS_S) * SEAMLESS_S
+    cal = default_calibration()  # the plant's step
+    profile = layout = None
+    if args.profile:
+        from sbw_can.bus.profile import load_profile
+        from sbw_can.diag.inputs import engine_layout
+
+        profile = load_profile(args.profile)
+        layout = engine_layout(profile)
+    frames_per_s = sum(1 / s.cycle_s for s in (profile.messages.values() if profile else ()))
+    frames_per_s = frames_per_s + sum(1 / c for _, c in UNMAPPED) if profile else 450.0
+    duration = math.ceil(args.frames / frames_per_s / SEAMLESS_S) * SEAMLESS_S
     work = args.keep or Path(tempfile.mkdtemp(prefix="sbw-bench-"))
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     meas = measurements(
         Scenario(fault="steer-angle-bias", onset_s=duration / 2, duration_s=duration, seed=1), cal.T_s_s
     )
-    t, ids, data, _ = frame_arrays(meas, load_layout(), cal.T_s_s)
+    if profile is None:
+        t, ids, data, _ = frame_arrays(meas, load_layout(), cal.T_s_s)
+    else:
+        t, ids, data, _ = frame_arrays(meas, layout, cal.T_s_s, 0.0, profile)
+        t, ids, data = with_unmapped(t, ids, data, duration)
     log = work / "bench.log"
     frames = write_copies(t, ids, data, duration, 1, log)
     long_log = work / "bench-long.log"
@@ -136,9 +187,9 @@ def main() -> None:
     cycle = t < 0.020  # one cycle of the slowest message: every input once
     write_copies(t[cycle], ids[cycle], data[cycle], duration, 1, tiny)
     # 4 steps, all warm-up: replay says so with exit 3 (never ACTIVE), which is no failure here
-    startup = min(replay_process(tiny, work / "tiny-out.log", ok=(0, 3))[1] for _ in range(3))
+    startup = min(replay_process(tiny, work / "tiny-out.log", (0, 3), args.profile)[1] for _ in range(3))
     print(f"start-up: {startup:.3f} s (best of 3 replays of a {int(cycle.sum())}-frame log)")
-    rep, wall, rss = replay_process(log, work / "out.log")
+    rep, wall, rss = replay_process(log, work / "out.log", profile=args.profile)
     print(
         f"replay 1x: {rep['frames']} frames, {rep['steps']} steps, {rep['diagnosis']} at "
         f"{rep['detection_time_s']} s (fault at {duration / 2:g} s), {wall:.2f} s end to end "
@@ -148,7 +199,7 @@ def main() -> None:
     fps_1 = rep["frames"] / wall
     fps_long = None
     if long_frames:
-        rep_l, wall_l, rss_l = replay_process(long_log, work / "out-long.log")
+        rep_l, wall_l, rss_l = replay_process(long_log, work / "out-long.log", profile=args.profile)
         fps_long = rep_l["frames"] / wall_l
         print(
             f"replay {args.repeat}x: {rep_l['frames']} frames, {rep_l['steps']} steps, {rep_l['diagnosis']}, "
@@ -156,7 +207,7 @@ def main() -> None:
             f"peak memory {rss_l:.0f} MiB"
         )
         (work / "out-long.log").unlink()
-    n_base, base_s, base_diag = baseline(log)
+    n_base, base_s, base_diag = baseline(log, profile)
     base_fps = n_base / base_s
     print(f"baseline: {n_base} frames, {base_diag}, {base_s:.2f} s")
     print(f"replay 1x {fps_1:,.0f} frames/s end to end, ratio {fps_1 / base_fps:.2f} to the baseline")

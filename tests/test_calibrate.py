@@ -14,10 +14,11 @@ import pytest
 
 import firmware_model as fm
 from sbw_can.bus.contract import load_layout
+from sbw_can.bus.logs import white_noise_rms
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.emulator import run_pieces, write_log
 from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
-from sbw_can.sim.thresholds import bin_edges, row_speeds, staircase, white_noise_rms
+from sbw_can.sim.thresholds import bin_edges, row_speeds, staircase
 
 NOISY = {"yaw_noise_deg_s": 0.10, "steer_noise_deg": 0.02}
 

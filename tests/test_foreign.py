@@ -1,7 +1,7 @@
 """Issue 12's synthetic foreign vehicle (tests/data/foreign.dbc and .toml): other IDs and
 names, Motorola layouts, rad, rad/s, km/h, 80/50/40/100 Hz, Toyota-style checksums, a
 plain alive counter, a quality flag, no E2E. The emulator speaks it, `inject` writes faults
-into its frames, `replay --profile` surveys it."""
+into its frames, `replay --profile` diagnoses it."""
 
 import io
 import json
@@ -102,12 +102,16 @@ def test_inject_into_the_foreign_frames(foreign, fault, magnitude, frame_id, sig
         assert a[2:7] == b[2:7]  # only the signal's bytes (0-1) and the checksum changed
 
 
-def test_replay_surveys_it_until_the_engine_samples_foreign_rates(foreign):
+def test_replay_diagnoses_it_at_its_own_rates(foreign):
+    """replay --profile runs the monitor engine on the foreign frames: every frame passes
+    its checksum (and the driver's counter its sequence), one step per 10 ms (the 100 Hz
+    yaw rate's lattice), the core ACTIVE after its 1 s warm-up."""
     log = foreign[0]
     out = sbw("replay", log, "--profile", DATA / "foreign.toml", "--json")
     s = json.loads(out.stdout)
-    assert out.returncode == 3 and "today's contract only" in s["reason"]
-    assert {m["id"]: m["frames"] for m in s["messages"].values()} == {
-        f"0x{i:03X}": math.ceil(3.0 / c) for i, c in CYCLES_S.items()
-    }
-    assert all(m["bad_checksum"] == 0 and m["counter_jumps"] == 0 for m in s["messages"].values())
+    assert out.returncode == 0, out.stderr
+    assert s["frames"] == sum(math.ceil(3.0 / c) for c in CYCLES_S.values())
+    assert s["receiver"] == {"OK": s["frames"]} and s["e2e_errors"] == 0
+    assert s["steps"] == pytest.approx(3.0 / 0.01, abs=1)
+    became = [(t["from"], t["to"]) for t in s["transitions"] if t["what"] == "status"]
+    assert became[:2] == [("-", "INIT"), ("INIT", "ACTIVE")]

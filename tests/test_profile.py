@@ -224,14 +224,25 @@ def test_the_profile_command_prints_the_map():
     assert math.isclose(s["quantities"]["yaw_rate"]["to_si"], DEG)
 
 
-def test_commands_that_diagnose_refuse_a_profile_the_monitor_cannot_diagnose():
-    """monitor and demo take --profile; today's contract runs, a foreign one is refused
-    with the reason, before any bus is opened."""
+def test_commands_that_diagnose_refuse_a_profile_the_monitor_cannot_diagnose(tmp_path):
+    """monitor and demo take --profile; today's contract runs, a vehicle without actuator
+    effort (as the Ford) is refused with the reason, before any bus is opened; the demo,
+    which plays today's contract, refuses another vehicle's."""
     foreign = ROOT / "tests" / "data" / "foreign.toml"
-    for args in (["monitor", "-i", "virtual", "-c", "refused"], ["demo", "--duration", "2", "--json"]):
-        out = subprocess.run([sys.executable, "-m", "sbw_can", *args, "--profile", str(foreign)],
+    text = foreign.read_text().replace('dbc = "foreign.dbc"', f'dbc = "{foreign.with_suffix(".dbc")}"')
+    start = text.index("[actuator]")
+    no_actuator = text[:start] + text[text.index("[yaw_rate]") :]
+    no_actuator = no_actuator.replace('[messages.ACTUATOR_STATUS]\nprotection = "toyota"\n', "")
+    eps = tmp_path / "eps.toml"
+    eps.write_text(no_actuator)
+    runs = (["monitor", "-i", "virtual", "-c", "refused"], ["demo", "--duration", "2", "--json"])
+    for args in runs:
+        out = subprocess.run([sys.executable, "-m", "sbw_can", *args, "--profile", str(eps)],
                              capture_output=True, text=True, timeout=120)  # fmt: skip
-        assert out.returncode == 2 and "samples today's contract only" in out.stderr, out.stderr
+        assert out.returncode == 2 and "no actuator effort" in out.stderr, out.stderr
+    out = subprocess.run([sys.executable, "-m", "sbw_can", *runs[1], "--profile", str(foreign)],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert out.returncode == 2 and "emulate --profile" in out.stderr, out.stderr
     ok = subprocess.run(
         [sys.executable, "-m", "sbw_can", "demo", "--onset", "1.5", "--duration", "2", "--json",
          "--profile", str(PROFILES / "sbw.toml")], capture_output=True, text=True, timeout=120,

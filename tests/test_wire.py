@@ -80,7 +80,7 @@ def test_decode_equals_cantools_on_random_payloads(contract, mixed, which):
     rng = np.random.default_rng(11)
     for msg in c.db.messages:
         m = lay.index(msg.name)
-        _, _, first, count = (int(v) for v in lay.msg_i[m])
+        _, _, first, count = (int(v) for v in lay.msg_i[m, : wire.M_PROT])
         out = np.zeros(count)
         for payload in rng.integers(0, 256, size=(500, 8), dtype=np.uint8):
             wire.decode_into(lay.sig_i, lay.sig_f, first, count, payload, out, 0)

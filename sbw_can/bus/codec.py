@@ -38,6 +38,7 @@ class E2EStatus(Enum):
     NO_NEW_DATA = "NO_NEW_DATA"
     WRONG_DLC = "WRONG_DLC"  # not an E2E status: the frame cannot be checked at all
     STALE = "STALE"  # not an E2E status: good, but older than the caller can use
+    NOT_VALID = "NOT_VALID"  # not an E2E status: the sender's quality signal disowns the value
 
 
 STATUSES = tuple(E2EStatus)
@@ -57,7 +58,7 @@ class Transmitter:
         Every signal of the message must be given (KeyError otherwise)."""
         lay = self.layout
         m = lay.index(name)
-        frame_id, _, first, count = (int(v) for v in lay.msg_i[m])  # the M_* columns
+        frame_id, _, first, count = (int(v) for v in lay.msg_i[m, : wire.M_PROT])  # the M_* columns
         values = np.array([float(signals[s]) for s in lay.signal_names[m]], dtype=np.float64)
         counter = self._counter.get(name, 0)
         data = np.zeros(8, dtype=np.uint8)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import gzip
 import io
+import math
 import os
 import sys
 import zlib
@@ -329,11 +330,11 @@ def write_frames(
 
 def signal_series(path: Path, layout: Layout, message: str, signal: str) -> tuple[np.ndarray, np.ndarray]:
     """(t, value in DBC units) of one signal over a log: the frames of `message` with its
-    length and a good E2E Profile 1 CRC, in log order."""
+    length whose checksum holds under the layout's protection, in log order."""
     from sbw_can.bus import wire
 
     m = layout.index(message)
-    frame_id, length, first, count = (int(v) for v in layout.msg_i[m])
+    frame_id, length, first, count = (int(v) for v in layout.msg_i[m, : wire.M_PROT])
     col = layout.signal(message, signal)
     out = np.zeros(max(count, 1))
     ts: list[float] = []
@@ -343,8 +344,19 @@ def signal_series(path: Path, layout: Layout, message: str, signal: str) -> tupl
     while k := reader.read(fr):
         for j in np.flatnonzero((fr.ids[:k] == frame_id) & (fr.dlen[:k] == length) & (fr.flags[:k] == 0)):
             data = fr.data[j, :8]
-            if wire.crc_p01(data, frame_id) == data[0]:
+            if wire.checksum_ok(layout.msg_i, m, data, length):
                 wire.decode_into(layout.sig_i, layout.sig_f, first, count, data, out, 0)
                 ts.append(float(fr.ts[j]))
                 vals.append(float(out[col]))
     return np.array(ts), np.array(vals)
+
+
+def white_noise_rms(values: np.ndarray) -> float:
+    """The rms of a sampled signal's white noise (its quantisation included), from its
+    second differences: var(x[k+1] - 2 x[k] + x[k-1]) = 6 sigma^2 for white noise, while a
+    vehicle's motion, slow beside the sample rate, adds little to them (a 0.4 Hz, 15 deg/s
+    slalom sampled at 100 Hz: 0.01 deg/s)."""
+    if values.size < 3:
+        return math.nan
+    d2 = values[2:] - 2.0 * values[1:-1] + values[:-2]
+    return float(np.sqrt(np.mean(d2 * d2) / 6.0))

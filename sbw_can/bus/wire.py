@@ -3,7 +3,10 @@
 cantools reads the DBC (the contract) once; `Layout` turns every message into rows of
 plain arrays (identifier, length, cycle, and per signal the bit positions, sign, scale,
 offset and range), so that decoding, encoding and the AUTOSAR E2E Profile 1 check run
-in numba at tens of nanoseconds a frame, live and in replay alike. The arithmetic
+in numba at tens of nanoseconds a frame, live and in replay alike. Each message carries
+its protection (a vehicle profile's, `sbw_can.bus.protection`; today's contract: E2E
+Profile 1 on every message): none, an alive counter, Toyota's checksum, E2E P01 in any
+Data ID mode or P02, all checked by the compiled receiver. The arithmetic
 follows cantools exactly (decode raw * scale + offset; encode round((v - offset) /
 scale), half to even, which is what its divmod-then-round rule gives) and the CRC is
 Profile 1's (CRC-8 SAE J1850 over Data ID low, high, then bytes 1..7, start 0, no final
@@ -16,7 +19,7 @@ Receiver state per message lives in two arrays (see `RX_*`), so that the one che
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -24,31 +27,44 @@ import numpy as np
 
 from firmware_model.kernel_cache import flush_stale
 from sbw_can._jit import KERNEL_SOURCES, kernel
+from sbw_can.bus.crc import ID_BOTH, crc_p01, crc_p01_mode, crc_p02, toyota_sum
 from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE
 
 if TYPE_CHECKING:
     import cantools.database
 
     from sbw_can.bus.contract import Contract
+    from sbw_can.bus.protection import Protection
 
-COUNTER_MODULO = 15  # Profile 1 counter runs 0..14
+COUNTER_MODULO = 15  # Profile 1 counter runs 0..14: our own frames' counter
 # No lost frame is tolerated: the thresholds were calibrated on complete data, and a
 # lost sensor frame holds a value one cycle too long, which the residuals can take for a
 # fault. A gap is WRONG_SEQUENCE: the step is INPUT_INVALID.
 MAX_DELTA_COUNTER = 1
 TIMEOUT_CYCLES = 10  # a message is NO_NEW_DATA after 10 of its cycle times
 
-# Status codes, in the order of codec.E2EStatus
-OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE = range(7)
-N_STATUS = 7
+# Status codes, in the order of codec.E2EStatus; NOT_VALID is a quantity's, not a
+# frame's: its message's quality signal says the sender does not stand by the value.
+OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE, NOT_VALID = range(8)
+N_STATUS = 8
 # Frames that are not checked at all, counted by kind
 UNKNOWN_ID, OTHER_CONTRACT_ID, ERROR_FRAME, REMOTE_FRAME, FD_FRAME = range(5)
 N_OTHER = 5
 
-# Layout columns. msg_i: frame id, length, first signal row, signal count; msg_f: cycle,
-# timeout (s); sig_i: bit count, signed, LSB of a contiguous Intel signal (-1: other
-# layouts), then the bit positions LSB first; sig_f: scale, offset, minimum, maximum (NaN: none)
-M_ID, M_LEN, M_FIRST, M_COUNT = range(4)
+# Layout columns. msg_i: frame id, length, first signal row, signal count, protection
+# (P_*), the counter (its signal row; CTR_E2E: the E2E header's nibble; -1 none), the
+# counter's modulo, the E2E Data ID and Profile 1's Data ID mode (ID_*), then Profile 2's
+# 16 Data IDs; msg_f: cycle, timeout (s); sig_i: bit count, signed, LSB of a contiguous
+# Intel signal (-1: other layouts), then the bit positions LSB first; sig_f: scale,
+# offset, minimum, maximum (NaN: none)
+M_ID, M_LEN, M_FIRST, M_COUNT, M_PROT, M_CTR, M_MOD, M_DATA_ID, M_ID_MODE, M_P02, N_MI = (
+    *range(9),
+    9,
+    9 + 16,
+)
+P_NONE, P_COUNTER, P_TOYOTA, P_E2E_P01, P_E2E_P02 = range(5)  # protection.NAMES' order
+CTR_E2E = -2
+
 M_CYCLE, M_TIMEOUT = range(2)
 S_NBITS, S_SIGNED, S_LSB, S_POS0 = range(4)
 S_SCALE, S_OFFSET, S_MIN, S_MAX = range(4)
@@ -59,19 +75,6 @@ MAX_BITS = 64
 RX_COUNTER, RX_BAD, RX_WANTED, RX_COUNTS = 0, 1, 2, 3
 # rx_f columns: time of the last good frame (NaN: none), then the signals' values
 RX_TS, RX_VALUES = 0, 1
-
-
-def _crc_table() -> np.ndarray:
-    table = np.zeros(256, dtype=np.uint8)
-    for b in range(256):
-        c = b
-        for _ in range(8):
-            c = ((c << 1) ^ 0x1D) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-        table[b] = c
-    return table
-
-
-CRC_TABLE = _crc_table()
 
 
 def bit_positions(start: int, length: int, byte_order: str) -> list[int]:
@@ -146,21 +149,39 @@ def compile_layout(contract: Contract) -> Layout:
     return compile_messages(contract.db.messages)
 
 
-def compile_messages(messages: Iterable[cantools.database.can.Message]) -> Layout:
-    """cantools messages as arrays; the E2E header's CRC and Counter signals are the
-    codec's, not values. Raises ValueError for what the compiled codec does not carry
-    (float or multiplexed signals, signals longer than 63 bits)."""
+def compile_messages(
+    messages: Iterable[cantools.database.can.Message], protections: Mapping[str, Protection] | None = None
+) -> Layout:
+    """cantools messages as arrays, each with its protection (`protections` by message
+    name; None: E2E Profile 1, Data ID the frame ID, mode BOTH, today's contract). An E2E
+    header's CRC and counter are the codec's, not values; any other counter or checksum
+    signal is decoded as a value too. Raises ValueError for what the compiled codec does
+    not carry (float or multiplexed signals, signals longer than 63 bits)."""
+    from sbw_can.bus.protection import NAMES, P01_MODES, Protection
+
     names, sig_names, msg_i, msg_f, sig_i, sig_f = [], [], [], [], [], []
     id_map = np.full(2048, -1, dtype=np.int64)
     for msg in messages:
         if msg.is_extended_frame or msg.is_multiplexed():
             raise ValueError(f"{msg.name}: extended or multiplexed messages are not supported")
-        sigs = [s for s in msg.signals if s.name not in ("CRC", "Counter")]
+        prot = Protection("e2e-p01", "Counter", "CRC") if protections is None else protections[msg.name]
+        header = (prot.counter, prot.checksum) if prot.name.startswith("e2e") else ()
+        sigs = [s for s in msg.signals if s.name not in header]
         id_map[msg.frame_id] = len(names)
         names.append(msg.name)
         sig_names.append(tuple(s.name for s in sigs))
         cycle = (msg.cycle_time or 0) / 1000.0
-        msg_i.append((msg.frame_id, msg.length, len(sig_i), len(sigs)))
+        by_name = {s.name: s for s in msg.signals}
+        ctr = CTR_E2E if header else -1
+        if prot.counter is not None and not header:
+            ctr = len(sig_i) + [s.name for s in sigs].index(prot.counter)
+        ids = list(prot.data_id_list) if prot.name == "e2e-p02" else [0] * 16
+        data_id = msg.frame_id if prot.data_id is None else prot.data_id
+        modulo = prot.counter_modulo(by_name.get(prot.counter or ""))
+        msg_i.append((
+            msg.frame_id, msg.length, len(sig_i), len(sigs), NAMES.index(prot.name), ctr, modulo,
+            data_id, list(P01_MODES).index(prot.data_id_mode), *ids,
+        ))  # fmt: skip
         msg_f.append((cycle, TIMEOUT_CYCLES * cycle if cycle else np.inf))
         for s in sigs:
             if s.is_float or s.length > 63:
@@ -176,22 +197,12 @@ def compile_messages(messages: Iterable[cantools.database.can.Message]) -> Layou
     return Layout(
         tuple(names),
         tuple(sig_names),
-        np.array(msg_i, dtype=np.int64).reshape(-1, 4),
+        np.array(msg_i, dtype=np.int64).reshape(-1, N_MI),
         np.array(msg_f, dtype=np.float64).reshape(-1, 2),
         np.array(sig_i, dtype=np.int64).reshape(-1, S_POS0 + MAX_BITS),
         np.array(sig_f, dtype=np.float64).reshape(-1, 4),
         id_map,
     )
-
-
-@kernel
-def crc_p01(data, frame_id):
-    """E2E Profile 1 CRC of an 8-byte frame with the CRC in byte 0 (Data ID mode BOTH)."""
-    c = CRC_TABLE[frame_id & 0xFF]
-    c = CRC_TABLE[c ^ ((frame_id >> 8) & 0xFF)]
-    for b in range(1, 8):
-        c = CRC_TABLE[c ^ data[b]]
-    return c
 
 
 @kernel
@@ -209,16 +220,46 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
     w = _word(data)
     for q in range(count):
         row = first + q
-        n = sig_i[row, S_NBITS]
-        if sig_i[row, S_LSB] >= 0:
-            raw = np.int64((w >> np.uint64(sig_i[row, S_LSB])) & np.uint64((1 << n) - 1))
-        else:
-            raw = 0
-            for j in range(n):
-                raw |= np.int64((w >> np.uint64(sig_i[row, S_POS0 + j])) & np.uint64(1)) << j
-        if sig_i[row, S_SIGNED] and raw >> (n - 1):
-            raw -= 1 << n
-        out[o + q] = raw * sig_f[row, S_SCALE] + sig_f[row, S_OFFSET]
+        out[o + q] = _raw(sig_i, row, w) * sig_f[row, S_SCALE] + sig_f[row, S_OFFSET]
+
+
+@kernel
+def _raw(sig_i, row, w):
+    """Signal row's raw value (signed as the DBC says) in the frame's word w."""
+    n = sig_i[row, S_NBITS]
+    if sig_i[row, S_LSB] >= 0:
+        raw = np.int64((w >> np.uint64(sig_i[row, S_LSB])) & np.uint64((1 << n) - 1))
+    else:
+        raw = 0
+        for j in range(n):
+            raw |= np.int64((w >> np.uint64(sig_i[row, S_POS0 + j])) & np.uint64(1)) << j
+    if sig_i[row, S_SIGNED] and raw >> (n - 1):
+        raw -= 1 << n
+    return raw
+
+
+@kernel
+def frame_counter(msg_i, sig_i, m, data):
+    """The alive counter of a frame of message m (-1: the message has none)."""
+    row = msg_i[m, M_CTR]
+    if row == CTR_E2E:
+        return np.int64(data[1] & 0x0F)
+    if row < 0:
+        return np.int64(-1)
+    return _raw(sig_i, row, _word(data))
+
+
+@kernel
+def checksum_ok(msg_i, m, data, n):
+    """Whether a frame's checksum or CRC holds under message m's protection (n bytes)."""
+    prot = msg_i[m, M_PROT]
+    if prot == P_E2E_P01:
+        return crc_p01_mode(data, n, msg_i[m, M_DATA_ID], msg_i[m, M_ID_MODE]) == data[0]
+    if prot == P_E2E_P02:
+        return crc_p02(data, n, msg_i[m, M_P02 + (data[1] & 0x0F)]) == data[0]
+    if prot == P_TOYOTA:
+        return toyota_sum(data, n, msg_i[m, M_ID]) == data[n - 1]
+    return True
 
 
 @kernel
@@ -300,20 +341,26 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
         rx_i[m, RX_COUNTS + WRONG_DLC] += 1
         rx_i[m, RX_BAD] = WRONG_DLC
         return m, WRONG_DLC
-    frame_id = msg_i[m, M_ID]
-    if crc_p01(data, frame_id) != data[0]:
-        status = WRONG_CRC
+    if msg_i[m, M_PROT] == P_E2E_P01 and msg_i[m, M_ID_MODE] == ID_BOTH and dlen == 8:
+        good = crc_p01(data, msg_i[m, M_DATA_ID]) == data[0]  # today's contract: the short way
     else:
-        counter = data[1] & 0x0F
+        good = checksum_ok(msg_i, m, data, dlen)
+    counter = frame_counter(msg_i, sig_i, m, data) if good else -1
+    if not good:
+        status = WRONG_CRC
+    elif counter < 0:
+        status = OK  # no counter: nothing to sequence
+    else:
+        modulo = msg_i[m, M_MOD]
         last = rx_i[m, RX_COUNTER]
-        if counter >= COUNTER_MODULO:
+        if counter >= modulo:
             status = WRONG_SEQUENCE
         elif last < 0:
             status = OK
         else:
-            delta = (counter - last) % COUNTER_MODULO
+            delta = (counter - last) % modulo
             status = REPEATED if delta == 0 else OK if delta <= MAX_DELTA_COUNTER else WRONG_SEQUENCE
-        if status != REPEATED and counter < COUNTER_MODULO:
+        if status != REPEATED and counter < modulo:
             rx_i[m, RX_COUNTER] = counter  # re-synchronise on a wrong sequence, as Profile 1 does
     rx_i[m, RX_COUNTS + status] += 1
     if status == OK:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from sbw_can.cli import add_profile, add_variant, check_variant, not_diagnosed_reason, positive
+from sbw_can.cli import add_variant, check_variant, positive
+from sbw_can.cli.vehicle import add_profile, not_diagnosed_reason
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
 
@@ -68,9 +69,10 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     import numpy as np
 
     import firmware_model as fm
-    from sbw_can.bus.contract import load_layout
-    from sbw_can.bus.logs import signal_series
+    from sbw_can.bus.logs import signal_series, white_noise_rms
     from sbw_can.bus.profile import load_profile
+    from sbw_can.cli.vehicle import spec_of
+    from sbw_can.diag.inputs import engine_layout
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.campaign import MARGIN, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
@@ -85,22 +87,24 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         log_stats,
         row_speeds,
         staircase,
-        white_noise_rms,
         write_section,
     )
 
     profile = load_profile(args.profile)
-    if not profile.is_default:
+    why = not_diagnosed_reason(profile)
+    if why is not None:
         raise ValueError(
-            f"profile {profile.name!r}: {not_diagnosed_reason(profile)}; without residuals there are "
+            f"profile {profile.name!r}: {why}; without residuals there are "
             "no thresholds to set (sbw-can replay LOG --profile P shows what the logs hold)"
         )
     settings = load_settings(settings_path())
     variant = args.variant or settings["default_variant"]
-    choice = choice_from_settings(settings, variant)
-    # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R.
+    # designed at the profile's step, for its vehicle file
+    choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
+    spec, layout = spec_of(profile), engine_layout(profile)
+    # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R; its
+    # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
     yaw = profile.quantities["yaw_rate"]
-    layout = load_layout(None)
     noise = []
     for log in args.logs:
         _, values = signal_series(log, layout, yaw.message, yaw.signals[0])
@@ -110,13 +114,14 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         raise ValueError(
             f"cannot calibrate: no {yaw.message} frames in the logs to measure the yaw-rate noise on"
         )
-    yaw_noise = math.sqrt(sum(s * s * n for s, n in noise if n >= 3) / n_yaw)
+    measured = math.sqrt(sum(s * s * n for s, n in noise if n >= 3) / n_yaw)
+    yaw_noise = max(measured, yaw.lsb_si / math.sqrt(12.0))
     ref = math.radians(float(settings["core"].get("yaw_noise_deg_s", math.degrees(yaw_noise))))
     scale = (ref / yaw_noise) ** 2 if yaw_noise > 0 else 1.0
     choice = dataclasses.replace(choice, ratio1=choice.ratio1 * scale, ratio2=choice.ratio2 * scale)
     adaptive = bool(settings["variant"][variant].get("adaptive_thresholds", False))
     margin = args.margin or MARGIN
-    vehicle = load_vehicle()
+    vehicle = load_vehicle(profile.vehicle_path)
     speeds = THRESHOLD_SPEEDS_M_S
     edges = bin_edges(speeds, vehicle.v_min_m_s, vehicle.v_max_m_s)
     # The probe: the variant's observers with thresholds no residual reaches, so that
@@ -128,7 +133,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     T_s = probe.T_s_s
     samples, problems, e_max = [], [], 0.0
     for log in args.logs:
-        _, rep, trace = replay(log, probe, layout, keep=True)
+        _, rep, trace = replay(log, probe, layout, keep=True, spec=spec)
         act = trace.status == fm.Status.ACTIVE
         active_s = float(act.sum()) * T_s
         e_max = max(e_max, float(trace.excitation_deg[act].max()) if act.any() else 0.0)
@@ -160,7 +165,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     cal_kept = design(vehicle, with_thresholds(choice, thr_kept))
     holdout = []
     for k in held:
-        engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True)
+        engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True, spec=spec)
         act = trace.status == fm.Status.ACTIVE
         over = np.abs(trace.rho_deg[act]) > trace.threshold_deg[act]
         holdout.append({
@@ -193,6 +198,8 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f'variant = "{variant}"',
         f"margin = {margin:g}",
         f"yaw_noise_deg_s = {math.degrees(yaw_noise):.4g}",
+        f"yaw_quantisation_deg_s = {math.degrees(yaw.lsb_si / math.sqrt(12.0)):.4g}",
+        f"step_s = {profile.step_s:g}",
         f"noise_ratio_scale = {scale:.4g}",
         f"logs = {quote([str(p) for p in args.logs])}",
         f"held_out = {quote([h['log'] for h in holdout])}",
@@ -205,6 +212,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
         "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
+        "yaw_quantisation_deg_s": math.degrees(yaw.lsb_si / math.sqrt(12.0)), "step_s": profile.step_s,
         "yaw_noise_reference_deg_s": math.degrees(ref), "ratio1": choice.ratio1, "ratio2": choice.ratio2,
         "held_out": holdout, "held_out_false_diagnoses": false,
         "min_bin_s": MIN_BIN_S, "output": str(args.output),

@@ -6,17 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from sbw_can.cli import (
-    add_calibration,
-    add_profile,
-    add_scenario,
-    add_variant,
-    check_run,
-    check_variant,
-    profile_of,
-    scenario_of,
-    use_calibration,
-)
+from sbw_can.cli import add_scenario, add_variant, check_run, check_variant, scenario_of
+from sbw_can.cli.vehicle import add_calibration, add_profile, profile_of, use_calibration
 
 SHOWN = (
     "final_mode",
@@ -46,7 +37,12 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.demo import run_demo
     from sbw_can.sim.calibration import default_calibration
 
-    profile_of(args)
+    profile = profile_of(args)
+    if profile is not None and not profile.is_default:
+        raise ValueError(
+            f"--profile {args.profile}: the demo plays today's contract in one process; for this vehicle "
+            "run `sbw-can emulate --profile P` and `sbw-can monitor --profile P` on one bus"
+        )
     sc = scenario_of(args)
     check_run(sc, live=True, core=True)
     use_calibration(args)

@@ -14,17 +14,8 @@ import time
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
-from sbw_can.cli import (
-    add_bus,
-    add_calibration,
-    add_profile,
-    add_variant,
-    exit_now,
-    open_bus,
-    profile_of,
-    setup_logging,
-    use_calibration,
-)
+from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, setup_logging
+from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup
 from sbw_can.diag.episodes import freeze_heap
 
 if TYPE_CHECKING:
@@ -129,16 +120,12 @@ def run(args: argparse.Namespace) -> int:
         signals = DaemonSignals()  # first: a signal from here on is answered, and logged
         setup_logging(args)
         log.info("starting: loading the compiled core (a first start compiles it, ~10 s)")
-        from sbw_can.bus.contract import INPUTS, load_layout
         from sbw_can.diag.daemon import SystemdNotifier, run_monitor
         from sbw_can.diag.engine import MonitorEngine
-        from sbw_can.sim.calibration import default_calibration
 
-        profile_of(args)
-        use_calibration(args)
-        layout = load_layout(args.dbc)
-        engine = MonitorEngine(default_calibration(args.variant), layout)
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in INPUTS))
+        cal, layout, spec = engine_setup(args)
+        engine = MonitorEngine(cal, layout, spec=spec)
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in engine.inputs.streams))
         notifier = SystemdNotifier()
         frozen = freeze_heap()
         stop = signals.started()

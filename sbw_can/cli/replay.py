@@ -9,16 +9,8 @@ from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from sbw_can.cli import (
-    Outputs,
-    add_calibration,
-    add_profile,
-    add_variant,
-    check_variant,
-    not_diagnosed_reason,
-    profile_of,
-    use_calibration,
-)
+from sbw_can.cli import Outputs, add_variant
+from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup, not_diagnosed_reason, profile_of
 
 if TYPE_CHECKING:
     from sbw_can.bus.logs import LogReport
@@ -80,37 +72,35 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--channel", default=None, help="bus of a multi-bus log to replay (default: the first seen)"
     )
     p.add_argument("--dbc", type=Path, default=None, help="bus contract (default: the bundled dbc/sbw.dbc)")
-    add_profile(p, "one the monitor cannot diagnose is surveyed: its messages checked and decoded, "
-                "and why it is not diagnosed (exit 3)")  # fmt: skip
+    add_profile(p, "one the monitor cannot diagnose (no actuator effort) is surveyed: its messages "
+                "checked and decoded, and why it is not diagnosed (exit 3)")  # fmt: skip
     add_variant(p)
     add_calibration(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from sbw_can.bus.contract import load_layout
     from sbw_can.bus.logs import STDIN, LogError
     from sbw_can.diag.replay import replay, summary
-    from sbw_can.sim.calibration import default_calibration
 
     profile = profile_of(args, diagnosing=False)
-    if profile is not None and not profile.is_default:
+    if profile is not None and not_diagnosed_reason(profile) is not None:
         return survey_only(args, profile)
-    use_calibration(args)
-    check_variant(args.variant)
+    cal, layout, spec = engine_setup(args, profile)
     stdin = str(args.input) == STDIN
     name = "standard input" if stdin else args.input.name
     with Outputs(inputs=(Path("/dev/stdin") if stdin else args.input, args.dbc)) as outs:
         output = outs.add(args.output, "--output")
         plot = outs.add(args.plot, "--plot", plot=True)
-        cal, layout = default_calibration(args.variant), load_layout(args.dbc)
         try:
             engine, report, trace = replay(
-                args.input, cal, layout, output, args.channel, progress=not args.json, keep=bool(plot)
+                args.input, cal, layout, output, args.channel, not args.json, bool(plot), spec
             )
         except LogError as exc:
             raise ValueError(str(exc)) from exc
         s = summary(engine, report)
+        if profile is not None:
+            s = {"profile": profile.name, **s}
         if plot:
             from sbw_can.sim.plot import plot_status_frames
 
@@ -150,7 +140,6 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
     """Why the monitor diagnosed nothing over the log (None: it ran): no step at all, or
     no step ACTIVE. The identifiers the log held come from a second pass over its first
     frames (`survey`), taken only here."""
-    from sbw_can.bus.contract import INPUTS
     from sbw_can.bus.logs import survey
 
     steps = engine.stats.steps
@@ -178,7 +167,8 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
     counts, looked = survey(path)
     chan = report.channel
     where = f"channel {chan}" if chan is not None else "the log"
-    first = INPUTS[0]
+    streams = engine.inputs.streams
+    first = streams[0]
     head = (
         f"no diagnosis: no monitor step, as the steps follow {first} ({_id(layout.frame_id(first))}, "
         f"one per {layout.cycle_s(first) * 1e3:g} ms) and {where} brought none that passed the checks"
@@ -191,7 +181,7 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
     lines = [head + "."]
     if looked:
         inputs = []
-        for n in INPUTS:
+        for n in streams:
             failing = ", ".join(f"{k.split('.', 1)[1]} {v}" for k, v in rx.items() if k.startswith(f"{n}."))
             got = on_chan[layout.frame_id(n)]
             inputs.append(

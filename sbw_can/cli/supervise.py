@@ -9,6 +9,7 @@ import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
 from sbw_can.cli.monitor import DaemonSignals, stopped_in_startup
+from sbw_can.cli.vehicle import add_profile, profile_of
 from sbw_can.diag.episodes import freeze_heap
 
 
@@ -33,6 +34,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="time the monitor may be not diagnosing within any 1 s before the supervisor "
         "degrades (default 0.1 s, the fault-tolerant time interval of steering)",
     )
+    add_profile(p, "the status and supervisor frames on the IDs it names, one status frame per its step")
     p.set_defaults(func=run)
 
 
@@ -45,9 +47,11 @@ def run(args: argparse.Namespace) -> int:
         setup_logging(args)
         log.info("starting")
         from sbw_can.bus.contract import load_layout
+        from sbw_can.diag.inputs import engine_layout
         from sbw_can.diag.supervisor import SUPERVISED, Supervisor
 
-        layout = load_layout(args.dbc)
+        profile = profile_of(args, diagnosing=False)
+        layout = load_layout(args.dbc) if profile is None or profile.is_default else engine_layout(profile)
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in SUPERVISED))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.

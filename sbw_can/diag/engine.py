@@ -5,8 +5,11 @@ replay of its recording take the same steps with the same inputs. Only the monit
 input messages drive the clock: the daemon's kernel filter keeps the rest from it, and
 in a replay they are counted and passed over, so that both see the same frames.
 
-Inputs failing E2E, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes
-at 10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
+The inputs are a vehicle profile's (`sbw_can.diag.inputs`; default today's contract):
+streams at their own rates, each sampled as its latest slot at or before the step.
+Inputs failing their protection (E2E, checksum, counter), flagged not valid by their
+quality signal, or older than 4 cycle times (STALE; the receiver's NO_NEW_DATA comes at
+10), make the step INPUT_INVALID: the core gets no values from them (NaN) and
 re-initialises when they recover. The driver's command only scales the adaptive
 thresholds: without it the core assumes the worst case and goes on diagnosing.
 
@@ -28,16 +31,17 @@ import numpy as np
 import firmware_model as fm
 from sbw_can.bus import wire
 from sbw_can.bus.codec import STATUSES, Receiver
-from sbw_can.bus.contract import INPUTS
 from sbw_can.bus.frames import Frames, frame_flags
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.feed import (
-    ACT_D,
-    ACT_I,
     ANCHORED,
     BACKWARDS,
     BAD_TS,
-    DRV_HW,
+    DG_DIAG,
+    DG_R1,
+    DG_R2,
+    DG_STATE,
+    DIAG,
     EV_STATUS,
     EV_TIMEBASE,
     FRAMES,
@@ -49,6 +53,7 @@ from sbw_can.diag.feed import (
     MAX_GAP_S,
     N_EF,
     N_EI,
+    N_SEL,
     NEW_SESSIONS,
     O_RHO1,
     O_RHO2,
@@ -57,11 +62,9 @@ from sbw_can.diag.feed import (
     O_THR2,
     PREV_STATUS,
     RESYNC,
-    SPD_V,
     STEPS,
     T_S,
     TX_COUNTER,
-    YAW_R,
     Codec,
     Core,
     Grid,
@@ -70,7 +73,8 @@ from sbw_can.diag.feed import (
     empty_out,
     feed,
 )
-from sbw_can.diag.sampling import Q_ACT, SENSOR_INPUTS, STALE_CYCLES, new_lattice, new_ring
+from sbw_can.diag.inputs import InputSpec, default_spec, engine_inputs
+from sbw_can.diag.sampling import CLOCK, new_lattice, new_ring
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,67 +117,61 @@ class MonitorEngine:
     """Deterministic frame-driven monitor around the core's step (`firmware_model`)."""
 
     def __init__(
-        self, cal: fm.Calibration, layout: Layout, capacity: int = 4096, sessions: bool = False
+        self,
+        cal: fm.Calibration,
+        layout: Layout,
+        capacity: int = 4096,
+        sessions: bool = False,
+        spec: InputSpec | None = None,
     ) -> None:
-        """`sessions` (replay): a jump of the frames' clock, back by more than any input's
+        """`spec`: what the engine reads of the bus (a vehicle profile's; default today's
+        contract, profiles/sbw.toml), on `layout`, which holds its messages.
+        `sessions` (replay): a jump of the frames' clock, back by more than any input's
         timeout or ahead by more than MAX_GAP_S, starts a new session with the core reset,
         so that each recording of a log of several is diagnosed; live (False), a stepped
         clock re-anchors the grid but keeps a latched diagnosis."""
         self.cal = cal
         self.layout = lay = layout
-        self.rx = Receiver(layout, INPUTS)
+        self.spec = spec = spec or default_spec()
+        self.inputs = inp = engine_inputs(spec, layout)
+        self.rx = Receiver(layout, inp.streams)
         self.state = fm.State()
         self.transitions: list[Transition] = []
         self._first_diag: StatusFrame | None = None
-        if not math.isclose(lay.cycle_s(INPUTS[Q_ACT]), cal.T_s_s):
+        if not (math.isclose(inp.periods_s[CLOCK], cal.T_s_s) and math.isclose(spec.step_s, cal.T_s_s)):
             raise ValueError(
-                f"the steps follow {INPUTS[Q_ACT]}'s frames: its cycle must be T_s = {cal.T_s_s * 1e3:g} ms"
+                f"the steps follow {inp.streams[CLOCK]}'s frames, one per {inp.periods_s[CLOCK] * 1e3:g} ms, "
+                f"and the profile's step is {spec.step_s * 1e3:g} ms: the calibration's T_s = "
+                f"{cal.T_s_s * 1e3:g} ms was made for another (sbw-can calibrate --profile P)"
             )
         ef = np.zeros(N_EF)
         ef[T_S] = cal.T_s_s
         ef[MAX_GAP] = MAX_GAP_S
-        ef[RESYNC] = max(lay.timeout_s(n) for n in SENSOR_INPUTS)
+        ef[RESYNC] = inp.resync_s
         ef[LATE] = LATE_CYCLES * cal.T_s_s
         ef[LAST_TS] = -math.inf
         ei = np.zeros(N_EI, dtype=np.int64)
         ei[PREV_STATUS] = -1
         ei[NEW_SESSIONS] = sessions
-        sel = np.array(
-            [
-                lay.index("SBW_Actuator"),
-                lay.signal("SBW_Actuator", "MotorCurrent"),
-                lay.signal("SBW_Actuator", "SteerAngle"),
-                lay.index("ESC_Yaw"),
-                lay.signal("ESC_Yaw", "YawRate"),
-                lay.index("ESC_Speed"),
-                lay.signal("ESC_Speed", "VehicleSpeed"),
-                lay.index("SBW_DriverCmd"),
-                lay.signal("SBW_DriverCmd", "HandwheelAngle"),
-                lay.index("DIAG_FaultStatus"),
-                *(
-                    lay.signal("DIAG_FaultStatus", s)
-                    for s in ("Residual1", "Residual2", "Diagnosis", "MonitorState")
-                ),
-            ],
-            dtype=np.int64,
-        )
-        stale_s = np.array([*(STALE_CYCLES * lay.cycle_s(n) for n in SENSOR_INPUTS), math.inf])
-        q_of = np.full(len(lay.names), -1, dtype=np.int64)
-        for q, name in enumerate(INPUTS):
-            q_of[lay.index(name)] = q
-        self.grid = Grid(ef, ei, sel, stale_s, q_of, np.zeros(max(lay.max_signals, 1)))
-        # the rx_f columns of the signals the core reads, per input (the first again if one)
-        reads = ((ACT_I, ACT_D), (YAW_R, YAW_R), (SPD_V, SPD_V), (DRV_HW, DRV_HW))
-        self.lattice = new_lattice(
-            np.array([lay.cycle_s(n) for n in INPUTS]), wire.RX_VALUES + sel[np.array(reads)]
-        )
-        self.ring = new_ring()
+        sel = np.zeros(N_SEL, dtype=np.int64)
+        sel[DIAG] = lay.index("DIAG_FaultStatus")
+        signals = ("Residual1", "Residual2", "Diagnosis", "MonitorState")
+        for col, sig in zip((DG_R1, DG_R2, DG_DIAG, DG_STATE), signals, strict=True):
+            sel[col] = lay.signal("DIAG_FaultStatus", sig)
+        stream_of = np.full(len(lay.names), -1, dtype=np.int64)
+        stream_of[inp.stream_msg] = np.arange(len(inp.streams))
+        self.grid = Grid(
+            ef, ei, sel, inp.stream_msg, inp.stale_s, stream_of, inp.qmap, inp.qvalid, inp.qscale,
+            np.zeros(len(inp.streams), dtype=np.int64), np.zeros(max(lay.max_signals, 1)),
+        )  # fmt: skip
+        self.lattice = new_lattice(inp.periods_s, inp.cols)
+        self.ring = new_ring(len(inp.streams), inp.cols.shape[1])
         self.inv = np.zeros((len(lay.names), wire.N_STATUS), dtype=np.int64)
         self.out = empty_out(capacity)
         self._one = Frames.empty(1)
         self.diag_id = lay.frame_id("DIAG_FaultStatus")
         # idle_frame's encoding, laid out once: it runs every cycle until inputs come
-        self._diag_row = tuple(int(v) for v in lay.msg_i[lay.index("DIAG_FaultStatus")])  # the M_* columns
+        self._diag_row = tuple(int(v) for v in lay.msg_i[lay.index("DIAG_FaultStatus"), : wire.M_PROT])
         self._idle_values = np.zeros(max(lay.max_signals, 1))
         self._idle_values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
         self._idle_data = np.zeros(8, dtype=np.uint8)
@@ -192,7 +190,7 @@ class MonitorEngine:
         ef, ei = self.grid.ef, self.grid.ei
         if not ei[ANCHORED]:
             return None
-        return float(self.lattice.t0_s[Q_ACT] + (ei[K] + 0.5) * ef[T_S])
+        return float(self.lattice.t0_s[CLOCK] + (ei[K] + 0.5) * ef[T_S])
 
     @property
     def last_frame_t(self) -> float | None:
@@ -254,7 +252,7 @@ class MonitorEngine:
             elif kind == EV_STATUS:
                 why = ", ".join(
                     f"{name} {STATUSES[code - 1].value}"
-                    for q, name in enumerate(SENSOR_INPUTS)
+                    for q, name in enumerate(self.inputs.streams)
                     if (code := (why >> (4 * q)) & 0xF)
                 )
                 old_name = fm.Status(old).name if old >= 0 else "-"

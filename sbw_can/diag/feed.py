@@ -4,9 +4,9 @@
 as plain arrays, which cost nothing to pass, and gathers them into named records
 (`Core`, `Codec`, `Rx`, `Lattice`, `Ring`, `Grid`, `Out`) for the functions it calls.
 
-Steps follow the actuator's lattice (`sbw_can.diag.sampling`): step k sits half a step
-after the actuator's slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every input the
-receiver state after the frame of its latest slot at or before t_k. It runs as soon as
+Steps follow the clock stream's lattice (`sbw_can.diag.sampling`, `sbw_can.diag.inputs`):
+step k sits half a step after its slot k, t_k = t_0 + (k + 1/2) T_s, and uses of every
+stream the receiver state after the frame of its latest slot at or before t_k. It runs as soon as
 those frames are in, or once a frame (live: the clock) is past t_k by the late-frame
 allowance (20 ms): a frame late by up to that is still read in its own step.
 """
@@ -24,13 +24,20 @@ from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import EXC, THR1, THR2
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
-from sbw_can.diag.sampling import (
-    N_Q,
-    Q_ACT,
-    Q_DRV,
-    Q_SPD,
-    Q_YAW,
+from sbw_can.diag.inputs import (
+    QM_QUAL,
+    QM_STREAM,
+    QM_V0,
+    QM_V1,
+    QY_ACT,
+    QY_HW,
+    QY_SPD,
+    QY_STEER,
+    QY_YAW,
     STALE_CYCLES,
+)
+from sbw_can.diag.sampling import (
+    CLOCK,
     Lattice,
     Ring,
     anchor,
@@ -48,7 +55,7 @@ MAX_GAP_S = 10.0  # a timestamp jump beyond this re-anchors the step grid instea
 LATE_CYCLES = 4.0
 BACK_CONFIRM = 3  # frames in a row far behind the clock that make it a jump back
 
-# Grid.ef: float64 engine state (the grid's origin is the actuator lattice's, t0_s[Q_ACT])
+# Grid.ef: float64 engine state (the grid's origin is the clock stream's lattice's, t0_s[CLOCK])
 LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
 # Grid.ei: int64 engine state; PHASE is where a frame stopped when the output filled:
 # 0 not started, 1 running the steps due before it, 2 taken (running the steps it completes);
@@ -73,10 +80,8 @@ LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
     BACK_RUN,
     N_EI,
 ) = range(16)
-# Grid.sel: message indices and value columns the engine reads and writes
-(ACT, ACT_I, ACT_D, YAW, YAW_R, SPD, SPD_V, DRV, DRV_HW, DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL) = (
-    range(15)
-)
+# Grid.sel: the status message's index and value columns the engine writes
+DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL = range(6)
 # events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
 EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
 # Out.f columns
@@ -113,13 +118,19 @@ class Rx(NamedTuple):
 
 
 class Grid(NamedTuple):
-    """The step grid's state and what the engine reads and writes of the layout."""
+    """The step grid's state, what the engine reads of the streams (sbw_can.diag.inputs)
+    and writes of the layout."""
 
     ef: np.ndarray  # (N_EF,) float64
     ei: np.ndarray  # (N_EI,) int64
     sel: np.ndarray  # (N_SEL,) int64
-    stale_s: np.ndarray  # (N_Q,) float64: STALE limit per input (inf: none)
-    q_of: np.ndarray  # (messages,) int64: the input of a message, -1 none
+    stream_msg: np.ndarray  # (S,) int64: a stream's message index
+    stale_s: np.ndarray  # (S,) float64: STALE limit per stream (inf: none, not the core's)
+    stream_of: np.ndarray  # (messages,) int64: the stream of a message, -1 none
+    qmap: np.ndarray  # (quantities, QM_*) int64: stream and ring value slots of each quantity
+    qvalid: np.ndarray  # (quantities, 4) float64: its quality's valid values (NaN pads)
+    qscale: np.ndarray  # (quantities,) float64: to SI (the actuator to A)
+    rows: np.ndarray  # (S,) int64: scratch, the ring row of each stream a step reads
     scratch: np.ndarray  # (max signals,) float64: DIAG_FaultStatus values to encode
 
 
@@ -146,7 +157,7 @@ def empty_out(cap: int) -> Out:
 @kernel
 def _next_t(grid, lat):
     """Time of the next step on the grid, t_0 + (k + 1/2) T_s."""
-    return lat.t0_s[Q_ACT] + (grid.ei[K] + 0.5) * grid.ef[T_S]
+    return lat.t0_s[CLOCK] + (grid.ei[K] + 0.5) * grid.ef[T_S]
 
 
 @kernel
@@ -158,37 +169,74 @@ def _anchor(grid, lat, ring, ts):
 
 @kernel
 def _ready(grid, lat):
-    """The next step's frames are all in: every input has reached the slot the step
-    uses, but for inputs silent past their STALE limit (not waited for; the actuator,
+    """The next step's frames are all in: every stream has reached the slot the step
+    uses, but for streams silent past their STALE limit (not waited for; the clock,
     whose slots are the steps, always is)."""
     t = _next_t(grid, lat)
-    for q in range(N_Q):
+    for q in range(lat.t0_s.shape[0]):
         if lat.slot[q] < slot_at(lat, q, t):
-            if q == Q_ACT or lat.last_s[q] >= t - STALE_CYCLES * lat.period_s[q]:
+            if q == CLOCK or lat.last_s[q] >= t - STALE_CYCLES * lat.period_s[q]:
                 return False
     return True
+
+
+@kernel
+def _valid(grid, ring, k, q, h):
+    """Whether quantity k's quality signal (if it has one) says valid in stream q's row h."""
+    c = grid.qmap[k, QM_QUAL]
+    if c < 0:
+        return True
+    x = ring.v[q, h, c]
+    for j in range(grid.qvalid.shape[1]):
+        if grid.qvalid[k, j] == x:
+            return True
+    return False
+
+
+@kernel
+def _value(grid, ring, k, h):
+    """Quantity k in SI from its stream's ring row h (the second signal added if any)."""
+    qm = grid.qmap[k]
+    q = qm[QM_STREAM]
+    x = ring.v[q, h, qm[QM_V0]]
+    if qm[QM_V1] >= 0:
+        x += ring.v[q, h, qm[QM_V1]]
+    return x * grid.qscale[k]
 
 
 @kernel
 def _step(core, codec, rx, lat, ring, grid, out, n, e):
     """Step k of the grid into output row n and events from e; returns the new event count."""
     ei, sel, stale, msg_f = grid.ei, grid.sel, grid.stale_s, codec.msg_f
+    rows, smsg = grid.rows, grid.stream_msg
     t = _next_t(grid, lat)
-    ca, ha = cause(msg_f, ring, rx.inv, sel[ACT], Q_ACT, ei[K], t, stale[Q_ACT])
-    cy, hy = cause(msg_f, ring, rx.inv, sel[YAW], Q_YAW, slot_at(lat, Q_YAW, t), t, stale[Q_YAW])
-    cs, hs = cause(msg_f, ring, rx.inv, sel[SPD], Q_SPD, slot_at(lat, Q_SPD, t), t, stale[Q_SPD])
-    hd = held(ring, Q_DRV, slot_at(lat, Q_DRV, t))
-    why = ca | cy | cs
+    why = 0
+    for q in range(lat.t0_s.shape[0]):
+        need = ei[K] if q == CLOCK else slot_at(lat, q, t)
+        if stale[q] < math.inf:  # a stream of the core's values: its state is the step's
+            c, rows[q] = cause(msg_f, ring, rx.inv, smsg[q], q, need, t, stale[q])
+            why |= c
+        else:
+            rows[q] = held(ring, q, need)
+    for k in (QY_STEER, QY_ACT, QY_YAW, QY_SPD):
+        q = grid.qmap[k, QM_STREAM]
+        if not (why >> (4 * q)) & 0xF and not _valid(grid, ring, k, q, rows[q]):
+            rx.inv[smsg[q], wire.NOT_VALID] += 1
+            why |= (wire.NOT_VALID + 1) << (4 * q)
     if why:
         i = r = d = v = math.nan
     else:
-        i = ring.v0[Q_ACT, ha]  # MotorCurrent, A
-        d = math.radians(ring.v1[Q_ACT, ha])  # SteerAngle
-        r = math.radians(ring.v0[Q_YAW, hy])  # YawRate
-        v = ring.v0[Q_SPD, hs]  # VehicleSpeed, m/s
+        d = _value(grid, ring, QY_STEER, rows[grid.qmap[QY_STEER, QM_STREAM]])  # rad
+        i = _value(grid, ring, QY_ACT, rows[grid.qmap[QY_ACT, QM_STREAM]])  # A
+        r = _value(grid, ring, QY_YAW, rows[grid.qmap[QY_YAW, QM_STREAM]])  # rad/s
+        v = _value(grid, ring, QY_SPD, rows[grid.qmap[QY_SPD, QM_STREAM]])  # m/s
     hw = math.nan
-    if held_status(msg_f, ring, sel[DRV], Q_DRV, hd, t, math.inf) == wire.OK:
-        hw = math.radians(ring.v0[Q_DRV, hd])  # HandwheelAngle
+    q = grid.qmap[QY_HW, QM_STREAM]
+    if q >= 0:
+        h = rows[q]
+        fresh = held_status(msg_f, ring, smsg[q], q, h, t, math.inf) == wire.OK
+        if fresh and _valid(grid, ring, QY_HW, q, h):
+            hw = _value(grid, ring, QY_HW, h)  # rad
     y1, y2, dg, status = step_kernel(core.c, core.s, i, r, d, v, hw)
     rho1 = math.degrees(y1)
     rho2 = math.degrees(y2)
@@ -309,9 +357,9 @@ def _timebase(core, grid, lat, ring, out, e, ts):
 @kernel
 def feed(
     c, s, msg_i, msg_f, sig_i, sig_f, id_map, rx_i, rx_f, other, inv,
-    t0_s, last_s, period_s, inv_period, slot, counted_slot, col0, col1,
-    ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1,
-    ef, ei, sel, stale_s, q_of, scratch,
+    t0_s, last_s, period_s, inv_period, slot, counted_slot, cols,
+    ring_slot, ring_bad, ring_ts_s, ring_v,
+    ef, ei, sel, stream_msg, stale_s, stream_of, qmap, qvalid, qscale, rows, scratch,
     ts_in, ids, flags, dlen, data, start, stop, t_until,
     out_f, out_i, out_d, out_ev_f, out_ev_i,
 ):  # fmt: skip
@@ -323,9 +371,9 @@ def feed(
     core = Core(c, s)
     codec = Codec(msg_i, msg_f, sig_i, sig_f, id_map)
     rx = Rx(rx_i, rx_f, other, inv)
-    lat = Lattice(t0_s, last_s, period_s, inv_period, slot, counted_slot, col0, col1)
-    ring = Ring(ring_slot, ring_bad, ring_ts_s, ring_v0, ring_v1)
-    grid = Grid(ef, ei, sel, stale_s, q_of, scratch)
+    lat = Lattice(t0_s, last_s, period_s, inv_period, slot, counted_slot, cols)
+    ring = Ring(ring_slot, ring_bad, ring_ts_s, ring_v)
+    grid = Grid(ef, ei, sel, stream_msg, stale_s, stream_of, qmap, qvalid, qscale, rows, scratch)
     out = Out(out_f, out_i, out_d, out_ev_f, out_ev_i)
     ev_cap = out_ev_f.shape[0] - 3  # room for one frame's events
     n = 0
@@ -370,9 +418,11 @@ def feed(
             m, status = wire.rx_check(
                 msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, ids[j], flags[j], dlen[j], data[j]
             )
-            q = q_of[m]
+            q = stream_of[m]
             if q >= 0:
-                place(lat, ring, rx_i, rx_f, ef[LATE], q, m, status, prev_counter, data[j, 1] & 0x0F, ts)
+                counter = wire.frame_counter(msg_i, sig_i, m, data[j])
+                modulo = msg_i[m, wire.M_MOD]
+                place(lat, ring, rx_i, rx_f, ef[LATE], q, m, status, prev_counter, counter, modulo, ts)
             ei[PHASE] = 2
         # The steps this frame completes
         if _ready(grid, lat):

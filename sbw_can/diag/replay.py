@@ -25,6 +25,7 @@ from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, i
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.feed import N_OF, O_EXC, O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, O_V
+from sbw_can.diag.inputs import InputSpec
 
 
 class _Progress:
@@ -119,13 +120,15 @@ def replay(
     channel: str | None = None,
     progress: bool = False,
     keep: bool = False,
+    spec: InputSpec | None = None,
 ) -> tuple[MonitorEngine, ReplayReport, StatusTrace | None]:
-    """Feed every frame of the log to a fresh engine; write its status frames as a
-    candump log. With `keep`, the status frames come back as arrays (for a plot).
-    Raises LogError when the log cannot be read at all."""
+    """Feed every frame of the log to a fresh engine (reading the bus as `spec` says, a
+    vehicle profile's; default today's contract); write its status frames as a candump
+    log. With `keep`, the status frames come back as arrays (for a plot). Raises
+    LogError when the log cannot be read at all."""
     path = Path(path)
+    engine = MonitorEngine(cal, layout, sessions=True, spec=spec)
     reader = open_log(path, channel)
-    engine = MonitorEngine(cal, layout, sessions=True)
     sink = _Sink(engine, output, keep)
     bar = _Progress(path, progress)
     fr = Frames.empty(BLOCK_FRAMES)

@@ -1,12 +1,14 @@
 """Which frame each step reads: the monitor's inputs sampled by their slot, not by arrival.
 
-Every input message q has a lattice of send slots, t0 + n * period, which follows the
+Every input message (stream) q has a lattice of send slots, t0 + n * period, which follows the
 earliest arrivals (a frame is never early, it can be late: a loaded sender or bus). A
 frame takes the slot after its predecessor's by its E2E counter, within what its
 arrival allows, and the receiver state after it is held in a ring by slot. A step at
 time t uses, of every input, the held state of its latest slot at or before t, and only
 that one: a value held over from an older slot would be a sample out of its time,
-which the residuals read as a fault, so such a step gets no value (STALE).
+which the residuals read as a fault, so such a step gets no value (STALE). A stream
+slower than the steps is so sampled as its latest slot's frame, whose age is then up to
+one of its cycles.
 
 The records here are numba namedtuples of arrays, one vector per field, built inside
 the engine's compiled entry from its plain array arguments (at no cost there) and
@@ -23,17 +25,8 @@ import numpy as np
 from firmware_model.kernel_cache import flush_stale
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
-from sbw_can.bus.contract import INPUTS
 
-# The sampled inputs q, in the order of contract.INPUTS: the steps follow the first's
-# lattice; the core's values come from the first three (the sensors), the driver's
-# command only scales its thresholds.
-Q_ACT, Q_YAW, Q_SPD, Q_DRV = range(4)
-N_Q = len(INPUTS)
-SENSOR_INPUTS = INPUTS[:Q_DRV]
-# A good frame older than four cycles is STALE, long before the receiver's 10-cycle
-# NO_NEW_DATA, and a stream silent that long is not waited for.
-STALE_CYCLES = 4.0
+CLOCK = 0  # the stream whose lattice the steps follow (sbw_can.diag.inputs)
 # A lattice follows its message's earliest arrivals down at once and up by at most this
 # fraction of a cycle per frame: a sender clock up to 1000 ppm slower than ours (crystals
 # are within 100 ppm), while a late frame barely moves it.
@@ -43,52 +36,49 @@ NO_SLOT = -(1 << 40)
 
 
 class Lattice(NamedTuple):
-    """Per input q (vectors of N_Q): its slot lattice and the columns a step reads."""
+    """Per stream q (vectors of S): its slot lattice and the columns a step reads."""
 
     t0_s: np.ndarray  # float64: origin of the lattice
     last_s: np.ndarray  # float64: arrival of the latest frame
-    period_s: np.ndarray  # float64: the DBC cycle
+    period_s: np.ndarray  # float64: the message's cycle
     inv_period: np.ndarray  # float64: 1 / period_s
     slot: np.ndarray  # int64: highest slot taken (NO_SLOT: none)
     counted_slot: np.ndarray  # int64: slot of the latest frame with a trusted counter
-    col0: np.ndarray  # int64: rx_f column of the first signal the core reads
-    col1: np.ndarray  # int64: rx_f column of the second (the first again if one)
+    cols: np.ndarray  # (S, C) int64: rx_f columns the ring holds (-1: none)
 
 
 class Ring(NamedTuple):
-    """Per input q and ring row h (N_Q x RING): the receiver state after a slot's frame."""
+    """Per stream q and ring row h (S x RING): the receiver state after a slot's frame."""
 
     slot: np.ndarray  # int64: the slot held in the row (NO_SLOT: none)
     bad: np.ndarray  # int64: failing status since the last good frame (-1: none)
     ts_s: np.ndarray  # float64: time of the last good frame
-    v0: np.ndarray  # float64: the values of col0 and col1
-    v1: np.ndarray
+    v: np.ndarray  # (S, RING, C) float64: the values of the columns `cols`
 
 
 def new_lattice(periods_s: np.ndarray, cols: np.ndarray) -> Lattice:
-    """A lattice of the given periods, not anchored; cols (N_Q, 2) the rx_f columns read."""
+    """A lattice of the given periods, not anchored; cols (S, C) the rx_f columns held."""
     n = periods_s.shape[0]
     return Lattice(
         np.zeros(n), np.zeros(n), periods_s.astype(np.float64), 1.0 / periods_s,
         np.full(n, NO_SLOT, dtype=np.int64), np.full(n, NO_SLOT, dtype=np.int64),
-        np.ascontiguousarray(cols[:, 0], dtype=np.int64), np.ascontiguousarray(cols[:, 1], dtype=np.int64),
+        np.ascontiguousarray(cols, dtype=np.int64),
     )  # fmt: skip
 
 
-def new_ring(n: int = N_Q) -> Ring:
+def new_ring(n: int, n_cols: int) -> Ring:
     return Ring(
         np.full((n, RING), NO_SLOT, dtype=np.int64),
         np.zeros((n, RING), dtype=np.int64),
         np.zeros((n, RING)),
-        np.zeros((n, RING)),
-        np.zeros((n, RING)),
+        np.zeros((n, RING, n_cols)),
     )
 
 
 @kernel
 def anchor(lat, ring, ts):
     """Every lattice anchored at time ts, no frame taken."""
-    for q in range(N_Q):
+    for q in range(lat.t0_s.shape[0]):
         lat.t0_s[q] = ts
         lat.last_s[q] = ts
         lat.slot[q] = NO_SLOT
@@ -98,43 +88,49 @@ def anchor(lat, ring, ts):
 
 
 @kernel
-def place(lat, ring, rx_i, rx_f, late_s, q, m, status, prev_counter, counter, ts):
-    """Put the receiver state after a frame of input q (message m) in the frame's slot.
+def place(lat, ring, rx_i, rx_f, late_s, q, m, status, prev_counter, counter, modulo, ts):
+    """Put the receiver state after a frame of stream q (message m) in the frame's slot.
 
-    A frame with a counter (OK, WRONG_SEQUENCE) takes the last counted slot plus the
-    counter's step, the turn after a long gap told by the time elapsed; a repeat, the
-    last counted slot; a frame without a trusted counter, the one after the last taken,
-    within its arrival's window (not sent after it came, not later than the allowance
-    plus half a cycle). Only an OK frame may come any time before its slot. None goes
-    before a slot already taken: frames of one identifier keep their order on CAN. An
-    OK frame moves the lattice to its arrival when early, and up by LEAK of a cycle at
-    most when late."""
+    A frame with a counter (`counter` -1: its message has none; `modulo` its wrap) that
+    is OK or WRONG_SEQUENCE takes the last counted slot plus the counter's step, the
+    turn after a long gap told by the time elapsed; a repeat, the last counted slot; a
+    frame of a message without a counter, the slot nearest its arrival; one without a
+    trusted counter, the one after the last taken, within its arrival's window (not
+    sent after it came, not later than the allowance plus half a cycle). Only an OK
+    frame may come any time before its slot. None goes before a slot already taken:
+    frames of one identifier keep their order on CAN. An OK frame moves the lattice to
+    its arrival when early, and up by LEAK of a cycle at most when late."""
     period = lat.period_s[q]
     x = (ts - lat.t0_s[q]) * lat.inv_period[q]  # the arrival in cycles of the lattice
     latest_slot = math.floor(x + 0.5)
     earliest_slot = math.ceil(x - late_s * lat.inv_period[q] - 0.5)
     counted = lat.counted_slot[q] != NO_SLOT and prev_counter >= 0
-    modulo = wire.COUNTER_MODULO
-    has_counter = (status == wire.OK or status == wire.WRONG_SEQUENCE) and counter < modulo
+    has_counter = (status == wire.OK or status == wire.WRONG_SEQUENCE) and 0 <= counter < modulo
     if status == wire.REPEATED and counted:
         n = min(max(lat.counted_slot[q], earliest_slot), latest_slot)
     elif has_counter and counted:
-        # The counter gives the slot modulo 15. The time since the message's last frame
-        # picks the turn: cycles elapsed beyond what the counter counts, within two of a
-        # multiple of 15, are frames the counter cannot see (a stream out for 15 cycles
-        # or more). Not the lattice: a stalled sender's frames come late by any amount,
-        # their counters in sequence.
+        # The counter gives the slot modulo its wrap (15 for E2E P01). The time since the
+        # message's last frame picks the turn: cycles elapsed beyond what the counter
+        # counts, within two of a multiple of the wrap, are frames the counter cannot see
+        # (a stream out for that many cycles or more); not the lattice: a stalled
+        # sender's frames come late by any amount, their counters in sequence. A counter
+        # of 4 values or fewer cannot tell a turn from jitter: it counts within its turn.
         delta = (counter - prev_counter) % modulo
         n = lat.counted_slot[q] + delta
         unseen = round((ts - lat.last_s[q]) * lat.inv_period[q]) - delta
         turns = (unseen + 2) // modulo
-        if turns > 0 and unseen - turns * modulo <= 2:
+        if modulo > 4 and turns > 0 and unseen - turns * modulo <= 2:
             n += turns * modulo
         # A frame in sequence takes its slot however early it comes (a sender catching up
         # on a backlog sends its frames back to back), and the lattice follows it down;
         # out of sequence, the arrival bounds it.
         if n > latest_slot and status != wire.OK:
             n = latest_slot
+    elif counter < 0:
+        # A message without a counter: its arrival is all there is, so a frame takes the
+        # slot nearest it. One later than half a cycle leaves its own slot empty (its
+        # steps STALE), rather than fill it with the next frame's, newer value.
+        n = latest_slot
     elif lat.slot[q] != NO_SLOT:
         n = min(max(lat.slot[q] + 1, earliest_slot), latest_slot)
     else:
@@ -159,8 +155,10 @@ def place(lat, ring, rx_i, rx_f, late_s, q, m, status, prev_counter, counter, ts
     ring.bad[q, h] = bad
     # Only what a step reads, not the whole rx_f row
     ring.ts_s[q, h] = rx_f[m, wire.RX_TS]
-    ring.v0[q, h] = rx_f[m, lat.col0[q]]
-    ring.v1[q, h] = rx_f[m, lat.col1[q]]
+    for c in range(lat.cols.shape[1]):
+        col = lat.cols[q, c]
+        if col >= 0:
+            ring.v[q, h, c] = rx_f[m, col]
 
 
 @kernel
@@ -196,7 +194,7 @@ def held_status(msg_f, ring, m, q, h, t, max_age_s):
 
 @kernel
 def cause(msg_f, ring, inv, m, q, need, t, max_age_s):
-    """Sensor input q's part of the cause of an invalid step at t, whose slot of q is
+    """Stream q's part of the cause of an invalid step at t, whose slot of q is
     `need` (0: its value is good); returns (cause bits, ring row)."""
     h = held(ring, q, need)
     st = held_status(msg_f, ring, m, q, h, t, max_age_s)

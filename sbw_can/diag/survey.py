@@ -2,12 +2,15 @@
 
 `replay --profile` reports this where the monitor cannot diagnose the vehicle: every
 mapped message's frames counted and checked (its length, checksum or CRC, alive counter,
-quality flag), every quantity decoded into SI with its range, so that a user sees the
-profile read their bus right before asking the method for a diagnosis.
+quality flag), every quantity decoded into SI with its range, its white noise (from
+second differences, quantisation included) and its DBC resolution's quantisation noise
+q / sqrt(12), so that a user sees the profile read their bus right, and what its sensors
+would bring into the observers' noise model.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from sbw_can.bus.frames import Frames
-from sbw_can.bus.logs import BLOCK_FRAMES, open_log
+from sbw_can.bus.logs import BLOCK_FRAMES, open_log, white_noise_rms
 from sbw_can.bus.profile import QUANTITIES, Profile
 
 
@@ -35,6 +38,7 @@ class QuantityRange:
     not_valid: int = 0  # its quality flag said so
     lo_si: float = np.inf
     hi_si: float = -np.inf
+    values: list[float] = field(default_factory=list)  # for the noise (clips are short)
 
 
 @dataclass
@@ -64,6 +68,9 @@ class Survey:
                     "quality_not_valid": r.not_valid,
                     "min_si": r.lo_si if r.valid else None,
                     "max_si": r.hi_si if r.valid else None,
+                    # what calibrate would take into the observers' noise model
+                    "noise_rms_si": white_noise_rms(np.array(r.values)) if r.valid >= 3 else None,
+                    "quantisation_rms_si": profile.quantities[q].lsb_si / math.sqrt(12.0),
                 }
                 for q, r in self.quantities.items()
             },
@@ -115,6 +122,7 @@ def _take(out: Survey, profile: Profile, name: str, data: bytes) -> None:
         v = sum(float(values[s]) for s in mapped.signals) * mapped.to_si
         r.valid += 1
         r.lo_si, r.hi_si = min(r.lo_si, v), max(r.hi_si, v)
+        r.values.append(v)
 
 
 def _modulo(profile: Profile, name: str) -> int:

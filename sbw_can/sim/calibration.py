@@ -20,7 +20,7 @@ from firmware_model.calibration import Calibration
 from sbw_can._cache import cache_dir, source_hash, store
 
 SETTINGS_ENV = "SBW_CAN_SETTINGS"
-_MEMO: dict[tuple[str | None, Path | None], Calibration] = {}
+_MEMO: dict[tuple[str | None, Path | None, Path | None, float | None], Calibration] = {}
 
 
 def settings_path() -> Path | None:
@@ -62,16 +62,23 @@ def _from_json(raw: dict) -> Calibration:
     return Calibration(**fields)
 
 
-def default_calibration(variant: str | None = None) -> Calibration:
-    """The calibration of the bundled vehicle and the settings (`settings_path`; variant:
-    one of the settings file's). Raises ValueError when a named settings file is unreadable."""
+def default_calibration(
+    variant: str | None = None, vehicle: Path | None = None, T_s_s: float | None = None
+) -> Calibration:
+    """The calibration of a vehicle file (None: the bundled one) and the settings
+    (`settings_path`; variant: one of the settings file's), at step T_s_s (None: the
+    settings'; a vehicle profile's step otherwise). Raises ValueError when a named
+    settings or vehicle file is unreadable."""
     settings = settings_path()
-    if (variant, settings) in _MEMO:
-        return _MEMO[variant, settings]
+    memo = (variant, settings, vehicle, T_s_s)
+    if memo in _MEMO:
+        return _MEMO[memo]
     try:
         text = b"" if settings is None else settings.read_bytes()
+        if vehicle is not None or T_s_s is not None:  # the bundled case keeps its key
+            text += (b"" if vehicle is None else vehicle.read_bytes()) + repr(T_s_s).encode()
     except OSError as exc:
-        raise ValueError(f"cannot read {SETTINGS_ENV}={settings}: {exc.strerror or exc}") from exc
+        raise ValueError(f"cannot read {exc.filename}: {exc.strerror or exc}") from exc
     path = cache_dir() / _key(variant, text)
     cal = None
     try:
@@ -82,8 +89,11 @@ def default_calibration(variant: str | None = None) -> Calibration:
         from sbw_can.sim.design import choice_from_settings, design
         from sbw_can.sim.params import load_settings, load_vehicle
 
-        cal = design(load_vehicle(), choice_from_settings(load_settings(settings), variant))
+        choice = choice_from_settings(load_settings(settings), variant)
+        if T_s_s is not None:
+            choice = dataclasses.replace(choice, T_s_s=T_s_s)
+        cal = design(load_vehicle(vehicle), choice)
         raw = json.dumps(dataclasses.asdict(cal))
         store(path, lambda tmp: tmp.write_text(raw))
-    _MEMO[variant, settings] = cal
+    _MEMO[memo] = cal
     return cal

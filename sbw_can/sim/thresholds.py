@@ -251,14 +251,3 @@ def staircase(thr: Thresholds, edges: np.ndarray, covered: np.ndarray) -> Thresh
             gain.append(thr.gain[b] if covered[b] else (math.nan, math.nan))
     raw = np.full((len(speeds), 2), np.nan)
     return Thresholds(tuple(speeds), np.array(thr0), np.array(gain), raw, thr.margin)
-
-
-def white_noise_rms(values: np.ndarray) -> float:
-    """The rms of a sampled signal's white noise (its quantisation included), from its
-    second differences: var(x[k+1] - 2 x[k] + x[k-1]) = 6 sigma^2 for white noise, while a
-    vehicle's motion, slow beside the sample rate, adds little to them (a 0.4 Hz, 15 deg/s
-    slalom sampled at 100 Hz: 0.01 deg/s)."""
-    if values.size < 3:
-        return math.nan
-    d2 = values[2:] - 2.0 * values[1:-1] + values[:-2]
-    return float(np.sqrt(np.mean(d2 * d2) / 6.0))

@@ -1,0 +1,112 @@
+"""The vehicle a command runs for: --profile, --calibration, and what the engine is built from."""
+
+from __future__ import annotations
+
+import argparse
+import os
+from pathlib import Path
+
+from sbw_can.cli import check_variant
+
+
+def add_profile(p: argparse.ArgumentParser, more: str = "") -> None:
+    p.add_argument(
+        "--profile",
+        type=Path,
+        default=None,
+        help="vehicle profile (default: today's contract, profiles/sbw.toml)" + (f"; {more}" if more else ""),
+    )
+
+
+def spec_of(profile):
+    """The engine's InputSpec of a profile, its actuator torque (if so) by the vehicle
+    file's torque per ampere. ValueError when the monitor cannot diagnose with it."""
+    from sbw_can.diag.inputs import input_spec
+    from sbw_can.sim.params import load_vehicle
+
+    return input_spec(profile, load_vehicle(profile.vehicle_path).torque_per_amp_N_m_A)
+
+
+def not_diagnosed_reason(profile) -> str | None:
+    """Why the monitor cannot diagnose a vehicle of this profile (None: it can)."""
+    try:
+        spec_of(profile)
+    except ValueError as exc:
+        return str(exc).split(": ", 1)[1]
+    return None
+
+
+def profile_of(args: argparse.Namespace, diagnosing: bool = True):
+    """The profile of --profile (None: not given, today's contract); `diagnosing`: a
+    ValueError unless the monitor can diagnose with it."""
+    if getattr(args, "profile", None) is None:
+        return None
+    from sbw_can.bus.profile import load_profile
+
+    if getattr(args, "dbc", None) is not None:
+        raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
+    profile = load_profile(args.profile)
+    why = not_diagnosed_reason(profile)
+    if diagnosing and why is not None:
+        raise ValueError(f"--profile {args.profile}: {why}")
+    return profile
+
+
+def engine_setup(args: argparse.Namespace, profile=None):
+    """(calibration, layout, InputSpec or None) of this run: the vehicle profile's
+    (--profile, or `profile` given; today's contract without: --dbc or the bundled DBC),
+    with --calibration checked against it and in use. ValueError for a profile the
+    monitor cannot diagnose."""
+    from sbw_can.sim.calibration import default_calibration
+
+    if profile is None:
+        profile = profile_of(args)
+    use_calibration(args)
+    check_variant(args.variant)
+    if profile is None or profile.is_default:
+        from sbw_can.bus.contract import load_layout
+
+        return default_calibration(args.variant), load_layout(getattr(args, "dbc", None)), None
+    from sbw_can.diag.inputs import engine_layout
+
+    cal = default_calibration(args.variant, profile.vehicle_path, profile.step_s)
+    return cal, engine_layout(profile), spec_of(profile)
+
+
+def add_calibration(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--calibration",
+        type=Path,
+        default=None,
+        metavar="FILE.toml",
+        help="a calibration file (sbw-can calibrate, thresholds --write) instead of $SBW_CAN_SETTINGS "
+        "or the bundled one; refused when made for another vehicle profile",
+    )
+
+
+def use_calibration(args: argparse.Namespace) -> None:
+    """Run with the calibration file of --calibration (as $SBW_CAN_SETTINGS would name it),
+    after checking it reads and was made for the profile in use (its [calibrated] record)."""
+    import tomllib
+
+    from sbw_can.sim.calibration import SETTINGS_ENV
+
+    path = getattr(args, "calibration", None)
+    if path is None:
+        return
+    try:
+        made = tomllib.loads(path.read_text()).get("calibrated")
+    except OSError as exc:
+        raise ValueError(f"--calibration {path}: cannot read it: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"--calibration {path}: not TOML: {exc}") from exc
+    if made is not None:
+        from sbw_can.bus.profile import load_profile
+
+        profile = load_profile(getattr(args, "profile", None))
+        if made.get("profile_fingerprint") != profile.fingerprint:
+            raise ValueError(
+                f"--calibration {path} was made for the profile {made.get('profile')!r}, this run's is "
+                f"{profile.name!r} ({profile.path}): calibrate for it (sbw-can calibrate LOG... --profile P)"
+            )
+    os.environ[SETTINGS_ENV] = str(path)
