@@ -19,11 +19,13 @@ from dataclasses import dataclass, field
 import can
 
 import firmware_model as fm
+from sbw_can.bus.profile import Profile
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 from sbw_can.diag.episodes import freeze_heap
-from sbw_can.diag.supervisor import MODE_FOR, Mode, Supervisor
+from sbw_can.diag.inputs import InputSpec
+from sbw_can.diag.supervisor import MODE_FOR, SPEED_SIGNAL, Mode, Supervisor
 from sbw_can.sim.emulator import Frame, frames_from, send_live
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements
@@ -70,14 +72,26 @@ class DemoResult:
         }
 
 
-def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = True) -> DemoResult:
+def run_demo(
+    sc: Scenario,
+    cal: fm.Calibration,
+    layout: Layout,
+    echo: bool = True,
+    spec: InputSpec | None = None,
+    profile: Profile | None = None,
+    plant_T_s: float | None = None,
+) -> DemoResult:
+    """The three programs on one virtual bus; with a vehicle profile (`spec`, `profile`,
+    `layout` its bus) the emulator speaks its layout, the plant stepping at plant_T_s."""
     channel = f"sbw-demo-{uuid.uuid4().hex[:8]}"
     buses = [can.Bus(interface="virtual", channel=channel) for _ in range(3)]
     emu_bus, mon_bus, sup_bus = buses
     stop = threading.Event()
-    engine = MonitorEngine(cal, layout)
-    meas = measurements(sc, cal.T_s_s)
-    supervisor = Supervisor(layout)  # its start-up grace runs from here
+    engine = MonitorEngine(cal, layout, spec=spec)
+    plant_T_s = plant_T_s or cal.T_s_s
+    meas = measurements(sc, plant_T_s)
+    speed = SPEED_SIGNAL if profile is None else profile.speed_signal
+    supervisor = Supervisor(layout, speed=speed)  # its start-up grace runs from here
     onset_wall: float | None = None  # when the emulator sent the first faulty frame (frame clock)
     onset_mono: float | None = None  # the same instant on the supervisor's monotonic clock
     diag_t: float | None = None  # frame time of the first diagnosis
@@ -124,7 +138,7 @@ def run_demo(sc: Scenario, cal: fm.Calibration, layout: Layout, echo: bool = Tru
         threading.Thread(target=run_monitor, args=(mon_bus, engine, stop, None, on_status), daemon=True),
         threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
     ]
-    frames = list(frames_from(meas, layout, cal.T_s_s))  # encoded before the clock starts
+    frames = list(frames_from(meas, layout, plant_T_s, 0.0, profile))  # encoded before the clock starts
     freeze_heap()  # as the daemons do: a full collection over the loaded heap would stall them
     # Three programs in one interpreter take turns at its lock: switching every 1 ms, not
     # Python's 5 ms, keeps each one's latency near what it has in a process of its own.

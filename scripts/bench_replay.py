@@ -155,10 +155,9 @@ def main() -> None:
     profile = layout = None
     if args.profile:
         from sbw_can.bus.profile import load_profile
-        from sbw_can.diag.inputs import engine_layout
 
         profile = load_profile(args.profile)
-        layout = engine_layout(profile)
+        layout = profile.layout()
     frames_per_s = sum(1 / s.cycle_s for s in (profile.messages.values() if profile else ()))
     frames_per_s = frames_per_s + sum(1 / c for _, c in UNMAPPED) if profile else 450.0
     duration = math.ceil(args.frames / frames_per_s / SEAMLESS_S) * SEAMLESS_S

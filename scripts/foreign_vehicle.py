@@ -25,7 +25,6 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from sbw_can.bus.profile import load_profile
-from sbw_can.diag.inputs import engine_layout
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.emulator import run_pieces, write_log
 from sbw_can.sim.params import load_vehicle
@@ -50,7 +49,7 @@ def sbw(*args: str | Path) -> subprocess.CompletedProcess:
 def emulate(path: Path, speed: float, maneuver: str, seed: int, T_s: float) -> Path:
     profile = load_profile(PROFILE)  # one per thread: cantools objects are not shared
     sc = Scenario(speed_m_s=speed, maneuver=maneuver, duration_s=DURATION_S, seed=seed)
-    write_log(run_pieces(sc, T_s), engine_layout(profile), T_s, path, "can1", profile=profile)
+    write_log(run_pieces(sc, T_s), profile.layout(), T_s, path, "can1", profile=profile)
     return path
 
 

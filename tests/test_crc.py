@@ -16,7 +16,6 @@ from sbw_can.bus import crc, wire
 from sbw_can.bus.contract import load_layout
 from sbw_can.bus.profile import load_profile
 from sbw_can.bus.protection import P01_MODES, Protection, toyota_checksum
-from sbw_can.diag.inputs import engine_layout
 
 DATA = Path(__file__).resolve().parent / "data"
 RNG = np.random.default_rng(12)
@@ -85,10 +84,10 @@ def test_a_profiles_protection_reaches_the_compiled_receiver(prot):
         assert bad == (prot.name == "none") == prot.check(frame_id, bytes(data))
 
 
-def test_the_default_profiles_engine_layout_is_todays_contract():
-    """One path: the engine's layout of profiles/sbw.toml is the bundled DBC's compiled
+def test_the_default_profiles_layout_is_todays_contract():
+    """One path: the compiled bus of profiles/sbw.toml is the bundled DBC's compiled
     layout, array for array (the monitor loads the latter from its cache)."""
-    a, b = engine_layout(load_profile()), load_layout()
+    a, b = load_profile().layout(), load_layout()
     assert a.names == b.names and a.signal_names == b.signal_names
     for k in ("msg_i", "msg_f", "sig_i", "sig_f", "id_map"):
         assert np.array_equal(getattr(a, k), getattr(b, k)), k

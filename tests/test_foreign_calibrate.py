@@ -66,6 +66,17 @@ def test_a_clean_log_replays_clean_and_an_injected_yaw_bias_is_isolated(calibrat
     assert s["diagnosis"] == "YAW_RATE_SENSOR" and 15.0 <= s["detection_time_s"] <= 15.06
 
 
+def test_the_demo_on_the_foreign_vehicle_reaches_the_matching_mode(calibrated):
+    """emulator, monitor and supervisor in one process on the test vehicle's bus, with
+    its calibration: a yaw-rate sensor bias moves the supervisor to its redundancy."""
+    _, cal, _ = calibrated
+    out = sbw("demo", "--profile", PROFILE, "--calibration", cal, "--fault", "yaw-rate-bias", "--speed", 15,
+              "--onset", 3, "--duration", 4, "--json", timeout=120)  # fmt: skip
+    s = json.loads(out.stdout)
+    assert out.returncode == 0 and s["final_mode"] == "REDUNDANT_YAW_RATE_SENSOR", out.stderr
+    assert s["e2e_errors"] == 0 and s["detection_delay_s"] <= 0.06
+
+
 def test_the_calibration_is_refused_for_another_profile(calibrated):
     logs, cal, _ = calibrated
     out = sbw("replay", logs[3], "--calibration", cal, "--json")

@@ -20,7 +20,6 @@ import pytest
 import firmware_model as fm
 from sbw_can.bus.profile import load_profile
 from sbw_can.cli.vehicle import spec_of
-from sbw_can.diag.inputs import engine_layout
 from sbw_can.diag.replay import replay
 from sbw_can.sim.calibration import default_calibration
 
@@ -80,7 +79,7 @@ def bus(drop=(), flag=(), corrupt=(), skip_counter=()) -> list[tuple[float, int,
 def setup():
     profile = load_profile(DATA / "foreign.toml")
     cal = default_calibration(None, profile.vehicle_path, profile.step_s)
-    return cal, engine_layout(profile), spec_of(profile)
+    return cal, profile.layout(), spec_of(profile)
 
 
 def run(setup, tmp_path, frames):

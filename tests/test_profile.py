@@ -226,8 +226,7 @@ def test_the_profile_command_prints_the_map():
 
 def test_commands_that_diagnose_refuse_a_profile_the_monitor_cannot_diagnose(tmp_path):
     """monitor and demo take --profile; today's contract runs, a vehicle without actuator
-    effort (as the Ford) is refused with the reason, before any bus is opened; the demo,
-    which plays today's contract, refuses another vehicle's."""
+    effort (as the Ford) is refused with the reason, before any bus is opened."""
     foreign = ROOT / "tests" / "data" / "foreign.toml"
     text = foreign.read_text().replace('dbc = "foreign.dbc"', f'dbc = "{foreign.with_suffix(".dbc")}"')
     start = text.index("[actuator]")
@@ -240,9 +239,6 @@ def test_commands_that_diagnose_refuse_a_profile_the_monitor_cannot_diagnose(tmp
         out = subprocess.run([sys.executable, "-m", "sbw_can", *args, "--profile", str(eps)],
                              capture_output=True, text=True, timeout=120)  # fmt: skip
         assert out.returncode == 2 and "no actuator effort" in out.stderr, out.stderr
-    out = subprocess.run([sys.executable, "-m", "sbw_can", *runs[1], "--profile", str(foreign)],
-                         capture_output=True, text=True, timeout=120)  # fmt: skip
-    assert out.returncode == 2 and "emulate --profile" in out.stderr, out.stderr
     ok = subprocess.run(
         [sys.executable, "-m", "sbw_can", "demo", "--onset", "1.5", "--duration", "2", "--json",
          "--profile", str(PROFILES / "sbw.toml")], capture_output=True, text=True, timeout=120,

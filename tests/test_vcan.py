@@ -306,3 +306,53 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     # NORMAL again for a second at least (the guest stalls now and then for over the 50 ms
     # silence limit, and the supervisor rightly goes SAFE_STOP then)
     assert modes.count(0) > 100, f"{err[-2000:]}\nmonitor:\n{(d / 'monitor.err').read_text()[-3000:]}"
+
+
+def test_a_foreign_vehicle_profile_live(contract):
+    """The synthetic foreign vehicle on vcan0 (tests/data/foreign.toml: its IDs, layouts,
+    rates and Toyota checksums): the emulator speaks it, the monitor (with its calibration)
+    and the supervisor run with --profile; the yaw-rate fault moves the supervisor to
+    REDUNDANT_YAW_RATE_SENSOR, the status and supervisor frames on the profile's 0x7A0 and
+    0x7A1 in our layout, one status frame per 10 ms step."""
+    from e2e.p01 import e2e_p01_check
+
+    from tests.vcan_scenarios import FOREIGN, FOREIGN_PROFILE, foreign_calibration
+    from tests.vcan_support import Notify
+
+    cal = foreign_calibration()
+    d = workdir()
+    rec = d / "candump.log"
+    dump = record(rec)
+    prof = ["--profile", str(FOREIGN_PROFILE)]
+    notify = Notify()
+    mon = start([*SBW, "monitor", *BUS, *prof, "--calibration", str(cal)], d / "monitor.err",
+                {"NOTIFY_SOCKET": notify.path})  # fmt: skip
+    sup = start([*SBW, "supervise", *BUS, *prof, *GUEST_SUPERVISOR], d / "supervisor.err")
+    notify.wait(b"READY=1", timeout=300)
+    emu = start([*SBW, "emulate", *BUS, *prof, *emulate_args(FOREIGN)], d / "emulator.err")
+    emu.wait(timeout=FOREIGN["duration"] + 300)
+    time.sleep(0.5)
+    stop(mon)
+    stop(sup)
+    time.sleep(0.3)
+    end_record(dump)
+    keep(d)
+    frames = read_candump(rec)
+    sup_err, mon_err = ((d / f).read_text() for f in ("supervisor.err", "monitor.err"))
+    logs = f"supervisor:\n{sup_err[-2500:]}\nmonitor:\n{mon_err[-3000:]}"
+    status = [(t, b) for t, i, b in frames if i == 0x7A0 and e2e_p01_check(bytearray(b), 0x7A0)]
+    sup_msg = contract.message("SUP_State")
+    modes = [(t, sup_msg.decode(b, decode_choices=False)["Mode"]) for t, i, b in frames
+             if i == 0x7A1 and e2e_p01_check(bytearray(b), 0x7A1)]  # fmt: skip
+    seq = [m for k, (_, m) in enumerate(modes) if k == 0 or modes[k - 1][1] != m]
+    # NORMAL, then the yaw-rate sensor's redundancy and no other; a guest stall may make
+    # the monitor re-initialise (1 s warm-up) and the supervisor degrade before it
+    redundancy = [m for m in seq if m in (1, 2, 3)]
+    assert seq[0] == 0 and redundancy[:1] == [2] and set(redundancy) == {2}, f"{seq}\n{logs}"
+    diag = contract.message("DIAG_FaultStatus")
+    onset = next(t for t, i, _ in frames if i == 0x130) + FOREIGN["onset"]  # YAW_SENSOR, the clock
+    first = next(t for t, b in status if diag.decode(b, decode_choices=False)["Diagnosis"] == 2)
+    print(f"foreign vehicle: onset -> YAW_RATE_SENSOR on 0x7A0 {1000 * (first - onset):.1f} ms (VM)")
+    assert 0.0 < first - onset < 0.150, logs
+    span = status[-1][0] - status[0][0]
+    assert len(status) >= 0.9 * span / 0.01, logs

@@ -1,13 +1,20 @@
 """Scenarios of the SocketCAN tests, shared with the cache warm-up that .ci/run does on
 the host before booting the VM (so the emulator starts from cached measurements)."""
 
+from pathlib import Path
+
 SESSION = {"fault": "yaw-rate-bias", "onset": 8.0, "duration": 36.0, "seed": 11, "stop_monitor_at_s": 33.0}
 CANPLAYER = {"fault": "yaw-rate-bias", "onset": 3.0, "duration": 5.0, "seed": 12}
 FLOOD = {"fault": "none", "onset": 5.0, "duration": 14.0, "seed": 13, "flood_frames": 3000}
 IFDOWN = {"fault": "none", "onset": 5.0, "duration": 40.0, "seed": 14}
+# The synthetic foreign vehicle (tests/data/foreign.toml) live, with its own calibration
+FOREIGN = {"fault": "yaw-rate-bias", "onset": 6.0, "duration": 14.0, "seed": 15, "speed": 15.0}
+FOREIGN_PROFILE = Path(__file__).resolve().parent / "data" / "foreign.toml"
+FOREIGN_CAL_LOGS = ("slalom", "lane-change", "constant-radius")  # 30 s each at 15 m/s
 
 
 def emulate_args(sc: dict) -> list[str]:
+    speed = ["--speed", str(sc["speed"])] if "speed" in sc else []
     return [
         "--fault",
         sc["fault"],
@@ -17,7 +24,39 @@ def emulate_args(sc: dict) -> list[str]:
         str(sc["duration"]),
         "--seed",
         str(sc["seed"]),
+        *speed,
     ]
+
+
+def foreign_calibration() -> Path:
+    """The foreign vehicle's calibration, in the disk cache under its profile's fingerprint:
+    made (emulated fault-free logs, `sbw-can calibrate`) where it is not there yet."""
+    import subprocess
+    import sys
+    import tempfile
+
+    from sbw_can._cache import cache_dir, store
+    from sbw_can.bus.profile import load_profile
+
+    profile = load_profile(FOREIGN_PROFILE)
+    out = cache_dir() / f"vcan-foreign-{profile.fingerprint[:16]}.toml"
+    if out.exists():
+        return out
+    sbw = [sys.executable, "-m", "sbw_can"]
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = []
+        for k, maneuver in enumerate(FOREIGN_CAL_LOGS):
+            log = Path(tmp) / f"{maneuver}.log"
+            args = ["emulate", "--profile", str(FOREIGN_PROFILE), "--speed", "15", "--maneuver", maneuver,
+                    "--duration", "30", "--seed", str(60 + k), "--output", str(log)]  # fmt: skip
+            subprocess.run([*sbw, *args], check=True, capture_output=True)
+            logs.append(str(log))
+        made = Path(tmp) / "cal.toml"
+        cmd = [*sbw, "calibrate", *logs, "--profile", str(FOREIGN_PROFILE), "--output", str(made)]
+        subprocess.run(cmd, check=True, capture_output=True)
+        text = made.read_bytes()
+        store(out, lambda tmp: tmp.write_bytes(text))
+    return out
 
 
 def warm() -> None:
@@ -41,9 +80,10 @@ def warm() -> None:
     layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = None
-    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN):
+    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN, FOREIGN):
         args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
         meas = measurements(scenario_of(args), T_s, cache=True)
+    foreign_calibration()
     fm.step(cal, fm.State(), 0.0, 0.0, 0.0, 10.0, 0.0)
     run_scenario(scenario_of(build_parser("simulate").parse_args(["simulate", "--duration", "1"])), cal)
     with tempfile.TemporaryDirectory() as tmp:

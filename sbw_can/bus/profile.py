@@ -121,16 +121,22 @@ class Profile:
     fingerprint: str  # sha256 of the profile, its DBCs and its vehicle file: what a calibration was made for
 
     def layout(self) -> Layout:
-        """The compiled layout of the messages the quantities come in (sbw_can.bus.wire)."""
-        from sbw_can.bus.wire import compile_messages
+        """The vehicle's bus compiled: its input messages and our outputs (profile_layout)."""
+        from sbw_can.bus.profile_layout import profile_layout
 
-        return compile_messages(self.db.get_message_by_name(n) for n in self.messages)
+        return profile_layout(self)
 
     @property
     def is_default(self) -> bool:
         """Whether this is today's contract, the bundled profile (same bytes, same DBC, same
         vehicle): the one the monitor engine diagnoses with."""
         return self.fingerprint == load_profile().fingerprint
+
+    @property
+    def speed_signal(self) -> tuple[str, str, float]:
+        """Where the vehicle's speed is, for the supervisor: message, signal, factor to m/s."""
+        v = self.quantities["speed"]
+        return v.message, v.signals[0], v.to_si
 
     @property
     def missing(self) -> tuple[str, ...]:

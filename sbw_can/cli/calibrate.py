@@ -72,7 +72,6 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     from sbw_can.bus.logs import signal_series, white_noise_rms
     from sbw_can.bus.profile import load_profile
     from sbw_can.cli.vehicle import spec_of
-    from sbw_can.diag.inputs import engine_layout
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.campaign import MARGIN, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
@@ -101,7 +100,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     variant = args.variant or settings["default_variant"]
     # designed at the profile's step, for its vehicle file
     choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
-    spec, layout = spec_of(profile), engine_layout(profile)
+    spec, layout = spec_of(profile), profile.layout()
     # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R; its
     # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
     yaw = profile.quantities["yaw_rate"]

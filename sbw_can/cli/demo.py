@@ -6,8 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from sbw_can.cli import add_scenario, add_variant, check_run, check_variant, scenario_of
-from sbw_can.cli.vehicle import add_calibration, add_profile, profile_of, use_calibration
+from sbw_can.cli import add_scenario, add_variant, check_run, scenario_of
+from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup, profile_of
 
 SHOWN = (
     "final_mode",
@@ -33,21 +33,17 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sbw_can.bus.contract import load_layout
     from sbw_can.demo import run_demo
-    from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.calibration import settings_path
+    from sbw_can.sim.params import load_settings
 
     profile = profile_of(args)
-    if profile is not None and not profile.is_default:
-        raise ValueError(
-            f"--profile {args.profile}: the demo plays today's contract in one process; for this vehicle "
-            "run `sbw-can emulate --profile P` and `sbw-can monitor --profile P` on one bus"
-        )
     sc = scenario_of(args)
     check_run(sc, live=True, core=True)
-    use_calibration(args)
-    check_variant(args.variant)
-    result = run_demo(sc, default_calibration(args.variant), load_layout(args.dbc), echo=not args.json)
+    cal, layout, spec = engine_setup(args, profile)
+    plant_T_s = float(load_settings(settings_path())["core"]["T_s_s"])  # the plant's step, not the monitor's
+    vehicle = profile if spec is not None else None
+    result = run_demo(sc, cal, layout, not args.json, spec, vehicle, plant_T_s)
     summary = result.summary()
     if args.json:
         print(json.dumps(summary))

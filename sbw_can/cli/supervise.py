@@ -47,15 +47,17 @@ def run(args: argparse.Namespace) -> int:
         setup_logging(args)
         log.info("starting")
         from sbw_can.bus.contract import load_layout
-        from sbw_can.diag.inputs import engine_layout
-        from sbw_can.diag.supervisor import SUPERVISED, Supervisor
+        from sbw_can.diag.supervisor import SPEED_SIGNAL, Supervisor
 
         profile = profile_of(args, diagnosing=False)
-        layout = load_layout(args.dbc) if profile is None or profile.is_default else engine_layout(profile)
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in SUPERVISED))
+        layout = load_layout(args.dbc) if profile is None or profile.is_default else profile.layout()
+        speed = SPEED_SIGNAL if profile is None else profile.speed_signal
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in ("DIAG_FaultStatus", speed[0])))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.
-        supervisor = Supervisor(layout, grace_s=args.startup_grace, budget_s=args.coverage_budget)
+        supervisor = Supervisor(
+            layout, grace_s=args.startup_grace, budget_s=args.coverage_budget, speed=speed
+        )
         # SIGUSR1: an operator's reset of the latched mode, taken by the loop at its next cycle
         signal.signal(signal.SIGUSR1, lambda signum, frame: supervisor.reset_requested.set())
         stop = signals.started()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 from sbw_can.cli import check_variant
@@ -67,10 +68,16 @@ def engine_setup(args: argparse.Namespace, profile=None):
         from sbw_can.bus.contract import load_layout
 
         return default_calibration(args.variant), load_layout(getattr(args, "dbc", None)), None
-    from sbw_can.diag.inputs import engine_layout
 
+    if getattr(args, "calibration", None) is None:
+        print(
+            f"sbw-can {args.command}: warning: no --calibration for {profile.name!r}: the shipped "
+            "thresholds are set on our own plant and bus, expect false diagnoses; calibrate on fault-free "
+            "logs of this vehicle (sbw-can calibrate LOG... --profile P)",
+            file=sys.stderr,
+        )
     cal = default_calibration(args.variant, profile.vehicle_path, profile.step_s)
-    return cal, engine_layout(profile), spec_of(profile)
+    return cal, profile.layout(), spec_of(profile)
 
 
 def add_calibration(p: argparse.ArgumentParser) -> None:

@@ -24,7 +24,6 @@ profile's is kept in the disk cache, so that a daemon starts without parsing a D
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import json
 import math
@@ -51,7 +50,6 @@ N_QY = len(QUANTITY_NAMES)
 QM_STREAM, QM_V0, QM_V1, QM_QUAL, N_QM = range(5)
 MAX_VALID = 4  # valid values of a quality signal
 STALE_CYCLES = 4.0  # a good sample older than four of its cycles is STALE (sampling.py)
-OUTPUTS = ("DIAG_FaultStatus", "SUP_State")  # our own frames, in dbc/sbw.dbc's layout
 
 
 @dataclass(frozen=True)
@@ -160,30 +158,6 @@ def default_spec() -> InputSpec:
     text_out = json.dumps(dataclasses.asdict(spec))
     store(entry, lambda tmp: tmp.write_text(text_out))
     return spec
-
-
-def engine_layout(profile: Profile) -> Layout:
-    """The profile's input messages with their protections, and our two output messages
-    (dbc/sbw.dbc's layout, E2E Profile 1) on the IDs the profile names, in one layout: the
-    monitor's and the supervisor's for this vehicle."""
-    from sbw_can.bus.contract import load_contract
-    from sbw_can.bus.protection import Protection
-
-    out_ids = dict(zip(OUTPUTS, (profile.status_id, profile.supervisor_id), strict=True))
-    msgs = [m for m in profile.db.messages if m.name in profile.messages or out_ids.get(m.name) == m.frame_id]
-    for name, frame_id in out_ids.items():
-        if not any(m.name == name for m in msgs):
-            msg = copy.deepcopy(load_contract().message(name))
-            msg.frame_id = frame_id
-            msgs.append(msg)
-    prot = {n: s.protection for n, s in profile.messages.items()}
-    prot.update((n, Protection("e2e-p01", "Counter", "CRC")) for n in OUTPUTS)
-    lay = wire.compile_messages(msgs, prot)
-    for n, spec in profile.messages.items():  # the profile's cycle where the DBC has none
-        lay.msg_f[lay.index(n)] = (spec.cycle_s, wire.TIMEOUT_CYCLES * spec.cycle_s)
-    # one status frame per step: the supervisor's silence limit counts in them
-    lay.msg_f[lay.index(OUTPUTS[0])] = (profile.step_s, wire.TIMEOUT_CYCLES * profile.step_s)
-    return lay
 
 
 def engine_inputs(spec: InputSpec, layout: Layout) -> EngineInputs:

@@ -68,7 +68,8 @@ BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 
 # SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
 MOVING_M_S = 3.0
 BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
-SUPERVISED = ("DIAG_FaultStatus", "ESC_Speed")  # what the supervisor reads (its kernel filter)
+# The vehicle speed it reads: message, signal, factor to m/s (a vehicle profile's speed)
+SPEED_SIGNAL = ("ESC_Speed", "VehicleSpeed", 1.0)
 
 
 @dataclass
@@ -212,9 +213,13 @@ class Supervisor:
         start_s: float | None = None,
         grace_s: float = STARTUP_WINDOW_S,
         budget_s: float = BLIND_BUDGET_S,
+        speed: tuple[str, str, float] = SPEED_SIGNAL,
     ) -> None:
+        """`speed`: where the vehicle's speed is (message, signal, factor to m/s)."""
         self.layout = layout
-        self.rx = Receiver(layout, SUPERVISED)
+        self.speed = speed
+        self.reads = ("DIAG_FaultStatus", speed[0])  # its kernel filter
+        self.rx = Receiver(layout, self.reads)
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
             silence_s=layout.timeout_s("DIAG_FaultStatus"),
@@ -231,8 +236,9 @@ class Supervisor:
         t = msg.timestamp if now is None else now
         got = self.rx.check_message(msg)
         if got.name == "DIAG_FaultStatus" and got.status is E2EStatus.OK and got.signals is not None:
-            speed = self.rx.fresh("ESC_Speed", msg.timestamp)
-            moving = speed is not E2EStatus.OK or self.rx.value("ESC_Speed", "VehicleSpeed") >= MOVING_M_S
+            message, signal, to_m_s = self.speed
+            fresh = self.rx.fresh(message, msg.timestamp)
+            moving = fresh is not E2EStatus.OK or self.rx.value(message, signal) * to_m_s >= MOVING_M_S
             self.logic.on_status(t, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"]), moving)
         else:
             self.logic.tick(t)  # any frame moves time on: silence counts from here too
