@@ -9,11 +9,10 @@ SBW_Actuator carries the steer angle and the motor current).
 
 The steps follow the lattice of the *clock* stream, stream 0: the one whose cycle is the
 profile's step T_s (the actuator's message first, then the steer angle's, the yaw
-rate's, the speed's). Every other quantity is sampled at a step as its stream's
-latest slot at or before the step's time, with that sample's age bounded by its
-stream's STALE limit (`STALE_CYCLES` of its own cycle): at 80 Hz a sample is at most
-12.5 ms old when its step uses it, and a step whose stream has not brought the slot's
-frame gets no value (STALE), as on our own bus.
+rate's, the speed's). Every other quantity is, at a step, its stream's frame of the
+latest slot at or before the step's time, so at most one of its cycles old (12.5 ms at
+80 Hz); a step whose stream has not brought that slot's frame gets no value (STALE), as
+on our own bus.
 
 An actuator given as a torque (N m at the road wheels, as eq. (1)'s motor term) enters
 the core as the current that gives it: torque / (r_s r_p r_g eta k_m) of the vehicle file.
@@ -43,7 +42,6 @@ if TYPE_CHECKING:
 # The quantities, in the engine's order (qmap rows); the profile's names
 QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_HW = range(5)
 QUANTITY_NAMES = ("steer_angle", "actuator", "yaw_rate", "speed", "handwheel")
-CORE_QUANTITIES = QUANTITY_NAMES[:QY_HW]  # the core's values; the handwheel scales its thresholds
 N_QY = len(QUANTITY_NAMES)
 # qmap columns: stream (-1: not on this bus), the ring value slots of the signal and of the
 # second signal summed with it (-1: none), of the quality signal (-1: none)
@@ -83,7 +81,6 @@ class EngineInputs:
     """A profile's streams and quantities as the compiled engine reads them on a layout."""
 
     streams: tuple[str, ...]  # message names; stream 0 the clock
-    core: tuple[bool, ...]  # whether the stream carries a value the core reads
     stream_msg: np.ndarray  # (S,) int64: the stream's message index in the layout
     periods_s: np.ndarray  # (S,) float64: its cycle (the layout's)
     stale_s: np.ndarray  # (S,) float64: STALE limit (inf: the handwheel's alone, never stale)
@@ -198,7 +195,7 @@ def engine_inputs(spec: InputSpec, layout: Layout) -> EngineInputs:
     periods = np.array([layout.cycle_s(n) for n in names])
     stale = np.array([STALE_CYCLES * p if c else math.inf for p, c in zip(periods, core, strict=True)])
     return EngineInputs(
-        tuple(names), core, np.array([layout.index(n) for n in names], dtype=np.int64), periods, stale,
+        tuple(names), np.array([layout.index(n) for n in names], dtype=np.int64), periods, stale,
         cols, qmap, qvalid, qscale,
         float(max(wire.TIMEOUT_CYCLES * p for p, c in zip(periods, core, strict=True) if c)),
     )  # fmt: skip

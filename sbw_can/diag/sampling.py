@@ -1,9 +1,10 @@
 """Which frame each step reads: the monitor's inputs sampled by their slot, not by arrival.
 
-Every input message (stream) q has a lattice of send slots, t0 + n * period, which follows the
-earliest arrivals (a frame is never early, it can be late: a loaded sender or bus). A
-frame takes the slot after its predecessor's by its E2E counter, within what its
-arrival allows, and the receiver state after it is held in a ring by slot. A step at
+Every input message (stream) q has a lattice of send slots, t0 + n * period, which
+follows the earliest arrivals (a frame is never early, it can be late: a loaded sender
+or bus). A frame takes the slot after its predecessor's by its alive counter (E2E's or
+the vehicle's own), within what its arrival allows, or without one the slot nearest its
+arrival, and the receiver state after it is held in a ring by slot. A step at
 time t uses, of every input, the held state of its latest slot at or before t, and only
 that one: a value held over from an older slot would be a sample out of its time,
 which the residuals read as a fault, so such a step gets no value (STALE). A stream
