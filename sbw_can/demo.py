@@ -36,6 +36,10 @@ EXPECTED_MODE = {
     "yaw-rate-bias": MODE_FOR[fm.Diagnosis.YAW_RATE_SENSOR],
     "current-sensor-bias": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
     "motor-constant-drop": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
+    "steer-angle-drift": MODE_FOR[fm.Diagnosis.STEER_ANGLE_SENSOR],
+    "yaw-rate-drift": MODE_FOR[fm.Diagnosis.YAW_RATE_SENSOR],
+    "current-sensor-drift": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
+    "motor-constant-fade": MODE_FOR[fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR],
 }
 
 

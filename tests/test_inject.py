@@ -175,6 +175,28 @@ def test_a_drift_grows_from_the_onset(tmp_path):
             assert added == pytest.approx(max(t - 2.0, 0.0) * 1.0, abs=0.005 + 1e-9)
 
 
+def test_the_plants_yaw_rate_drift_is_injects_within_one_lsb(tmp_path):
+    """The plant's yaw-rate drift (added to the reported value only, then quantised) and
+    the same drift written by inject into the fault-free log (added to the quantised
+    value, then rounded): the same frames, but for one LSB where the two roundings part."""
+    clean = emulate(tmp_path, "clean.log")
+    faulty = emulate(tmp_path, "drift.log", "--fault", "yaw-rate-drift", "--rate", "0.5", "--onset", "2")
+    _, new = run_inject(load_profile(), clean.read_bytes(), "yaw-rate-drift", 0.5, 2.0)
+    db = cantools.database.load_file(str(ROOT / "dbc" / "sbw.dbc"))
+    msg = db.get_message_by_name("ESC_Yaw")
+    lsb = msg.get_signal_by_name("YawRate").scale
+    n = 0
+    for (t, ident, a), (_, _, b) in zip(
+        frames(faulty.read_bytes().splitlines()), frames(new.splitlines()), strict=True
+    ):
+        if ident == msg.frame_id:
+            assert msg.decode(a)["YawRate"] == pytest.approx(msg.decode(b)["YawRate"], abs=lsb * 1.001)
+            n += t >= 2.0
+        else:
+            assert a == b  # every other frame as the emulator sent it
+    assert n == 400  # 4 s of 100 Hz frames after the onset
+
+
 def sbw(*args, **kw):
     return subprocess.run([sys.executable, "-m", "sbw_can", *map(str, args)], capture_output=True, **kw)
 

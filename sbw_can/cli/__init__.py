@@ -73,9 +73,11 @@ def add_scenario(p: argparse.ArgumentParser, onset: float, duration: float) -> N
     p.add_argument("--fault", choices=FAULTS, default="none", help="fault to inject (default none)")
     p.add_argument(
         "--magnitude",
+        "--rate",
         type=finite,
         default=None,
-        help="deg, deg/s, A, or fraction of k_m lost; default the paper's 1 deg, 2.8 deg/s, 5 A, 0.5",
+        help="deg, deg/s, A, or fraction of k_m lost; default the paper's 1 deg, 2.8 deg/s, 5 A, 0.5. "
+        "A drift's rate (--rate): deg/s, deg/s per s, A/s, fraction of k_m per minute; default 0.1",
     )
     p.add_argument("--onset", type=finite, default=onset, help=f"fault onset, s (default {onset:g})")
     p.add_argument("--speed", type=positive(float), default=6.5, help="vehicle speed, m/s (default 6.5)")

@@ -121,6 +121,8 @@ BETA, R, DELTA, DELTA_DOT = range(N_X)
 # ints as constants at compile time). Yaw and current biases are added after integration.
 FAULT_STEER_BIAS = FAULTS.index("steer-angle-bias")
 FAULT_MOTOR_CONSTANT_DROP = FAULTS.index("motor-constant-drop")
+FAULT_STEER_DRIFT = FAULTS.index("steer-angle-drift")
+FAULT_MOTOR_FADE = FAULTS.index("motor-constant-fade")
 
 
 class PlantParams(NamedTuple):
@@ -205,8 +207,9 @@ def _integrate(p, cmd, s0, steer_noise, carry, n_sub, x_log, i_log, ay_log, stee
     side of the piece for the command's rate and acceleration, taken as 0 at step 0);
     steer_noise[j]: noise of the angle sensor as the controller reads it at step s0 + j.
     Faults acting here: FAULT_STEER_BIAS on the angle the controller reads (rad),
-    FAULT_MOTOR_CONSTANT_DROP on the torque (fraction); the yaw-rate and current biases
-    touch only the reported values.
+    FAULT_MOTOR_CONSTANT_DROP on the torque (fraction), and their ramps FAULT_STEER_DRIFT
+    (rad/s) and FAULT_MOTOR_FADE (fraction per minute, down to no torque); the yaw-rate
+    and current faults touch only the reported values.
     """
     dt = p.dt_s
     fault = int(p.fault)
@@ -224,6 +227,8 @@ def _integrate(p, cmd, s0, steer_noise, carry, n_sub, x_log, i_log, ay_log, stee
         meas = x[DELTA] + steer_noise[j]
         if faulted and fault == FAULT_STEER_BIAS:
             meas += p.mag
+        elif faulted and fault == FAULT_STEER_DRIFT:
+            meas += p.mag * (t - p.onset_s)
         c = cmd[j + 1]
         c_dot = (cmd[j + 2] - cmd[j]) / (2.0 * dt) if s > 0 else 0.0
         c_ddot = (cmd[j + 2] - 2.0 * c + cmd[j]) / (dt * dt) if s > 0 else 0.0
@@ -245,6 +250,8 @@ def _integrate(p, cmd, s0, steer_noise, carry, n_sub, x_log, i_log, ay_log, stee
         else:
             integ += e * dt  # anti-windup: integrate only when not saturated
         kt_scale = 1.0 - p.mag if (faulted and fault == FAULT_MOTOR_CONSTANT_DROP) else 1.0
+        if faulted and fault == FAULT_MOTOR_FADE:  # mag: the fraction lost per minute
+            kt_scale = max(0.0, 1.0 - p.mag * (t - p.onset_s) / 60.0)
         i_true = i_cmd
         ay = _deriv(p, x, i_true * kt_scale, k1)
         for q in range(N_X):
@@ -275,10 +282,11 @@ def mismatched(p: VehicleParams, rng: np.random.Generator, spread: float) -> Veh
 
 
 def fault_si(fault: str, magnitude: float) -> float:
-    """A fault's magnitude in SI units (rad, rad/s, A or fraction of k_m lost)."""
+    """A fault's magnitude in SI units (rad, rad/s, A or fraction of k_m lost; a drift's
+    per second, the motor's fade per minute)."""
     if fault not in FAULTS:
         raise ValueError(f"unknown fault {fault!r}; one of {FAULTS}")
-    if fault in ("steer-angle-bias", "yaw-rate-bias"):
+    if fault in ("steer-angle-bias", "yaw-rate-bias", "steer-angle-drift", "yaw-rate-drift"):
         return math.radians(magnitude)
     return 0.0 if fault == "none" else magnitude
 

@@ -11,20 +11,41 @@ from dataclasses import dataclass
 
 import numpy as np
 
-FAULTS = ("none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
+# The paper's sudden faults, then slow ones: each a ramp from the onset at a rate (the
+# magnitude), the same sensor or motor fault growing (issue 13's drifts)
+FAULTS = (
+    "none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop",
+    "steer-angle-drift", "yaw-rate-drift", "current-sensor-drift", "motor-constant-fade",
+)  # fmt: skip
 FAULT_UNITS = {
     "none": "",
     "steer-angle-bias": "deg",
     "yaw-rate-bias": "deg/s",
     "current-sensor-bias": "A",
     "motor-constant-drop": "fraction of k_m lost",
+    "steer-angle-drift": "deg/s",
+    "yaw-rate-drift": "deg/s per s",
+    "current-sensor-drift": "A/s",
+    "motor-constant-fade": "fraction of k_m lost per minute",
 }
+# The paper's sizes; the drifts issue 13's (0.1 deg/s, 0.1 deg/s per s, 10 %/min), the
+# current's reaching the paper's 5 A in 50 s
 DEFAULT_MAGNITUDE = {
     "none": 0.0,
     "steer-angle-bias": 1.0,
     "yaw-rate-bias": 2.8,
     "current-sensor-bias": 5.0,
     "motor-constant-drop": 0.5,
+    "steer-angle-drift": 0.1,
+    "yaw-rate-drift": 0.1,
+    "current-sensor-drift": 0.1,
+    "motor-constant-fade": 0.1,
+}
+DRIFTS = {  # a slow fault and the sudden one it ramps
+    "steer-angle-drift": "steer-angle-bias",
+    "yaw-rate-drift": "yaw-rate-bias",
+    "current-sensor-drift": "current-sensor-bias",
+    "motor-constant-fade": "motor-constant-drop",
 }
 MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius", "straight")
 NO_FAULT_SET = ("slalom", "slalom-1hz", "lane-change", "constant-radius")

@@ -54,6 +54,10 @@ def measurements(
         raise ValueError(
             f"motor-constant-drop magnitude {sc.magnitude_value:g}: the fraction of k_m lost is in (0, 1]"
         )
+    if sc.fault == "motor-constant-fade" and not sc.magnitude_value > 0:
+        raise ValueError(
+            f"motor-constant-fade rate {sc.magnitude_value:g}: a fraction of k_m lost per minute, > 0"
+        )
     path = None
     if cache and nominal is None and extras is None and sensors is None:
         code = source_hash(

@@ -120,10 +120,15 @@ class PlantStream:
         yaw = x_log[:, plant.R] + self.yaw_rng.normal(0.0, math.radians(s.yaw_noise_deg_s), m)
         cur = i_log + self.current_rng.normal(0.0, s.current_noise_A, m)
         spd = self.V_m_s + self.speed_rng.normal(0.0, s.speed_noise_m_s, m)
+        since = t - self.onset_s  # a drift's ramp
         if self.fault == "yaw-rate-bias":
             yaw = yaw + np.where(after, self.fault_si, 0.0)
         elif self.fault == "current-sensor-bias":
             cur = cur + np.where(after, self.fault_si, 0.0)
+        elif self.fault == "yaw-rate-drift":
+            yaw = yaw + np.where(after, self.fault_si * since, 0.0)
+        elif self.fault == "current-sensor-drift":
+            cur = cur + np.where(after, self.fault_si * since, 0.0)
         handwheel_deg = np.degrees(cmd[1::sub][:m] * self.nominal.r_s)
         every = self.every
         return Measurements(
