@@ -30,10 +30,12 @@ def spec_of(profile):
 
 def not_diagnosed_reason(profile) -> str | None:
     """Why the monitor cannot diagnose a vehicle of this profile (None: it can)."""
+    from sbw_can.diag.inputs import NotDiagnosableError
+
     try:
         spec_of(profile)
-    except ValueError as exc:
-        return str(exc).split(": ", 1)[1]
+    except NotDiagnosableError as exc:
+        return exc.reason
     return None
 
 

@@ -50,6 +50,14 @@ MAX_VALID = 4  # valid values of a quality signal
 STALE_CYCLES = 4.0  # a good sample older than four of its cycles is STALE (sampling.py)
 
 
+class NotDiagnosableError(ValueError):
+    """A profile the monitor cannot diagnose with; `reason` says why, without the name."""
+
+    def __init__(self, profile: str, reason: str) -> None:
+        super().__init__(f"profile {profile!r}: {reason}")
+        self.reason = reason
+
+
 @dataclass(frozen=True)
 class QuantitySpec:
     """One quantity by name: its message, signal(s) summed, quality signal and the
@@ -97,26 +105,26 @@ def _clock(profile: Profile) -> str:
         m = profile.quantities.get(q)
         if m is not None and math.isclose(profile.messages[m.message].cycle_s, profile.step_s):
             return m.message
-    raise ValueError(
-        f"profile {profile.name!r}: step_s = {profile.step_s:g} s is no input message's cycle; the steps "
-        "follow one of them (" + ", ".join(f"{n} {s.cycle_s:g} s" for n, s in profile.messages.items()) + ")"
+    cycles = ", ".join(f"{n} {s.cycle_s:g} s" for n, s in profile.messages.items())
+    raise NotDiagnosableError(
+        profile.name,
+        f"step_s = {profile.step_s:g} s is no input message's cycle; the steps follow one ({cycles})",
     )
 
 
 def input_spec(profile: Profile, torque_per_amp_N_m_A: float | None = None) -> InputSpec:
     """The engine's view of a profile; an actuator torque enters as the current that gives
-    it, by the vehicle file's torque per ampere (required then). ValueError when the
+    it, by the vehicle file's torque per ampere (required then). NotDiagnosableError when the
     profile has no actuator effort (both observers are driven by it) or its step is no
     input message's cycle."""
     if "actuator" not in profile.quantities:
-        raise ValueError(
-            f"profile {profile.name!r}: no actuator effort (motor current or torque) on this vehicle's bus: "
-            "both observers are driven by it, so the monitor cannot diagnose this vehicle"
+        raise NotDiagnosableError(
+            profile.name,
+            "no actuator effort (motor current or torque) on this vehicle's bus: both observers are "
+            "driven by it, so the monitor cannot diagnose this vehicle",
         )
     if profile.quantities["actuator"].kind == "torque" and torque_per_amp_N_m_A is None:
-        raise ValueError(
-            f"profile {profile.name!r}: an actuator torque needs the vehicle's torque per ampere"
-        )
+        raise NotDiagnosableError(profile.name, "an actuator torque needs the vehicle's torque per ampere")
     out = []
     for name in QUANTITY_NAMES:
         m = profile.quantities.get(name)
