@@ -16,7 +16,7 @@ for the long log; the 1 M-frame figures are printed above it and carried in the 
 
 With --profile P (a vehicle profile the emulator can speak, e.g. tests/data/foreign.toml)
 the logs are in that vehicle's layout and rates, with frames of two identifiers the
-profile does not map (a quarter of the bus) among them; replay runs with --profile P and
+profile does not map (a third of the frames) among them; replay runs with --profile P and
 the baseline decodes with the profile's DBC and steps on its clock message.
 
 Usage: python scripts/bench_replay.py [--frames 1000000] [--repeat 16] [--keep DIR] [--profile P]
@@ -158,8 +158,9 @@ def main() -> None:
 
         profile = load_profile(args.profile)
         layout = profile.layout()
-    frames_per_s = sum(1 / s.cycle_s for s in (profile.messages.values() if profile else ()))
-    frames_per_s = frames_per_s + sum(1 / c for _, c in UNMAPPED) if profile else 450.0
+    frames_per_s = 450.0  # today's contract
+    if profile is not None:
+        frames_per_s = sum(1 / s.cycle_s for s in profile.messages.values()) + sum(1 / c for _, c in UNMAPPED)
     duration = math.ceil(args.frames / frames_per_s / SEAMLESS_S) * SEAMLESS_S
     work = args.keep or Path(tempfile.mkdtemp(prefix="sbw-bench-"))
     work.mkdir(parents=True, exist_ok=True)

@@ -4,8 +4,8 @@ E2E Profile 1 (CRC-8 SAE J1850, polynomial 0x1D, over the Data ID in one of four
 then bytes 1..; start 0, no final XOR, which is how the standard's chained calls come
 out), E2E Profile 2 (CRC-8H2F, polynomial 0x2F, start and final XOR 0xFF, over bytes 1..
 then the Data ID of the frame's counter) and Toyota's additive checksum.
-tests/test_protection.py holds them to the `autosar-e2e` package and to opendbc's rule
-bit for bit.
+tests/test_crc.py holds them to the `autosar-e2e` package and to the published Toyota
+example, bit for bit.
 """
 
 from __future__ import annotations

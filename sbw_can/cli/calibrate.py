@@ -114,7 +114,8 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
             f"cannot calibrate: no {yaw.message} frames in the logs to measure the yaw-rate noise on"
         )
     measured = math.sqrt(sum(s * s * n for s, n in noise if n >= 3) / n_yaw)
-    yaw_noise = max(measured, yaw.lsb_si / math.sqrt(12.0))
+    quantisation = yaw.lsb_si / math.sqrt(12.0)  # rad/s rms
+    yaw_noise = max(measured, quantisation)
     ref = math.radians(float(settings["core"].get("yaw_noise_deg_s", math.degrees(yaw_noise))))
     scale = (ref / yaw_noise) ** 2 if yaw_noise > 0 else 1.0
     choice = dataclasses.replace(choice, ratio1=choice.ratio1 * scale, ratio2=choice.ratio2 * scale)
@@ -197,7 +198,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f'variant = "{variant}"',
         f"margin = {margin:g}",
         f"yaw_noise_deg_s = {math.degrees(yaw_noise):.4g}",
-        f"yaw_quantisation_deg_s = {math.degrees(yaw.lsb_si / math.sqrt(12.0)):.4g}",
+        f"yaw_quantisation_deg_s = {math.degrees(quantisation):.4g}",
         f"step_s = {profile.step_s:g}",
         f"noise_ratio_scale = {scale:.4g}",
         f"logs = {quote([str(p) for p in args.logs])}",
@@ -211,7 +212,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
         "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
-        "yaw_quantisation_deg_s": math.degrees(yaw.lsb_si / math.sqrt(12.0)), "step_s": profile.step_s,
+        "yaw_quantisation_deg_s": math.degrees(quantisation), "step_s": profile.step_s,
         "yaw_noise_reference_deg_s": math.degrees(ref), "ratio1": choice.ratio1, "ratio2": choice.ratio2,
         "held_out": holdout, "held_out_false_diagnoses": false,
         "min_bin_s": MIN_BIN_S, "output": str(args.output),
