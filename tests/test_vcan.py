@@ -354,5 +354,7 @@ def test_a_foreign_vehicle_profile_live(contract):
     first = next(t for t, b in status if diag.decode(b, decode_choices=False)["Diagnosis"] == 2)
     print(f"foreign vehicle: onset -> YAW_RATE_SENSOR on 0x7A0 {1000 * (first - onset):.1f} ms (VM)")
     assert 0.0 < first - onset < 0.150, logs
-    span = status[-1][0] - status[0][0]
-    assert len(status) >= 0.9 * span / 0.01, logs
+    # one status frame per 10 ms step from the first input on (INIT announcements before it)
+    t_first = next(t for t, i, _ in frames if i == 0x130)
+    steps = sum(t >= t_first for t, _ in status)
+    assert steps >= FOREIGN["duration"] / 0.01 - 5, logs
