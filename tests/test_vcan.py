@@ -308,19 +308,11 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     assert modes.count(0) > 100, f"{err[-2000:]}\nmonitor:\n{(d / 'monitor.err').read_text()[-3000:]}"
 
 
-def test_a_foreign_vehicle_profile_live(contract):
-    """The synthetic foreign vehicle on vcan0 (tests/data/foreign.toml: its IDs, layouts,
-    rates and Toyota checksums): the emulator speaks it, the monitor (with its calibration)
-    and the supervisor run with --profile; the yaw-rate fault moves the supervisor to
-    REDUNDANT_YAW_RATE_SENSOR, the status and supervisor frames on the profile's 0x7A0 and
-    0x7A1 in our layout, one status frame per 10 ms step."""
-    from e2e.p01 import e2e_p01_check
-
-    from tests.vcan_scenarios import FOREIGN, FOREIGN_PROFILE, foreign_calibration
+def _foreign_session(cal, d):
+    """One live run of the foreign vehicle in d: the candump frames and the daemons' logs."""
+    from tests.vcan_scenarios import FOREIGN, FOREIGN_PROFILE
     from tests.vcan_support import Notify
 
-    cal = foreign_calibration()
-    d = workdir()
     rec = d / "candump.log"
     dump = record(rec)
     prof = ["--profile", str(FOREIGN_PROFILE)]
@@ -337,8 +329,30 @@ def test_a_foreign_vehicle_profile_live(contract):
     time.sleep(0.3)
     end_record(dump)
     keep(d)
-    frames = read_candump(rec)
-    sup_err, mon_err = ((d / f).read_text() for f in ("supervisor.err", "monitor.err"))
+    return read_candump(rec), (d / "supervisor.err").read_text(), (d / "monitor.err").read_text()
+
+
+def test_a_foreign_vehicle_profile_live(contract):
+    """The synthetic foreign vehicle on vcan0 (tests/data/foreign.toml: its IDs, layouts,
+    rates and Toyota checksums): the emulator speaks it, the monitor (with its calibration)
+    and the supervisor run with --profile; the yaw-rate fault moves the supervisor to
+    REDUNDANT_YAW_RATE_SENSOR, the status and supervisor frames on the profile's 0x7A0 and
+    0x7A1 in our layout, one status frame per 10 ms step. A guest stall that re-initialises
+    the monitor in the second before the onset (its observers then start on the faulty
+    sensor: a run that says nothing of the profile) runs the session once more."""
+    import re
+
+    from e2e.p01 import e2e_p01_check
+
+    from tests.vcan_scenarios import FOREIGN, foreign_calibration
+
+    cal = foreign_calibration()
+    onset_step = round(FOREIGN["onset"] / 0.01)
+    for _ in range(2):
+        frames, sup_err, mon_err = _foreign_session(cal, workdir())
+        resets = [int(k) for k in re.findall(r"step (\d+) status INPUT_INVALID -> INIT", mon_err)]
+        if not any(onset_step - 100 <= k <= onset_step for k in resets):
+            break
     logs = f"supervisor:\n{sup_err[-2500:]}\nmonitor:\n{mon_err[-3000:]}"
     status = [(t, b) for t, i, b in frames if i == 0x7A0 and e2e_p01_check(bytearray(b), 0x7A0)]
     sup_msg = contract.message("SUP_State")
@@ -350,11 +364,11 @@ def test_a_foreign_vehicle_profile_live(contract):
     redundancy = [m for m in seq if m in (1, 2, 3)]
     assert seq[0] == 0 and redundancy[:1] == [2] and set(redundancy) == {2}, f"{seq}\n{logs}"
     diag = contract.message("DIAG_FaultStatus")
-    onset = next(t for t, i, _ in frames if i == 0x130) + FOREIGN["onset"]  # YAW_SENSOR, the clock
+    t_first = next(t for t, i, _ in frames if i == 0x130)  # YAW_SENSOR, the steps' clock
+    onset = t_first + FOREIGN["onset"]
     first = next(t for t, b in status if diag.decode(b, decode_choices=False)["Diagnosis"] == 2)
     print(f"foreign vehicle: onset -> YAW_RATE_SENSOR on 0x7A0 {1000 * (first - onset):.1f} ms (VM)")
     assert 0.0 < first - onset < 0.150, logs
     # one status frame per 10 ms step from the first input on (INIT announcements before it)
-    t_first = next(t for t, i, _ in frames if i == 0x130)
     steps = sum(t >= t_first for t, _ in status)
     assert steps >= FOREIGN["duration"] / 0.01 - 5, logs

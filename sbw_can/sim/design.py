@@ -154,7 +154,8 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         filter_ba=residual_filter(choice.T_s_s),
         isolation_window_steps=choice.isolation_window_steps,
         warmup_steps=round(choice.warmup_s / choice.T_s_s),
-        ride_through_steps=round(choice.ride_through_s / choice.T_s_s),
+        # at least one step for any ride-through: 5 ms at a 10 ms step is that one step
+        ride_through_steps=math.ceil(choice.ride_through_s / choice.T_s_s - 1e-9),
         settle_steps=round(choice.settle_s / choice.T_s_s),
         threshold_gain1=g1,
         threshold_gain2=g2,
