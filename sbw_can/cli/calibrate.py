@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from sbw_can.cli import add_variant, check_variant, positive
-from sbw_can.cli.vehicle import add_profile, not_diagnosed_reason
+from sbw_can.cli.vehicle import add_profile
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
 
@@ -72,6 +72,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     from sbw_can.bus.logs import signal_series, white_noise_rms
     from sbw_can.bus.profile import load_profile
     from sbw_can.cli.vehicle import spec_of
+    from sbw_can.diag.inputs import NotDiagnosableError
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.campaign import MARGIN, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
@@ -90,17 +91,18 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )
 
     profile = load_profile(args.profile)
-    why = not_diagnosed_reason(profile)
-    if why is not None:
+    try:
+        spec = spec_of(profile)
+    except NotDiagnosableError as exc:
         raise ValueError(
-            f"profile {profile.name!r}: {why}; without residuals there are "
+            f"{exc}; without residuals there are "
             "no thresholds to set (sbw-can replay LOG --profile P shows what the logs hold)"
-        )
+        ) from exc
     settings = load_settings(settings_path())
     variant = args.variant or settings["default_variant"]
     # designed at the profile's step, for its vehicle file
     choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
-    spec, layout = spec_of(profile), profile.layout()
+    layout = profile.layout()
     # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R; its
     # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
     yaw = profile.quantities["yaw_rate"]

@@ -84,8 +84,8 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.diag.replay import replay, summary
 
     profile = profile_of(args, diagnosing=False)
-    if profile is not None and not_diagnosed_reason(profile) is not None:
-        return survey_only(args, profile)
+    if profile is not None and (why := not_diagnosed_reason(profile)) is not None:
+        return survey_only(args, profile, why)
     cal, layout, spec = engine_setup(args, profile)
     stdin = str(args.input) == STDIN
     name = "standard input" if stdin else args.input.name
@@ -210,12 +210,11 @@ def not_diagnosed(path: Path, engine: MonitorEngine, report: LogReport, layout: 
     return "\n".join(lines)
 
 
-def survey_only(args: argparse.Namespace, profile) -> int:
+def survey_only(args: argparse.Namespace, profile, why: str) -> int:
     """A profile the monitor cannot diagnose: what the log holds of it, and why (exit 3)."""
     from sbw_can.bus.logs import LogError
     from sbw_can.diag.survey import survey
 
-    why = not_diagnosed_reason(profile)
     try:
         result = survey(args.input, profile)
     except LogError as exc:

@@ -9,7 +9,7 @@ import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
 from sbw_can.cli.monitor import DaemonSignals, stopped_in_startup
-from sbw_can.cli.vehicle import add_profile, profile_of
+from sbw_can.cli.vehicle import add_profile, bus_layout, profile_of
 from sbw_can.diag.episodes import freeze_heap
 
 
@@ -46,13 +46,12 @@ def run(args: argparse.Namespace) -> int:
         signals = DaemonSignals()  # first: a signal from here on is answered, and logged
         setup_logging(args)
         log.info("starting")
-        from sbw_can.bus.contract import load_layout
-        from sbw_can.diag.supervisor import SPEED_SIGNAL, Supervisor
+        from sbw_can.diag.supervisor import SPEED_SIGNAL, Supervisor, reads
 
         profile = profile_of(args, diagnosing=False)
-        layout = load_layout(args.dbc) if profile is None or profile.is_default else profile.layout()
+        layout = bus_layout(args, profile)
         speed = SPEED_SIGNAL if profile is None else profile.speed_signal
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in ("DIAG_FaultStatus", speed[0])))
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in reads(speed)))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.
         supervisor = Supervisor(

@@ -49,10 +49,19 @@ def profile_of(args: argparse.Namespace, diagnosing: bool = True):
     if getattr(args, "dbc", None) is not None:
         raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
     profile = load_profile(args.profile)
-    why = not_diagnosed_reason(profile)
-    if diagnosing and why is not None:
+    if diagnosing and (why := not_diagnosed_reason(profile)) is not None:
         raise ValueError(f"--profile {args.profile}: {why}")
     return profile
+
+
+def bus_layout(args: argparse.Namespace, profile):
+    """The compiled bus of this run: the profile's, or today's contract (--dbc or the bundled
+    DBC, from the layout cache: it equals the default profile's, array for array)."""
+    if profile is None or profile.is_default:
+        from sbw_can.bus.contract import load_layout
+
+        return load_layout(getattr(args, "dbc", None))
+    return profile.layout()
 
 
 def engine_setup(args: argparse.Namespace, profile=None):
@@ -64,12 +73,10 @@ def engine_setup(args: argparse.Namespace, profile=None):
 
     if profile is None:
         profile = profile_of(args)
-    use_calibration(args)
+    use_calibration(args, profile)
     check_variant(args.variant)
     if profile is None or profile.is_default:
-        from sbw_can.bus.contract import load_layout
-
-        return default_calibration(args.variant), load_layout(getattr(args, "dbc", None)), None
+        return default_calibration(args.variant), bus_layout(args, profile), None
 
     if getattr(args, "calibration", None) is None:
         print(
@@ -79,7 +86,7 @@ def engine_setup(args: argparse.Namespace, profile=None):
             file=sys.stderr,
         )
     cal = default_calibration(args.variant, profile.vehicle_path, profile.step_s)
-    return cal, profile.layout(), spec_of(profile)
+    return cal, bus_layout(args, profile), spec_of(profile)
 
 
 def add_calibration(p: argparse.ArgumentParser) -> None:
@@ -93,9 +100,10 @@ def add_calibration(p: argparse.ArgumentParser) -> None:
     )
 
 
-def use_calibration(args: argparse.Namespace) -> None:
+def use_calibration(args: argparse.Namespace, profile=None) -> None:
     """Run with the calibration file of --calibration (as $SBW_CAN_SETTINGS would name it),
-    after checking it reads and was made for the profile in use (its [calibrated] record)."""
+    after checking it reads and was made for the profile in use (`profile`, loaded already;
+    None: today's contract) by its [calibrated] record."""
     import tomllib
 
     from sbw_can.sim.calibration import SETTINGS_ENV
@@ -112,7 +120,7 @@ def use_calibration(args: argparse.Namespace) -> None:
     if made is not None:
         from sbw_can.bus.profile import load_profile
 
-        profile = load_profile(getattr(args, "profile", None))
+        profile = profile or load_profile()
         if made.get("profile_fingerprint") != profile.fingerprint:
             raise ValueError(
                 f"--calibration {path} was made for the profile {made.get('profile')!r}, this run's is "

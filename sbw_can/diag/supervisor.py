@@ -72,6 +72,11 @@ BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
 SPEED_SIGNAL = ("ESC_Speed", "VehicleSpeed", 1.0)
 
 
+def reads(speed: tuple[str, str, float] = SPEED_SIGNAL) -> tuple[str, str]:
+    """The messages the supervisor reads (its kernel filter): our status, the vehicle's speed."""
+    return ("DIAG_FaultStatus", speed[0])
+
+
 @dataclass
 class ModeChange:
     t_s: float
@@ -218,8 +223,7 @@ class Supervisor:
         """`speed`: where the vehicle's speed is (message, signal, factor to m/s)."""
         self.layout = layout
         self.speed = speed
-        self.reads = ("DIAG_FaultStatus", speed[0])  # its kernel filter
-        self.rx = Receiver(layout, self.reads)
+        self.rx = Receiver(layout, reads(speed))
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
             silence_s=layout.timeout_s("DIAG_FaultStatus"),
