@@ -11,21 +11,35 @@ import numpy as np
 from firmware_model.layout import (
     C_A2,
     C_B0,
+    C_BIKE,
     C_CAP,
     C_DECAY,
     C_INV_RS,
     C_INVDLOG,
+    C_JUMP,
     C_LOGV0,
+    C_MARGIN,
     C_NGRID,
     C_OBS,
     C_RIDE,
+    C_RULE,
     C_SETTLE,
+    C_SIGWIN,
     C_THR,
     C_VMAX,
     C_VMIN,
     C_WARMUP,
     C_WINDOW,
+    ISO_PAPER,
+    ISO_SIGNATURE,
+    N_BROW,
     N_ROW,
+)  # fmt: skip
+
+_RULES = {"paper": ISO_PAPER, "signature": ISO_SIGNATURE}
+_TABLES = (
+    "threshold1_rad", "threshold2_rad", "threshold_gain1", "threshold_gain2",
+    "threshold3_rad", "threshold_gain3", "threshold_b_rad_s", "threshold_gain_b",
 )  # fmt: skip
 
 
@@ -63,6 +77,22 @@ class Calibration:
     ratio1: float = 1e-4
     ratio2: float = 1e4
     variant: str = ""
+    # Structured residuals (firmware_model.isolation): observer 3's rows as obs1's, the
+    # bicycle model's rows (Phi_b row major, Gamma_d), thresholds of rho3 (rad) and of the
+    # bicycle's yaw residual (rad/s) with their gains, as the paper's pair.
+    obs3: tuple[tuple[float, ...], ...] = ()  # empty: observer 2's rows (paper rule only)
+    bicycle: tuple[tuple[float, ...], ...] = ()  # empty: zeros (paper rule only)
+    threshold3_rad: tuple[float, ...] = ()  # empty: observer 1's thresholds
+    threshold_b_rad_s: tuple[float, ...] = ()  # empty: observer 1's, read as rad/s
+    threshold_gain3: tuple[float, ...] = ()
+    threshold_gain_b: tuple[float, ...] = ()
+    isolation: str = "paper"  # "paper" (section 2.2) or "signature"
+    isolation_margin: float = 2.0  # signature rule: factor by which a fit beats the rest
+    signature_window_steps: int = 12  # signature rule: steps before FAULT_UNISOLATED
+    ratio3: float = 1e6
+    # The shortcut for a steer-angle sensor's step (rad): a second difference of the raw
+    # rho1 beyond what the whole motor torque can give (0: no shortcut).
+    jump_rad: float = 0.0
 
     def __post_init__(self) -> None:
         n = self.n_grid
@@ -73,10 +103,25 @@ class Calibration:
             rows = getattr(self, name)
             if len(rows) != n or any(len(row) != N_ROW for row in rows):
                 problems.append(f"observer tables: {name} must hold {n} rows of {N_ROW}")
-        for name in ("threshold1_rad", "threshold2_rad", "threshold_gain1", "threshold_gain2"):
+        if self.obs3 and (len(self.obs3) != n or any(len(row) != N_ROW for row in self.obs3)):
+            problems.append(f"observer tables: obs3 must hold {n} rows of {N_ROW}")
+        if self.bicycle and (len(self.bicycle) != n or any(len(row) != N_BROW for row in self.bicycle)):
+            problems.append(f"bicycle table must hold {n} rows of {N_BROW}")
+        for name in _TABLES:
             values = getattr(self, name)
-            if len(values) != n and not (name.startswith("threshold_gain") and not values):
+            if len(values) != n and not (name not in ("threshold1_rad", "threshold2_rad") and not values):
                 problems.append(f"threshold tables: {name} must hold {n} values")
+        if self.isolation not in _RULES:
+            problems.append(f"isolation must be one of {sorted(_RULES)}, not {self.isolation!r}")
+        elif self.isolation == "signature":
+            if not (self.obs3 and self.bicycle and self.threshold3_rad and self.threshold_b_rad_s):
+                problems.append(
+                    "the signature rule needs obs3, bicycle, threshold3_rad and threshold_b_rad_s"
+                )
+            if not self.isolation_margin > 1.0:
+                problems.append("the signature rule's margin must exceed 1 (else two components can fit)")
+            if self.signature_window_steps < 1:
+                problems.append("the signature rule's window must be >= 1 step")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
         steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
@@ -95,20 +140,31 @@ class Calibration:
     def buffer(self) -> np.ndarray:
         """The calibration as one read-only float64 vector for the kernel (built once)."""
         n = self.n_grid
-        obs = np.array([self.obs1, self.obs2], dtype=np.float64)
+        obs = np.array([self.obs1, self.obs2, self.obs3 or self.obs2], dtype=np.float64)  # N_OBS
+        bike = np.array(self.bicycle or ((0.0,) * N_BROW,) * n, dtype=np.float64)
         zeros = (0.0,) * n
-        tables = (  # rows T_THR1, T_THR2, T_GAIN1, T_GAIN2
+        tables = (  # rows T_THR1, T_THR2, T_GAIN1, T_GAIN2, T_THR3, T_GAIN3, T_THRB, T_GAINB
             self.threshold1_rad,
             self.threshold2_rad,
             self.threshold_gain1 or zeros,
             self.threshold_gain2 or zeros,
+            self.threshold3_rad or self.threshold1_rad,
+            self.threshold_gain3 or zeros,
+            self.threshold_b_rad_s or self.threshold1_rad,
+            self.threshold_gain_b or zeros,
         )
         thr = np.array(tables, dtype=np.float64)
         # NaN thresholds mark speeds without calibration data (the core is SUSPENDED there),
         # in all four rows alike; infinities are never a threshold.
         gap = np.isnan(thr)
-        if not (np.all(np.isfinite(obs)) and not np.any(np.isinf(thr)) and np.all(gap == gap[0])):
-            raise ValueError("calibration: tables hold non-finite values (NaN only for all four at a speed)")
+        if not (np.all(np.isfinite(obs)) and np.all(np.isfinite(bike))):
+            raise ValueError("calibration: observer or bicycle tables hold non-finite values")
+        if np.any(np.isinf(thr)) or not np.all(gap == gap[0]):
+            raise ValueError(
+                "calibration: threshold tables hold non-finite values (NaN only in all rows at a speed)"
+            )
+        if np.any(thr[[0, 1, 4, 6]][~gap[[0, 1, 4, 6]]] <= 0.0):
+            raise ValueError("calibration: thresholds must be positive")
         head = np.zeros(C_OBS)
         head[C_VMIN], head[C_VMAX] = self.v_min_m_s, self.v_max_m_s
         head[C_LOGV0] = math.log(self.v_min_m_s)
@@ -120,6 +176,10 @@ class Calibration:
         head[C_NGRID], head[C_WINDOW], head[C_WARMUP] = n, self.isolation_window_steps, self.warmup_steps
         head[C_RIDE], head[C_SETTLE] = self.ride_through_steps, self.settle_steps
         head[C_THR] = C_OBS + obs.size
-        buf = np.concatenate([head, obs.ravel(), thr.ravel()])
+        head[C_BIKE] = head[C_THR] + thr.size
+        head[C_RULE] = _RULES[self.isolation]
+        head[C_MARGIN], head[C_SIGWIN] = self.isolation_margin, self.signature_window_steps
+        head[C_JUMP] = self.jump_rad if self.jump_rad > 0.0 else math.inf
+        buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel()])
         buf.flags.writeable = False
         return buf

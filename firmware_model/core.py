@@ -7,9 +7,13 @@ and speed V:
 1. interpolate the speed-scheduled calibration between the two rows around V on a
    logarithmic grid (A(V) of eq. (4) depends on 1/V and 1/V^2);
 2. form the residuals of the two observers of eq. (5),
-   rho_j[k] = delta_hat_j[k|k-1] - delta[k]  (rad);
+   rho_j[k] = delta_hat_j[k|k-1] - delta[k]  (rad), and, beyond the paper, two
+   structured ones: rho3 = delta_hat_1 - delta_hat_3 (a third observer; no measured
+   steer angle in it) and rho_b = r_hat_b - r (rad/s; the bicycle model of eq. (1)-(2)
+   on the measured steer angle, no current in it);
 3. advance each observer by its zero-order-hold discretisation,
-   x_hat[k+1] = Phi x_hat[k] + Gamma_i i[k] + Gamma_r r[k];
+   x_hat[k+1] = Phi x_hat[k] + Gamma_i i[k] + Gamma_r r[k], and the bicycle model,
+   x_b[k+1] = Phi_b x_b[k] + Gamma_d delta[k];
 4. filter each residual with the bilinear discretisation of eq. (6),
    H(s) = s^2 / (s^2 + 20 s + 100);
 5. compare |rho_j'| with thresholds and isolate (section 2.2). The thresholds are
@@ -18,9 +22,10 @@ and speed V:
    |H(s) delta_cmd|, the driver's road-wheel command (handwheel / r_s) through the
    same filter. Model error (tyre saturation, friction) is driven by that command,
    while the command does not react to a fault in the sensors or the motor; with
-   g_j = 0 this is the paper's fixed threshold. Decisions:
-   both -> steer-angle sensor, only rho2 -> yaw-rate sensor, only rho1 -> motor or
-   current sensor. The first crossing opens an isolation window; the decision is
+   g_j = 0 this is the paper's fixed threshold. Decisions (`firmware_model.isolation`):
+   the paper's rule on rho1, rho2, or the signature rule on rho_b, rho3, rho1, which
+   names a component only when its signature fits by a margin (else
+   FAULT_UNISOLATED). The first crossing opens an isolation window; the decision is
    latched until `reset`, because the high-pass filter returns the residuals to zero
    while the fault persists.
 
@@ -39,30 +44,24 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
+from firmware_model.blocks import bicycle, biquad, command_start, excitation, grid, observer, threshold
 from firmware_model.calibration import Calibration
 from firmware_model.enums import Diagnosis, Status
+from firmware_model.isolation import paper_rule, signature_rule
 from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import (
     BETA,
-    C_A1,
-    C_A2,
-    C_B0,
-    C_B1,
-    C_B2,
+    C_BIKE,
     C_CAP,
-    C_DECAY,
-    C_INV_RS,
-    C_INVDLOG,
-    C_LOGV0,
-    C_NGRID,
+    C_JUMP,
     C_OBS,
     C_RIDE,
+    C_RULE,
     C_SETTLE,
     C_THR,
     C_VMAX,
     C_VMIN,
     C_WARMUP,
-    C_WINDOW,
     COL1,
     COL2,
     DELTA,
@@ -70,38 +69,55 @@ from firmware_model.layout import (
     EXC,
     FILT1,
     FILT2,
-    G_I,
-    G_R,
+    FILT3,
+    FILTB,
+    ISO_SIGNATURE,
+    N_BROW,
     N_ROW,
     N_S,
-    N_STATE,
     RAW1,
     RAW2,
+    RAW3,
+    RAWB,
+    S_D1,
+    S_D_HOLD,
     S_DIAG,
+    S_EXC_STANDIN,
     S_GAP,
     S_I_HOLD,
     S_NEED_INIT,
     S_PENDING,
-    S_SEEN1,
-    S_SEEN2,
     S_STATUS,
     S_STEPS,
     S_V_HOLD,
-    S_WAITED,
     S_WARM,
+    SC_RHO3,
+    SC_RHOB,
+    SC_THR3,
+    SC_THRB,
     T_GAIN1,
     T_GAIN2,
+    T_GAIN3,
+    T_GAINB,
     T_THR1,
     T_THR2,
+    T_THR3,
+    T_THRB,
     THR1,
     THR2,
+    THR3,
+    THRB,
     W1,
     W2,
     W3,
+    W4,
+    W5,
     X1,
     X2,
+    X3,
+    XB,
     R,
-)
+)  # fmt: skip
 
 
 def _fresh() -> np.ndarray:
@@ -150,94 +166,49 @@ def reset_kernel(s: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def _observer(c, row, w, s, o, i, r):
-    """Advance the observer in s[o:o+N_STATE] by one step (eq. (5), ZOH), with its matrices
-    interpolated linearly (weight w, in log speed) between the rows at c[row:] and
-    c[row + N_ROW:]: A(V) varies smoothly, and nearest-row selection would leave a
-    speed error of up to half a grid step in the model."""
-    # x_hat[k], copied: the loop overwrites s[o:o+N_STATE] component by component.
-    x0 = s[o]
-    x1 = s[o + 1]
-    x2 = s[o + 2]
-    x3 = s[o + 3]
-    # x_hat[k+1] = Phi x_hat[k] + Gamma_i i[k] + Gamma_r r[k]  (eq. 5, ZOH), row q of each
-    for q in range(N_STATE):
-        acc = 0.0
-        p = row + N_STATE * q
-        for m, xm in ((0, x0), (1, x1), (2, x2), (3, x3)):
-            a = c[p + m]
-            acc += (a + w * (c[p + m + N_ROW] - a)) * xm
-        g = c[row + G_I + q]
-        acc += (g + w * (c[row + G_I + q + N_ROW] - g)) * i
-        g = c[row + G_R + q]
-        acc += (g + w * (c[row + G_R + q + N_ROW] - g)) * r
-        s[o + q] = acc
-
-
-@njit(cache=True, nogil=True)
-def _biquad(c, s, w, u):
-    """One step of H(z) (transposed direct form II) on input u with states s[w], s[w+1]."""
-    y = c[C_B0] * u + s[w]
-    s[w] = c[C_B1] * u - c[C_A1] * y + s[w + 1]
-    s[w + 1] = c[C_B2] * u - c[C_A2] * y
-    return y
-
-
-@njit(cache=True, nogil=True)
 def _not_running(s, status):
     """No diagnosis this step (status, an int Status value): re-initialise on the next."""
     s[S_STATUS] = status
     s[S_NEED_INIT] = 1.0
-    s[FILT1] = 0.0
-    s[FILT2] = 0.0
-    s[RAW1] = 0.0
-    s[RAW2] = 0.0
+    for q in (FILT1, FILT2, FILT3, FILTB, RAW1, RAW2, RAW3, RAWB):
+        s[q] = 0.0
     return 0.0, 0.0, int(s[S_DIAG]), status
 
 
 @njit(cache=True, nogil=True)
-def _grid(c, v):
-    """(rows n, row k0 below v, weight w of the row above, in log speed; nearest row k)."""
-    n = int(c[C_NGRID])
-    pos = (math.log(v) - c[C_LOGV0]) * c[C_INVDLOG]  # position on the grid, 0 .. n-1
-    k0 = int(pos)
-    if k0 > n - 2:
-        k0 = n - 2
-    w = pos - k0
-    k = k0 + 1 if w >= 0.5 else k0  # nearest row, for the thresholds
-    return n, k0, w, k
-
-
-@njit(cache=True, nogil=True)
-def _excitation(c, s, hw):
-    """E: the decaying peak of the filtered driver command; unknown -> the cap."""
-    e = c[C_DECAY] * s[EXC]
-    if math.isfinite(hw):
-        u = abs(_biquad(c, s, W3, hw * c[C_INV_RS]))
-        if u > e:
-            e = u
-    elif c[C_CAP] > e:
-        e = c[C_CAP]
-    s[EXC] = e
-    return e
+def _advance(c, s, n, k0, w, i, r, d):
+    """Advance observers 1-3 (eq. (5)) on current i and yaw rate r, and the bicycle model
+    on steer angle d, at the speed row k0 + w."""
+    obs = C_OBS + k0 * N_ROW
+    observer(c, obs, w, s, X1, i, r)
+    observer(c, obs + n * N_ROW, w, s, X2, i, r)
+    observer(c, obs + 2 * n * N_ROW, w, s, X3, i, r)
+    bicycle(c, int(c[C_BIKE]) + k0 * N_BROW, w, s, XB, d)
 
 
 @njit(cache=True, nogil=True)
 def _ride_through(c, s, hw):
     """An invalid step within the ride-through budget: each observer predicts open loop,
     on the last valid current and its own yaw-rate estimate in place of the measurement
-    (so the innovation L (r_hat - r) of eq. (5) is zero), at the last valid speed; each
-    residual filter runs on, on its last residual held. No decision: a gap of a few
-    steps costs no warm-up, and a fault that starts in it shows once the inputs return."""
-    n, k0, w, _ = _grid(c, s[S_V_HOLD])
-    _observer(c, C_OBS + k0 * N_ROW, w, s, X1, s[S_I_HOLD], s[X1 + R])
-    _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, s[S_I_HOLD], s[X2 + R])
-    _biquad(c, s, W1, s[RAW1])
-    _biquad(c, s, W2, s[RAW2])
-    _excitation(c, s, hw)
+    (so the innovation L (r_hat - r) of eq. (5) is zero), the bicycle model on the last
+    valid steer angle, all at the last valid speed; each residual filter runs on, on its
+    last residual held. No decision: a gap of a few steps costs no warm-up, and a fault
+    that starts in it shows once the inputs return."""
+    n, k0, w, _ = grid(c, s[S_V_HOLD])
+    obs = C_OBS + k0 * N_ROW
+    i_hold = s[S_I_HOLD]
+    observer(c, obs, w, s, X1, i_hold, s[X1 + R])
+    observer(c, obs + n * N_ROW, w, s, X2, i_hold, s[X2 + R])
+    observer(c, obs + 2 * n * N_ROW, w, s, X3, i_hold, s[X3 + R])
+    bicycle(c, int(c[C_BIKE]) + k0 * N_BROW, w, s, XB, s[S_D_HOLD])
+    biquad(c, s, W1, s[RAW1])
+    biquad(c, s, W2, s[RAW2])
+    biquad(c, s, W4, s[RAW3])
+    biquad(c, s, W5, s[RAWB])
+    excitation(c, s, hw)
     s[S_STATUS] = Status.INPUT_INVALID.value
-    s[FILT1] = 0.0
-    s[FILT2] = 0.0
+    for q in (FILT1, FILT2, FILT3, FILTB):
+        s[q] = 0.0
     return 0.0, 0.0, int(s[S_DIAG]), Status.INPUT_INVALID.value
 
 
@@ -264,7 +235,7 @@ def step_kernel(
         return _not_running(s, Status.INPUT_INVALID.value)
     if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
         return _not_running(s, Status.SUSPENDED.value)
-    n, k0, w, k = _grid(c, v)
+    n, k0, w, k = grid(c, v)
     if not math.isfinite(c[int(c[C_THR]) + k]):  # a speed the calibration had no data for
         return _not_running(s, Status.SUSPENDED.value)
     if s[S_GAP] > 0.0:
@@ -275,43 +246,64 @@ def step_kernel(
         s[S_GAP] -= 1.0  # a valid step pays back one step of the ride-through budget
     s[S_I_HOLD] = i
     s[S_V_HOLD] = v
+    s[S_D_HOLD] = d
     if s[S_NEED_INIT] != 0.0:
-        # Start both observers on the measured yaw rate and steer angle, with zero
-        # sideslip and steer rate; the warm-up hides their convergence transient.
-        for o in (X1, X2):
+        # Start the observers and the bicycle model on the measured yaw rate and steer
+        # angle, with zero sideslip and steer rate; the warm-up hides their convergence.
+        for o in (X1, X2, X3):
             s[o + BETA] = 0.0
             s[o + R] = r
             s[o + DELTA] = d
             s[o + DELTA_DOT] = 0.0
-        for w in range(W1, W3):  # the residual filters' states (the command's is set below)
-            s[w] = 0.0
-        # Command filter starts in its steady state for the present command (output 0),
-        # so a command held at start-up does not read as a burst of steering activity.
-        u0 = hw * c[C_INV_RS] if math.isfinite(hw) else 0.0
-        s[W3] = -c[C_B0] * u0
-        s[W3 + 1] = c[C_B2] * u0
-        s[EXC] = 0.0 if math.isfinite(hw) else c[C_CAP]
+        s[XB] = 0.0
+        s[XB + 1] = r
+        s[RAW1] = 0.0  # residuals start at zero: no step between them
+        s[S_D1] = 0.0
+        for q in range(W1, W3):  # the residual filters' states (the command's is set below)
+            s[q] = 0.0
+        for q in range(W4, W5 + 2):
+            s[q] = 0.0
+        if math.isfinite(hw):
+            command_start(c, s, hw)
+        else:
+            s[EXC] = c[C_CAP]
+            s[S_EXC_STANDIN] = 1.0
         s[S_NEED_INIT] = 0.0
         s[S_GAP] = 0.0
         s[S_WARM] = c[C_WARMUP]
         s[S_PENDING] = 0.0
 
+    # residuals of the prediction x_hat[k|k-1] against the measurement of step k
     rho1 = s[X1 + DELTA] - d
     rho2 = s[X2 + DELTA] - d
-    _observer(c, C_OBS + k0 * N_ROW, w, s, X1, i, r)
-    _observer(c, C_OBS + (n + k0) * N_ROW, w, s, X2, i, r)
-    y1 = _biquad(c, s, W1, rho1)
-    y2 = _biquad(c, s, W2, rho2)
-    e = _excitation(c, s, hw)
+    rho3 = s[X1 + DELTA] - s[X3 + DELTA]  # no measured steer angle in it
+    rho_b = s[XB + 1] - r  # rad/s; no current in it
+    # second difference of the raw rho1: a step of the measured angle shows in it at once
+    # (observer 1 barely reacts to the yaw rate, so its prediction is smooth)
+    d1 = rho1 - s[RAW1]
+    jump = abs(d1 - s[S_D1]) >= c[C_JUMP]
+    s[S_D1] = d1
+    _advance(c, s, n, k0, w, i, r, d)
+    y1 = biquad(c, s, W1, rho1)
+    y2 = biquad(c, s, W2, rho2)
+    y3 = biquad(c, s, W4, rho3)
+    yb = biquad(c, s, W5, rho_b)
+    e = excitation(c, s, hw)
     t = int(c[C_THR]) + k
-    t1 = c[t + T_THR1 * n] + c[t + T_GAIN1 * n] * e
-    t2 = c[t + T_THR2 * n] + c[t + T_GAIN2 * n] * e
+    t1 = threshold(c, t, n, T_THR1, T_GAIN1, e)
+    t2 = threshold(c, t, n, T_THR2, T_GAIN2, e)
     s[THR1] = t1
     s[THR2] = t2
+    s[THR3] = threshold(c, t, n, T_THR3, T_GAIN3, e)
+    s[THRB] = threshold(c, t, n, T_THRB, T_GAINB, e)
     s[RAW1] = rho1
     s[RAW2] = rho2
+    s[RAW3] = rho3
+    s[RAWB] = rho_b
     s[FILT1] = y1
     s[FILT2] = y2
+    s[FILT3] = y3
+    s[FILTB] = yb
 
     if s[S_WARM] > 0.0:
         s[S_WARM] -= 1.0
@@ -320,32 +312,15 @@ def step_kernel(
     s[S_STATUS] = Status.ACTIVE.value
     if s[S_DIAG] != Diagnosis.NONE.value:
         return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
-
-    c1 = abs(y1) > t1
-    c2 = abs(y2) > t2
-    if s[S_PENDING] == 0.0:
-        if c1 or c2:
-            s[S_PENDING] = 1.0
-            s[S_WAITED] = 0.0
-            s[S_SEEN1] = 1.0 if c1 else 0.0
-            s[S_SEEN2] = 1.0 if c2 else 0.0
+    if c[C_RULE] == ISO_SIGNATURE:
+        signature_rule(c, s, abs(yb) / s[THRB], abs(y3) / s[THR3], abs(y1) / t1, jump)
     else:
-        s[S_WAITED] += 1.0
-        if c1:
-            s[S_SEEN1] = 1.0
-        if c2:
-            s[S_SEEN2] = 1.0
-    if s[S_PENDING] != 0.0:
-        if s[S_SEEN1] != 0.0 and s[S_SEEN2] != 0.0:
-            s[S_DIAG] = Diagnosis.STEER_ANGLE_SENSOR.value
-        elif s[S_WAITED] >= c[C_WINDOW]:  # window over, one residual crossed: which one isolates
-            seen1 = s[S_SEEN1] != 0.0
-            s[S_DIAG] = Diagnosis.MOTOR_OR_CURRENT_SENSOR.value if seen1 else Diagnosis.YAW_RATE_SENSOR.value
+        paper_rule(c, s, abs(y1) > t1, abs(y2) > t2)
     return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
 
 
 @njit(cache=True, nogil=True)
-def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status):
+def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status, out_struct):
     for n in range(i.shape[0]):
         y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
         out_f[n, COL1] = y1
@@ -354,6 +329,10 @@ def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_s
         out_raw[n, COL2] = s[RAW2]
         out_thr[n, COL1] = s[THR1]
         out_thr[n, COL2] = s[THR2]
+        out_struct[n, SC_RHO3] = s[FILT3]
+        out_struct[n, SC_RHOB] = s[FILTB]
+        out_struct[n, SC_THR3] = s[THR3]
+        out_struct[n, SC_THRB] = s[THRB]
         out_exc[n] = s[EXC]
         out_diag[n] = dg
         out_status[n] = st
@@ -398,6 +377,15 @@ class Trace:
     excitation_rad: np.ndarray  # (n,) steering activity E that scaled them
     diagnosis: np.ndarray  # (n,) int64, Diagnosis values
     status: np.ndarray  # (n,) int64, Status values
+    # (n, 4) the structured residuals, filtered, and their thresholds (columns SC_*):
+    # rho3' (rad), the bicycle's rho_b' (rad/s), thr3 (rad), thr_b (rad/s)
+    structured: np.ndarray
+
+    def structured_abs(self) -> np.ndarray:
+        """(n, 4) |rho1'|, |rho2'|, |rho3'| (rad) and |rho_b'| (rad/s): every residual a
+        threshold is set on, in the order of the threshold tables."""
+        f = self.structured
+        return np.abs(np.column_stack([self.rho_f_rad, f[:, SC_RHO3], f[:, SC_RHOB]]))
 
 
 def run(
@@ -426,6 +414,7 @@ def run(
         np.zeros(n),
         np.empty(n, np.int64),
         np.empty(n, np.int64),
+        np.zeros((n, 4)),
     )
     _run(
         cal.buffer,
@@ -437,6 +426,7 @@ def run(
         trace.excitation_rad,
         trace.diagnosis,
         trace.status,
+        trace.structured,
     )
     return trace
 

@@ -10,6 +10,9 @@ class Diagnosis(IntEnum):
     STEER_ANGLE_SENSOR = 1
     YAW_RATE_SENSOR = 2
     MOTOR_OR_CURRENT_SENSOR = 3
+    # Detected, but no component's signature fits better than every other's by the
+    # calibration's margin: the monitor does not guess (firmware_model.isolation).
+    FAULT_UNISOLATED = 4
 
 
 class Status(IntEnum):

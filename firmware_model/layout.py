@@ -11,15 +11,28 @@ G_I = N_STATE * N_STATE
 G_R = G_I + N_STATE
 N_ROW = G_R + N_STATE
 
-# Layout of the calibration buffer: a header, then obs[j, k, :] rows, then thr[q, k].
+# One row of the bicycle model of eq. (1)-(2) alone, driven by the measured steer angle:
+# Phi_b (2x2, row major, over [beta, r]), then Gamma_d (per rad).
+N_BROW = 6
+GB_D = 4
+
+# Layout of the calibration buffer: a header, then obs[j, k, :] rows (three observers),
+# then thr[q, k], then the bicycle rows bike[k, :].
 C_VMIN, C_VMAX, C_LOGV0, C_INVDLOG = range(4)  # speed range, and its log grid (position per log V)
 C_B0, C_B1, C_B2, C_A1, C_A2 = range(4, 9)  # H(z) of eq. (6)
 C_INV_RS, C_DECAY, C_CAP = range(9, 12)  # excitation: 1/r_s, decay per step, cap (rad)
 # grid rows; isolation window, warm-up, ride-through and its settling (steps); index of thr[0, 0]
 C_NGRID, C_WINDOW, C_WARMUP, C_RIDE, C_SETTLE, C_THR = range(12, 18)
-C_OBS = C_THR + 1  # first observer row: observer 1's n rows, then observer 2's
-# Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order.
-T_THR1, T_THR2, T_GAIN1, T_GAIN2 = range(4)
+# isolation rule (ISO_PAPER, ISO_SIGNATURE), its margin and window (steps); index of bike[0]
+C_RULE, C_MARGIN, C_SIGWIN, C_BIKE = range(18, 22)
+C_JUMP = 22  # the signature rule's shortcut: the least second difference of a sensor step (rad)
+C_OBS = C_JUMP + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
+N_OBS = 3
+# Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order:
+# rho1, rho2 (the paper's), rho3 = delta_hat1 - delta_hat3 and the bicycle's yaw residual.
+T_THR1, T_THR2, T_GAIN1, T_GAIN2, T_THR3, T_GAIN3, T_THRB, T_GAINB = range(8)
+N_THR_ROWS = 8
+ISO_PAPER, ISO_SIGNATURE = 0, 1
 
 # Layout of the state buffer: continuous states, then the integer logic (held as floats,
 # exact far beyond any run length).
@@ -30,7 +43,19 @@ EXC, THR1, THR2 = 18, 19, 20  # excitation E and the thresholds in force (rad)
 S_STATUS, S_DIAG, S_NEED_INIT, S_WARM, S_PENDING, S_WAITED, S_SEEN1, S_SEEN2, S_STEPS = range(21, 30)
 # ride-through: the gap bucket (steps), and the last valid current and speed
 S_GAP, S_I_HOLD, S_V_HOLD = range(30, 33)
-N_S = 33
+# The structured residuals: observer 3 and the bicycle model's states, their residual
+# filters, raw and filtered values (rad; the bicycle's rad/s), thresholds in force, and
+# the peaks of |residual| / threshold since the isolation window opened.
+X3, XB = 33, 37  # x_hat_3 (4), x_b = [beta, r] (2)
+W4, W5 = 39, 41  # filter states of rho3 and of the bicycle residual rho_b
+RAW3, RAWB, FILT3, FILTB, THR3, THRB = range(43, 49)
+PK_B, PK_3, PK_1 = range(49, 52)  # peaks of rho_b, rho3, rho1 (normalised)
+S_D_HOLD = 52  # the last valid steer angle (the bicycle's input while riding through)
+S_D1 = 53  # the last first difference of the raw rho1 (rad per step)
+S_EXC_STANDIN = 54  # E holds the cap for a command unknown since the start
+N_S = 55
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1
+# Columns of its (n, 4) structured output: rho3', rho_b', thr3, thr_b.
+SC_RHO3, SC_RHOB, SC_THR3, SC_THRB = range(4)

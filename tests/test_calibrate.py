@@ -74,17 +74,23 @@ def test_calibrated_on_its_own_logs_it_does_not(noisy):
 
 
 @pytest.mark.parametrize(
-    ("fault", "expect", "deadline_s"),
-    [("steer-angle-bias", "STEER_ANGLE_SENSOR", 0.020), ("yaw-rate-bias", "YAW_RATE_SENSOR", 0.050),
-     ("current-sensor-bias", "MOTOR_OR_CURRENT_SENSOR", 0.060)],
+    ("fault", "expect", "deadline_s", "least"),
+    [("steer-angle-bias", "STEER_ANGLE_SENSOR", 0.020, 3), ("yaw-rate-bias", "YAW_RATE_SENSOR", 0.050, 3),
+     ("current-sensor-bias", "MOTOR_OR_CURRENT_SENSOR", 0.080, 2)],
 )  # fmt: skip
-def test_the_calibrated_monitor_isolates_the_papers_faults(noisy, fault, expect, deadline_s):
+def test_the_calibrated_monitor_isolates_the_papers_faults(noisy, fault, expect, deadline_s, least):
+    """Three onsets each. The current's bias is named once rho3 has crossed as well as
+    rho1 (the signature rule; docs/isolation.md: 18 of 20 at 15 m/s on the plant, up to
+    72 ms); otherwise it is FAULT_UNISOLATED, never another component."""
+    named = 0
     for seed in range(3):
         onset = 5.0 + 0.8 * seed
         p = log(noisy["dir"] / f"{fault}-{seed}.log", speed_m_s=15.0, fault=fault, onset_s=onset,
                 duration_s=onset + 2.0, seed=400 + seed)  # fmt: skip
         s = json.loads(sbw("replay", p, "--calibration", noisy["file"], "--json").stdout)
-        assert s["diagnosis"] == expect and 0.0 <= s["detection_time_s"] - onset <= deadline_s, s
+        assert s["diagnosis"] in (expect, "FAULT_UNISOLATED") and s["detection_time_s"] >= onset, s
+        named += s["diagnosis"] == expect and s["detection_time_s"] - onset <= deadline_s
+    assert named >= least
 
 
 def test_a_speed_the_logs_did_not_cover_is_suspended(noisy):
@@ -128,12 +134,12 @@ def test_the_noise_estimate_against_known_noise():
 def test_the_staircase_gives_each_grid_row_its_bins_values(cal):
     """Designed from a staircase, every grid row inside a covered bin reads that bin's
     thresholds; rows of an uncovered bin read NaN, where the core is SUSPENDED."""
-    from sbw_can.sim.campaign import THRESHOLD_SPEEDS_M_S, Thresholds
+    from sbw_can.sim.campaign import N_RES, THRESHOLD_SPEEDS_M_S, Thresholds
 
     speeds = THRESHOLD_SPEEDS_M_S
     nb = len(speeds)
-    thr = Thresholds(speeds, np.arange(2 * nb, dtype=float).reshape(nb, 2) * 1e-3 + 1e-3,
-                     np.full((nb, 2), 0.1), np.zeros((nb, 2)), 1.25)  # fmt: skip
+    thr = Thresholds(speeds, np.arange(N_RES * nb, dtype=float).reshape(nb, N_RES) * 1e-3 + 1e-3,
+                     np.full((nb, N_RES), 0.1), np.zeros((nb, 2)), 1.25)  # fmt: skip
     covered = np.array([b % 2 == 0 for b in range(nb)])
     edges = bin_edges(speeds, cal.v_min_m_s, cal.v_max_m_s)
     st = staircase(thr, edges, covered)
@@ -158,6 +164,8 @@ def test_the_core_is_suspended_where_its_thresholds_are_nan(cal):
     gappy = dataclasses.replace(
         cal, threshold1_rad=holes, threshold2_rad=same(cal.threshold2_rad),
         threshold_gain1=same(cal.threshold_gain1), threshold_gain2=same(cal.threshold_gain2),
+        threshold3_rad=same(cal.threshold3_rad), threshold_gain3=same(cal.threshold_gain3),
+        threshold_b_rad_s=same(cal.threshold_b_rad_s), threshold_gain_b=same(cal.threshold_gain_b),
     )  # fmt: skip
     n = 400
     for v, status in ((15.0, fm.Status.SUSPENDED), (25.0, fm.Status.ACTIVE)):

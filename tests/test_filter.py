@@ -51,8 +51,8 @@ def test_time_domain_step_follows_the_filter():
     """A unit step into the residual: the response of s^2/(s+10)^2 is (1 - 10 t) e^{-10 t}.
     The bilinear map treats samples as joined by straight lines, so a sampled step acts
     as one half a sample earlier: y[k] = h(t_k + T/2)."""
-    import firmware_model.core as core
-    from firmware_model.core import _biquad
+    import firmware_model.layout as core
+    from firmware_model.blocks import biquad as _biquad
 
     ba = residual_filter(T_S)
     c = np.zeros(core.C_OBS)

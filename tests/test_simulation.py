@@ -84,18 +84,31 @@ def test_yaw_rate_bias_2_8deg_s_isolated_within_50ms_rho1_quiet(cal, speed):
 
 
 @pytest.mark.parametrize(("fault", "least"), [("current-sensor-bias", 20), ("motor-constant-drop", 19)])
-def test_motor_side_faults_isolated_within_60ms_at_15m_s(cal, fault, least):
-    """The 20 validation seeds of docs/method.md's targets table. The motor-constant drop
-    is read as a steer-angle fault in 1 of them: a 50 % drop leaks into rho2 within the
-    isolation window and the paper's rule reads "both" (the wrong-component case of
-    issue 13); no other wrong diagnosis, none missed."""
+def test_the_papers_rule_names_motor_side_faults_within_60ms_at_15m_s(fault, least):
+    """The 20 validation seeds of docs/method.md's targets table, the shipped observers
+    and thresholds with the paper's rule (variant paper-rule). The motor-constant drop is
+    read as a steer-angle fault in 1 of them: a 50 % drop leaks into rho2 within the
+    isolation window and the rule reads "both" (the wrong-component case of issue 13)."""
     from sbw_can.sim.campaign import fault_runs, shipped_choice
 
-    runs = fault_runs(shipped_choice(), fault, [15.0], tuple(VAL_SEEDS))
+    runs = fault_runs(shipped_choice("paper-rule"), fault, [15.0], tuple(VAL_SEEDS))
     right = [r for r in runs if r.diagnosis == "MOTOR_OR_CURRENT_SENSOR" and not r.false_alarm]
     assert len(right) >= least and len(runs) == 20
     assert all(r.diagnosis == "STEER_ANGLE_SENSOR" for r in runs if r not in right)
     assert all(r.delay_s is not None and 0.0 <= r.delay_s <= 0.060 for r in right)
+
+
+@pytest.mark.parametrize("fault", ["current-sensor-bias", "motor-constant-drop"])
+def test_the_signature_rule_never_names_another_component_for_motor_side_faults(fault):
+    """The same runs with the shipped signature rule: the motor side or FAULT_UNISOLATED,
+    never the steer-angle sensor; named ones after both rho1 and rho3 crossed, which takes
+    longer than the paper's rho1 alone."""
+    from sbw_can.sim.campaign import fault_runs, shipped_choice
+
+    runs = fault_runs(shipped_choice(), fault, [6.5, 15.0, 30.0], tuple(VAL_SEEDS))
+    assert {r.diagnosis for r in runs} <= {"MOTOR_OR_CURRENT_SENSOR", "FAULT_UNISOLATED", "NONE"}
+    assert not any(r.false_alarm for r in runs)
+    assert sum(r.diagnosis == "MOTOR_OR_CURRENT_SENSOR" for r in runs) >= len(runs) // 2
 
 
 @pytest.mark.parametrize("maneuver", ["slalom", "slalom-1hz", "lane-change", "constant-radius"])

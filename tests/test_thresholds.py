@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import firmware_model as fm
-from sbw_can.sim.campaign import fit_thresholds, no_fault_stats, shipped_choice, with_thresholds
+from sbw_can.sim.campaign import N_RES, fit_thresholds, no_fault_stats, shipped_choice, with_thresholds
 from sbw_can.sim.design import choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
 from sbw_can.sim.scenario import Scenario
@@ -27,7 +27,7 @@ def small_campaign():
 def test_fixed_threshold_is_margin_times_worst_peak(small_campaign):
     _, stats = small_campaign
     fixed = fit_thresholds(stats, adaptive=False, margin=1.25)
-    np.testing.assert_allclose(fixed.thr0[0], 1.25 * stats.peak[0, :2])
+    np.testing.assert_allclose(fixed.thr0[0], 1.25 * stats.peak[0, :N_RES])
     assert np.all(fixed.gain == 0.0)
 
 

@@ -36,6 +36,7 @@ COMMANDS = (
     "supervise",
     "design",
     "thresholds",
+    "evaluate",
     "systemd-unit",
 )
 

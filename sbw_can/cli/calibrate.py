@@ -16,7 +16,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "calibrate",
         help="set the thresholds from your own fault-free logs; test them on logs held out",
         description="Measure the yaw-rate sensor's noise on fault-free logs of the vehicle (it "
-        "scales both observers' noise ratios Q/R from the design's reference noise), replay the "
+        "scales the observers' noise ratios Q/R from the design's reference noise), replay the "
         "logs, collect the filtered residuals and the driver's excitation per speed bin, and set "
         "each bin's thresholds a margin above its worst sample (the paper's procedure; adaptive or "
         f"fixed as the variant says). Every {HOLDOUT_EVERY}th log (at least one) is held out: fit "
@@ -103,7 +103,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     # designed at the profile's step, for its vehicle file
     choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
     layout = profile.layout()
-    # The yaw-rate sensor's noise on these logs sets both observers' noise ratios Q/R; its
+    # The yaw-rate sensor's noise on these logs sets the observers' noise ratios Q/R; its
     # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
     yaw = profile.quantities["yaw_rate"]
     noise = []
@@ -120,7 +120,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     yaw_noise = max(measured, quantisation)
     ref = math.radians(float(settings["core"].get("yaw_noise_deg_s", math.degrees(yaw_noise))))
     scale = (ref / yaw_noise) ** 2 if yaw_noise > 0 else 1.0
-    choice = dataclasses.replace(choice, ratio1=choice.ratio1 * scale, ratio2=choice.ratio2 * scale)
+    choice = dataclasses.replace(
+        choice, ratio1=choice.ratio1 * scale, ratio2=choice.ratio2 * scale, ratio3=choice.ratio3 * scale
+    )
     adaptive = bool(settings["variant"][variant].get("adaptive_thresholds", False))
     margin = args.margin or MARGIN
     vehicle = load_vehicle(profile.vehicle_path)
@@ -130,8 +132,12 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     # nothing latches and every step's residuals, excitation and speed come out.
     never = (1e3,) * len(choice.threshold_speeds_m_s)
     zero = (0.0,) * len(never)
-    probe = design(vehicle, dataclasses.replace(choice, threshold1_rad=never, threshold2_rad=never,
-                                                threshold_gain1=zero, threshold_gain2=zero))  # fmt: skip
+    probe = design(vehicle, dataclasses.replace(
+        choice, threshold1_rad=never, threshold2_rad=never, threshold3_rad=never, threshold_b_rad_s=never,
+        threshold_gain1=zero, threshold_gain2=zero, threshold_gain3=zero, threshold_gain_b=zero,
+    ))  # fmt: skip
+    # the residuals the variant's rule decides on (columns of the replay's rho_deg)
+    used = [0, 2, 3] if choice.isolation == "signature" else [0, 1]
     T_s = probe.T_s_s
     samples, problems, e_max = [], [], 0.0
     for log in args.logs:
@@ -169,7 +175,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     for k in held:
         engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True, spec=spec)
         act = trace.status == fm.Status.ACTIVE
-        over = np.abs(trace.rho_deg[act]) > trace.threshold_deg[act]
+        over = np.abs(trace.rho_deg[act][:, used]) > trace.threshold_deg[act][:, used]
         holdout.append({
             "log": str(args.logs[k]),
             "diagnosis": engine.state.diagnosis.name,
@@ -186,6 +192,10 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
             "rho2_deg": deg(thr.thr0[2 * b, 1]) if covered[b] else None,
             "gain1": float(thr.gain[2 * b, 0]) if covered[b] else None,
             "gain2": float(thr.gain[2 * b, 1]) if covered[b] else None,
+            "rho3_deg": deg(thr.thr0[2 * b, 2]) if covered[b] else None,
+            "rhob_deg_s": deg(thr.thr0[2 * b, 3]) if covered[b] else None,
+            "gain3": float(thr.gain[2 * b, 2]) if covered[b] else None,
+            "gainb": float(thr.gain[2 * b, 3]) if covered[b] else None,
             "worst_rho1_deg": deg(stats.peak[b, 0]) if seconds[b] else None,
             "worst_rho2_deg": deg(stats.peak[b, 1]) if seconds[b] else None,
         }
@@ -209,13 +219,14 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f"bins_m_s = [{', '.join(f'{v:g}' for v in speeds)}]",
         f"bin_active_s = [{', '.join(f'{s:.1f}' for s in seconds)}]",
     ])  # fmt: skip
-    ratios = (choice.ratio1, choice.ratio2)
+    ratios = (choice.ratio1, choice.ratio2, choice.ratio3)
     write_section(out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios)
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
         "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
         "yaw_quantisation_deg_s": math.degrees(quantisation), "step_s": profile.step_s,
         "yaw_noise_reference_deg_s": math.degrees(ref), "ratio1": choice.ratio1, "ratio2": choice.ratio2,
+        "ratio3": choice.ratio3, "isolation": choice.isolation,
         "held_out": holdout, "held_out_false_diagnoses": false,
         "min_bin_s": MIN_BIN_S, "output": str(args.output),
     }  # fmt: skip
@@ -234,6 +245,9 @@ def format_report(r: dict, output: Path) -> str:
         if b["calibrated"]:
             what = f"rho1 {b['rho1_deg']:.3f} + {b['gain1']:.3f} E"
             what += f"   rho2 {b['rho2_deg']:.3f} + {b['gain2']:.3f} E"
+            if r["isolation"] == "signature":
+                what += f"   rho3 {b['rho3_deg']:.3f} + {b['gain3']:.3f} E"
+                what += f"   rho_b {b['rhob_deg_s']:.3f} deg/s + {b['gainb']:.3f} E"
         else:
             what = (
                 f"no data enough (< {r['min_bin_s']:g} s): SUSPENDED"

@@ -21,7 +21,7 @@ import numpy as np
 from firmware_model.core import reset_kernel, step_kernel
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
-from firmware_model.layout import EXC, THR1, THR2
+from firmware_model.layout import EXC, FILT3, FILTB, THR1, THR2, THR3, THRB
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.inputs import (
@@ -85,7 +85,8 @@ DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL = range(6)
 # events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
 EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
 # Out.f columns
-O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, N_OF = range(8)
+# the structured residuals after: rho3' (deg), rho_b' (deg/s) and their thresholds
+O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, O_RHO3, O_RHOB, O_THR3, O_THRB, N_OF = range(12)
 # Out.i columns
 O_STEP, O_DIAG, O_STATUS = range(3)
 
@@ -137,7 +138,9 @@ class Grid(NamedTuple):
 class Out(NamedTuple):
     """Preallocated status-frame rows and events of one call of the kernel."""
 
-    f: np.ndarray  # (cap, N_OF) float64: t, rho1, rho2, thr1, thr2 (deg), excitation E (deg), speed (m/s)
+    # (cap, N_OF) float64: t, rho1, rho2, thr1, thr2 (deg), excitation E (deg), speed (m/s),
+    # rho3, rho_b, thr3, thr_b (deg; rho_b's deg/s)
+    f: np.ndarray
     i: np.ndarray  # (cap, 3) int64: step, diagnosis, status
     d: np.ndarray  # (cap, 8) uint8: the DIAG_FaultStatus bytes
     ev_f: np.ndarray  # (2 cap + 1, 3)
@@ -262,6 +265,10 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     o_f[n, O_THR2] = math.degrees(core.s[THR2])
     o_f[n, O_EXC] = math.degrees(core.s[EXC])
     o_f[n, O_V] = v
+    o_f[n, O_RHO3] = math.degrees(core.s[FILT3])
+    o_f[n, O_RHOB] = math.degrees(core.s[FILTB])
+    o_f[n, O_THR3] = math.degrees(core.s[THR3])
+    o_f[n, O_THRB] = math.degrees(core.s[THRB])
     o_i[n, O_STEP] = step
     o_i[n, O_DIAG] = dg
     o_i[n, O_STATUS] = status

@@ -24,7 +24,20 @@ from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
-from sbw_can.diag.feed import N_OF, O_EXC, O_RHO1, O_RHO2, O_T, O_THR1, O_THR2, O_V
+from sbw_can.diag.feed import (
+    N_OF,
+    O_EXC,
+    O_RHO1,
+    O_RHO2,
+    O_RHO3,
+    O_RHOB,
+    O_T,
+    O_THR1,
+    O_THR2,
+    O_THR3,
+    O_THRB,
+    O_V,
+)
 from sbw_can.diag.inputs import InputSpec
 
 
@@ -59,8 +72,8 @@ class StatusTrace:
     """What a plot needs of the status frames of a replay, as arrays."""
 
     t_s: np.ndarray
-    rho_deg: np.ndarray  # (n, 2)
-    threshold_deg: np.ndarray  # (n, 2)
+    rho_deg: np.ndarray  # (n, 4) rho1', rho2', rho3' (deg) and the bicycle's rho_b' (deg/s)
+    threshold_deg: np.ndarray  # (n, 4) their thresholds in force
     diagnosis: np.ndarray
     status: np.ndarray
     excitation_deg: np.ndarray  # E, the driver's filtered steering activity the thresholds grow with
@@ -92,7 +105,7 @@ class _Sink:
             return None
         f = np.concatenate([c[0] for c in self.chunks]) if self.chunks else np.zeros((0, N_OF))
         i = np.concatenate([c[1] for c in self.chunks]) if self.chunks else np.zeros((0, 3), dtype=np.int64)
-        rho, thr = f[:, [O_RHO1, O_RHO2]], f[:, [O_THR1, O_THR2]]
+        rho, thr = f[:, [O_RHO1, O_RHO2, O_RHO3, O_RHOB]], f[:, [O_THR1, O_THR2, O_THR3, O_THRB]]
         return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V])
 
     def close(self) -> None:

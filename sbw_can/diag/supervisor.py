@@ -5,6 +5,7 @@ State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
     NORMAL --STEER_ANGLE_SENSOR------> REDUNDANT_STEER_ANGLE_SENSOR
     NORMAL --YAW_RATE_SENSOR---------> REDUNDANT_YAW_RATE_SENSOR
     NORMAL --MOTOR_OR_CURRENT_SENSOR-> BACKUP_MOTOR_CHANNEL
+    NORMAL --FAULT_UNISOLATED--------> SAFE_STOP (a fault, component unknown: docs/method.md)
     NORMAL --not diagnosing > 100 ms of the last 1 s--------------> MONITOR_DEGRADED
     MONITOR_DEGRADED --a diagnosis--------------------------------> its redundancy mode
     a redundancy mode --a different diagnosis, or not diagnosing--> SAFE_STOP
@@ -54,12 +55,17 @@ class Mode(IntEnum):
     MONITOR_DEGRADED = 5  # the monitor is not diagnosing enough of the time
 
 
-MODE_FOR = {
+REDUNDANCY_FOR = {
     fm.Diagnosis.STEER_ANGLE_SENSOR: Mode.REDUNDANT_STEER_ANGLE_SENSOR,
     fm.Diagnosis.YAW_RATE_SENSOR: Mode.REDUNDANT_YAW_RATE_SENSOR,
     fm.Diagnosis.MOTOR_OR_CURRENT_SENSOR: Mode.BACKUP_MOTOR_CHANNEL,
 }
-REDUNDANT = frozenset(MODE_FOR.values())
+# A fault the monitor detected but could not place: switching one channel would keep the
+# faulty part in the loop two times in three, and switching all spends every redundancy on
+# backups nobody has cross-checked; the state machine's answer to an inconsistency is
+# the safe stop, and this is one.
+MODE_FOR = REDUNDANCY_FOR | {fm.Diagnosis.FAULT_UNISOLATED: Mode.SAFE_STOP}
+REDUNDANT = frozenset(REDUNDANCY_FOR.values())
 INVALID_LIMIT_S = 0.5
 STARTUP_WINDOW_S = 10.0
 COVERAGE_WINDOW_S = 1.0

@@ -22,6 +22,7 @@ import numpy as np
 import firmware_model as fm
 from sbw_can.sim.design import DesignChoice, choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
+from sbw_can.sim.plant import default_sensors as plant_sensors
 from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
 from sbw_can.sim.simulate import run_scenario
 
@@ -55,17 +56,25 @@ def calibration_for(choice: DesignChoice) -> fm.Calibration:
     return _CAL[choice]
 
 
-GAIN_GRID = np.linspace(0.0, 1.0, 201)  # candidate threshold gains g (rad/rad)
+# The residuals thresholds are set on, in the order of Trace.structured_abs and of the
+# calibration's tables: rho1', rho2' (the paper's), rho3' and the bicycle's rho_b' (rad/s;
+# its gains in rad/s per rad).
+RESIDUALS = ("rho1", "rho2", "rho3", "rhob")
+N_RES = len(RESIDUALS)
+# Candidate threshold gains g per residual: 0-1 rad/rad for the angles; for the yaw-rate
+# residual 0-10 (rad/s)/rad, the span of the bicycle's yaw gain V / (L (1 + K V^2)).
+GAIN_GRID = np.linspace(0.0, 1.0, 201)[None, :] * np.array([1.0, 1.0, 1.0, 10.0])[:, None]
 
 
 @dataclass(frozen=True)
 class NoFaultStats:
     """What a set of fault-free runs says about thresholds, per speed (arrays lead with speed).
 
-    peak: (speeds, 4) worst |rho1'|, |rho2'|, |rho1|, |rho2| (rad);
-    bound: (speeds, 2, len(GAIN_GRID)) max_k(|rho_j'(k)| - g E(k)) for each candidate g;
+    peak: (speeds, N_RES + 2) worst filtered |rho_j'| of RESIDUALS, then the unfiltered
+    |rho1|, |rho2| (rad; rho_b's rad/s);
+    bound: (speeds, N_RES, candidates) max_k(|rho_j'(k)| - g E(k)) for each candidate g of GAIN_GRID[j];
     mean_excitation: (speeds,) mean E over the active samples (rad);
-    by_maneuver: (speeds, manoeuvres, 4) worst peaks per manoeuvre.
+    by_maneuver: (speeds, manoeuvres, N_RES + 2) worst peaks per manoeuvre.
     """
 
     speeds: tuple[float, ...]
@@ -82,11 +91,20 @@ def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple[np.ndarray, np.ndar
     act = tr.status == fm.Status.ACTIVE
     if not act.any():
         raise ValueError(f"no active step in {sc}: speed outside the calibrated range?")
-    f = np.abs(tr.rho_f_rad[act])
+    f = tr.structured_abs()[act]
     e = tr.excitation_rad[act]
     peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
-    bound = np.stack([(f[:, j, None] - e[:, None] * GAIN_GRID[None, :]).max(axis=0) for j in (0, 1)])
+    bound = np.stack([(f[:, j, None] - e[:, None] * GAIN_GRID[j][None, :]).max(axis=0) for j in range(N_RES)])
     return peak, bound, float(e.mean())
+
+
+def noise_fields(noise: float) -> dict[str, float]:
+    """Scenario fields for `noise` times the plant's steer-angle and yaw-rate sensor noise."""
+    sensors = plant_sensors()
+    return {
+        "yaw_noise_deg_s": noise * sensors.yaw_noise_deg_s,
+        "steer_noise_deg": noise * sensors.steer_noise_deg,
+    }
 
 
 def no_fault_stats(
@@ -95,19 +113,22 @@ def no_fault_stats(
     maneuvers: Iterable[str] = NO_FAULT_SET,
     seeds: Iterable[int] = CAL_SEEDS,
     duration_s: float = 60.0,
+    noise: float = 1.0,
 ) -> NoFaultStats:
-    """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them."""
+    """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them; `noise`
+    scales the plant's steer-angle and yaw-rate sensor noise."""
     speeds, maneuvers, seeds = tuple(speeds), tuple(maneuvers), tuple(seeds)
+    noisy = noise_fields(noise) if noise != 1.0 else {}
     jobs = [
-        (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s))
+        (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s, **noisy))
         for v in speeds
         for m in maneuvers
         for s in seeds
     ]
     out = pool_map(_stats_job, jobs)
     shape = (len(speeds), len(maneuvers), len(seeds))
-    peak = np.array([o[0] for o in out]).reshape(*shape, 4)
-    bound = np.array([o[1] for o in out]).reshape(*shape, 2, GAIN_GRID.size)
+    peak = np.array([o[0] for o in out]).reshape(*shape, N_RES + 2)
+    bound = np.array([o[1] for o in out]).reshape(*shape, N_RES, GAIN_GRID.shape[1])
     mean_e = np.array([o[2] for o in out]).reshape(shape)
     return NoFaultStats(
         speeds,
@@ -124,8 +145,8 @@ class Thresholds:
     """Fitted schedule: thr_j = margin (thr0_j + g_j E); raw_j for the unfiltered residuals."""
 
     speeds: tuple[float, ...]
-    thr0: np.ndarray  # (speeds, 2) rad, margin included
-    gain: np.ndarray  # (speeds, 2) rad/rad, margin included
+    thr0: np.ndarray  # (speeds, N_RES) rad (rho_b: rad/s), margin included
+    gain: np.ndarray  # (speeds, N_RES) rad/rad (rho_b: rad/s per rad), margin included
     raw: np.ndarray  # (speeds, 2) rad, fixed thresholds of the unfiltered residuals
     margin: float
 
@@ -136,15 +157,15 @@ def fit_thresholds(stats: NoFaultStats, adaptive: bool, margin: float = MARGIN) 
     g minimises the mean threshold over the runs, thr0(g) + g mean(E); `adaptive=False`
     forces g = 0, the paper's fixed threshold (then thr0 = worst peak).
     """
-    thr0 = np.zeros((len(stats.speeds), 2))
+    thr0 = np.zeros((len(stats.speeds), N_RES))
     gain = np.zeros_like(thr0)
     for s in range(len(stats.speeds)):
-        for j in (0, 1):
+        for j in range(N_RES):
             b = stats.bound[s, j]
-            cost = b + GAIN_GRID * stats.mean_excitation[s]
+            cost = b + GAIN_GRID[j] * stats.mean_excitation[s]
             q = int(np.argmin(cost)) if adaptive else 0
-            thr0[s, j], gain[s, j] = b[q], GAIN_GRID[q]
-    return Thresholds(stats.speeds, margin * thr0, margin * gain, margin * stats.peak[:, 2:], margin)
+            thr0[s, j], gain[s, j] = b[q], GAIN_GRID[j, q]
+    return Thresholds(stats.speeds, margin * thr0, margin * gain, margin * stats.peak[:, N_RES:], margin)
 
 
 def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:
@@ -155,6 +176,10 @@ def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:
         threshold2_rad=tuple(float(t) for t in thr.thr0[:, 1]),
         threshold_gain1=tuple(float(t) for t in thr.gain[:, 0]),
         threshold_gain2=tuple(float(t) for t in thr.gain[:, 1]),
+        threshold3_rad=tuple(float(t) for t in thr.thr0[:, 2]),
+        threshold_gain3=tuple(float(t) for t in thr.gain[:, 2]),
+        threshold_b_rad_s=tuple(float(t) for t in thr.thr0[:, 3]),
+        threshold_gain_b=tuple(float(t) for t in thr.gain[:, 3]),
     )
 
 
@@ -249,7 +274,7 @@ def fault_runs(
     return pool_map(_fault_job, jobs)
 
 
-EXPECTED = {
+EXPECTED = {  # the sudden faults and the diagnosis that names each
     "steer-angle-bias": "STEER_ANGLE_SENSOR",
     "yaw-rate-bias": "YAW_RATE_SENSOR",
     "current-sensor-bias": "MOTOR_OR_CURRENT_SENSOR",

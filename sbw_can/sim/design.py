@@ -56,6 +56,24 @@ def discretise_observer(A: np.ndarray, B: np.ndarray, L: np.ndarray, T_s: float)
     return E[:n, :n], E[:n, n : n + 1], E[:n, n + 1 : n + 2]
 
 
+def discretise_bicycle(A: np.ndarray, T_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ZOH of the bicycle model of eq. (1)-(2) alone, x_b = [beta, r], driven by the
+    steer angle: the upper-left block of A(V) and its steer-angle column (rad input)."""
+    M = np.zeros((3, 3))
+    M[:2, :2] = A[:2, :2]
+    M[:2, 2] = A[:2, 2]
+    E = scipy.linalg.expm(M * T_s)
+    return E[:2, :2], E[:2, 2]
+
+
+def jump_threshold_rad(p: VehicleParams, choice: DesignChoice) -> float:
+    """The signature rule's shortcut threshold: the second difference of the steer angle
+    the whole motor torque can cause in one step, T^2 i_max k / J_w, times a margin. An
+    actuator fault cannot bend the measured angle more; a sensor's step can."""
+    accel_rad_s2 = choice.jump_current_A * p.torque_per_amp_N_m_A / p.J_w_kg_m2
+    return choice.jump_margin * choice.T_s_s**2 * accel_rad_s2
+
+
 def residual_filter(T_s: float) -> tuple[float, float, float, float, float]:
     """Bilinear discretisation of H(s) = s^2 / (s^2 + 20 s + 100), eq. (6).
 
@@ -80,6 +98,14 @@ class DesignChoice:
     n_grid: int = 521
     ratio1: float = 1e-4
     ratio2: float = 1e4
+    ratio3: float = 1e6  # observer 3, the partner of observer 1 in rho3
+    isolation: str = "paper"
+    isolation_margin: float = 2.0
+    signature_window_s: float = 0.06
+    # the actuator's current limit: the largest torque a motor fault can take away, which
+    # bounds the steer angle's second difference an actuator fault can cause
+    jump_current_A: float = 60.0
+    jump_margin: float = 1.25
     isolation_window_steps: int = 4
     warmup_s: float = 1.0
     ride_through_s: float = 0.0  # gaps the core predicts through; 0: re-initialise on any
@@ -92,6 +118,11 @@ class DesignChoice:
     # Growth of each threshold with the driver's steering activity E (rad/rad), per breakpoint.
     threshold_gain1: tuple[float, ...] = (0.0, 0.0)
     threshold_gain2: tuple[float, ...] = (0.0, 0.0)
+    # The structured residuals' schedule: rho3 (rad) and the bicycle's rho_b (rad/s).
+    threshold3_rad: tuple[float, ...] = (1e-3, 1e-3)
+    threshold_b_rad_s: tuple[float, ...] = (1e-3, 1e-3)
+    threshold_gain3: tuple[float, ...] = (0.0, 0.0)
+    threshold_gain_b: tuple[float, ...] = (0.0, 0.0)
     excitation_tau_s: float = 1.0
     excitation_cap_deg: float = 5.0
 
@@ -103,6 +134,17 @@ def choice_from_settings(settings: dict, variant: str | None = None) -> DesignCh
         core = settings["core"]
         var = settings["variant"][variant]
         thr = settings["thresholds"][variant]
+        nb = len(thr["speeds_m_s"])
+
+        def row(key: str, scale=float, default: float | None = None) -> tuple[float, ...]:
+            values = thr.get(key, None if default is None else [default] * nb)
+            if values is None:
+                raise KeyError(key)
+            return tuple(scale(v) for v in values)
+
+        signature = var.get("isolation", "paper") == "signature"
+        # the structured rows: required by the signature rule, unused by the paper's
+        need = None if signature else math.degrees(1e-3)
         return DesignChoice(
             T_s_s=float(core["T_s_s"]),
             n_grid=int(core["n_grid"]),
@@ -112,12 +154,21 @@ def choice_from_settings(settings: dict, variant: str | None = None) -> DesignCh
             settle_s=float(core.get("settle_s", 0.0)),
             ratio1=float(var["ratio1_A2_per_rad2_s2"]),
             ratio2=float(var["ratio2_A2_per_rad2_s2"]),
+            ratio3=float(var.get("ratio3_A2_per_rad2_s2", 1e6)),
+            isolation=str(var.get("isolation", "paper")),
+            isolation_margin=float(core.get("isolation_margin", 2.0)),
+            signature_window_s=float(core.get("signature_window_s", 0.06)),
+            jump_current_A=float(core.get("jump_current_A", 60.0)),
             variant=variant,
             threshold_speeds_m_s=tuple(float(v) for v in thr["speeds_m_s"]),
             threshold1_rad=tuple(math.radians(v) for v in thr["rho1_deg"]),
             threshold2_rad=tuple(math.radians(v) for v in thr["rho2_deg"]),
             threshold_gain1=tuple(float(v) for v in thr.get("gain1", [0.0] * len(thr["speeds_m_s"]))),
             threshold_gain2=tuple(float(v) for v in thr.get("gain2", [0.0] * len(thr["speeds_m_s"]))),
+            threshold3_rad=row("rho3_deg", math.radians, need),
+            threshold_b_rad_s=row("rhob_deg_s", math.radians, need),
+            threshold_gain3=row("gain3", float, 0.0),
+            threshold_gain_b=row("gainb", float, 0.0),
             excitation_tau_s=float(core["excitation_tau_s"]),
             excitation_cap_deg=float(core["excitation_cap_deg"]),
         )
@@ -127,19 +178,25 @@ def choice_from_settings(settings: dict, variant: str | None = None) -> DesignCh
 
 def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
     """Tabulate both observers over the speed grid and package the calibration."""
-    sched = (choice.threshold1_rad, choice.threshold2_rad, choice.threshold_gain1, choice.threshold_gain2)
+    sched = (
+        choice.threshold1_rad, choice.threshold2_rad, choice.threshold_gain1, choice.threshold_gain2,
+        choice.threshold3_rad, choice.threshold_b_rad_s, choice.threshold_gain3, choice.threshold_gain_b,
+    )  # fmt: skip
     if not all(len(s) == len(choice.threshold_speeds_m_s) for s in sched) or not choice.threshold_speeds_m_s:
         raise ValueError("threshold schedule: speeds, thresholds and gains must have equal length")
     grid = speed_grid(p.v_min_m_s, p.v_max_m_s, choice.n_grid)
     B = B_matrix(p)
-    rows: list[list[tuple[float, ...]]] = [[], []]
+    rows: list[list[tuple[float, ...]]] = [[], [], []]
+    bike: list[tuple[float, ...]] = []
     for V in grid:
         A = A_matrix(p, float(V))
-        for j, ratio in enumerate((choice.ratio1, choice.ratio2)):
+        for j, ratio in enumerate((choice.ratio1, choice.ratio2, choice.ratio3)):
             L = kalman_L(A, B, ratio)
             Phi, Gi, Gr = discretise_observer(A, B, L, choice.T_s_s)
             rows[j].append(tuple(float(c) for c in (*Phi.ravel(), *Gi.ravel(), *Gr.ravel())))
-    thr1, thr2, g1, g2 = (
+        Phi_b, G_d = discretise_bicycle(A, choice.T_s_s)
+        bike.append(tuple(float(c) for c in (*Phi_b.ravel(), *G_d)))
+    thr1, thr2, g1, g2, thr3, thrb, g3, gb = (
         tuple(float(t) for t in np.interp(grid, choice.threshold_speeds_m_s, s)) for s in sched
     )
     return Calibration(
@@ -165,4 +222,21 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         ratio1=choice.ratio1,
         ratio2=choice.ratio2,
         variant=choice.variant,
+        obs3=tuple(rows[2]),
+        bicycle=tuple(bike),
+        threshold3_rad=thr3,
+        threshold_b_rad_s=thrb,
+        threshold_gain3=g3,
+        threshold_gain_b=gb,
+        isolation=choice.isolation,
+        isolation_margin=choice.isolation_margin,
+        # at least one step: the window in which both of a fault's residuals must cross
+        signature_window_steps=max(1, round(choice.signature_window_s / choice.T_s_s)),
+        ratio3=choice.ratio3,
+        # the whole motor torque over the steering inertia, over one step squared
+        jump_rad=choice.jump_margin
+        * choice.T_s_s**2
+        * choice.jump_current_A
+        * p.torque_per_amp_N_m_A
+        / p.J_w_kg_m2,
     )

@@ -27,6 +27,7 @@ from sbw_can.sim.campaign import (
     CAL_SEEDS,
     GAIN_GRID,
     MARGIN,
+    N_RES,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
     Thresholds,
@@ -64,9 +65,9 @@ def format_table(stats: NoFaultStats, fixed: Thresholds, adaptive: Thresholds) -
     lines = [
         f"margin {fixed.margin:g} x worst fault-free sample; manoeuvres {', '.join(stats.maneuvers)}",
         f"{'speed':>6s} | {'unfiltered thr (deg)':>21s} | {'filtered thr (deg)':>19s} | {'raw/filt':>10s} |"
-        f" {'adaptive: thr0 + g*E (deg, deg/deg)':>38s} | {'mean E':>6s}",
+        f" {'adaptive: thr0 + g*E (deg, deg/deg; rho_b deg/s, deg/s per deg)':>78s} | {'mean E':>6s}",
         f"{'m/s':>6s} | {'rho1':>10s} {'rho2':>10s} | {'rho1':>9s} {'rho2':>9s} | {'rho1':>4s} {'rho2':>5s} |"
-        f" {'rho1':>18s} {'rho2':>19s} | {'deg':>6s}",
+        f" {'rho1':>18s} {'rho2':>19s} {'rho3':>19s} {'rho_b':>19s} | {'deg':>6s}",
     ]
     for s, v in enumerate(stats.speeds):
         r1, r2 = deg(fixed.raw[s, 0]), deg(fixed.raw[s, 1])
@@ -75,7 +76,9 @@ def format_table(stats: NoFaultStats, fixed: Thresholds, adaptive: Thresholds) -
         lines.append(
             f"{v:6.1f} | {r1:10.3f} {r2:10.3f} | {f1:9.3f} {f2:9.3f} | {r1 / f1:4.1f} {r2 / f2:5.1f} |"
             f" {deg(a.thr0[s, 0]):8.3f} + {a.gain[s, 0]:.3f}E"
-            f" {deg(a.thr0[s, 1]):8.3f} + {a.gain[s, 1]:.3f}E |"
+            f" {deg(a.thr0[s, 1]):8.3f} + {a.gain[s, 1]:.3f}E"
+            f" {deg(a.thr0[s, 2]):8.3f} + {a.gain[s, 2]:.3f}E"
+            f" {deg(a.thr0[s, 3]):8.3f} + {a.gain[s, 3]:.3f}E |"
             f" {deg(stats.mean_excitation[s]):6.2f}"
         )
     return "\n".join(lines)
@@ -92,6 +95,10 @@ def render_section(variant: str, thr: Thresholds) -> str:
         f"rho2_deg = [{fmt(f'{deg(t):.4f}' for t in thr.thr0[:, 1])}]\n"
         f"gain1 = [{fmt(f'{g:.4f}' for g in thr.gain[:, 0])}]\n"
         f"gain2 = [{fmt(f'{g:.4f}' for g in thr.gain[:, 1])}]\n"
+        f"rho3_deg = [{fmt(f'{deg(t):.4f}' for t in thr.thr0[:, 2])}]\n"
+        f"rhob_deg_s = [{fmt(f'{deg(t):.4f}' for t in thr.thr0[:, 3])}]\n"
+        f"gain3 = [{fmt(f'{g:.4f}' for g in thr.gain[:, 2])}]\n"
+        f"gainb = [{fmt(f'{g:.4f}' for g in thr.gain[:, 3])}]\n"
         f"# END thresholds.{variant}"
     )
 
@@ -124,14 +131,14 @@ def write_section(
     base: Path | None = None,
     provenance: str | None = None,
     fresh: bool = False,
-    ratios: tuple[float, float] | None = None,
+    ratios: tuple[float, ...] | None = None,
 ) -> None:
     """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
     missing file starts as a copy of `base` (default: the bundled calibration.toml).
     Written whole under a temporary name, then renamed. Refuses the package's own files.
     `provenance`: the marked [calibrated] block (`sbw-can calibrate`), replaced or appended;
     `fresh`: start from `base` even where `path` exists; `ratios`: the variant's noise
-    ratios (observer 1, observer 2) written in its [variant.<variant>] table."""
+    ratios (observers 1, 2, 3) written in its [variant.<variant>] table."""
     path = Path(path)
     if in_package(path):
         raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
@@ -151,10 +158,11 @@ def write_section(
         if match is None:
             raise ValueError(f"{path}: no [variant.{variant}] table")
         body = match.group(1)
-        for j, r in zip((1, 2), ratios, strict=True):
-            body = re.sub(
-                rf"^ratio{j}_A2_per_rad2_s2 = .*$", f"ratio{j}_A2_per_rad2_s2 = {r:.6g}", body, flags=re.M
-            )
+        for j, r in enumerate(ratios, start=1):
+            line = f"ratio{j}_A2_per_rad2_s2 = {r:.6g}"
+            body, found = re.subn(rf"^ratio{j}_A2_per_rad2_s2 = .*$", line, body, flags=re.M)
+            if not found:  # a variant that left it at its default: written, so that it scales
+                body = body.rstrip("\n") + f"\n{line}\n" + ("\n" if body.endswith("\n\n") else "")
         text = text[: match.start(1)] + body + text[match.end(1) :]
     if provenance is not None:
         made = re.compile(r"# BEGIN calibrated\n.*?# END calibrated\n?", re.S)
@@ -188,11 +196,12 @@ EDGE_GAP = 1e-9  # relative step between a bin's last breakpoint and the next bi
 
 @dataclass(frozen=True)
 class LogSamples:
-    """A log's ACTIVE steps: the speed row the core used (m/s), |rho1'|, |rho2'| and E (rad)."""
+    """A log's ACTIVE steps: the speed row the core used (m/s), the |rho_j'| of RESIDUALS
+    (rad; rho_b's rad/s) and E (rad)."""
 
     name: str
     row_speed_m_s: np.ndarray
-    rho_abs_rad: np.ndarray  # (n, 2)
+    rho_abs_rad: np.ndarray  # (n, N_RES)
     excitation_rad: np.ndarray
 
 
@@ -217,12 +226,12 @@ def log_stats(
     """The campaign's statistics (NaN where a bin has no sample) from logs' samples, and
     the ACTIVE seconds per bin."""
     nb = len(speeds)
-    peak = np.full((nb, 4), np.nan)
-    bound = np.full((nb, 2, GAIN_GRID.size), np.nan)
+    peak = np.full((nb, N_RES + 2), np.nan)
+    bound = np.full((nb, N_RES, GAIN_GRID.shape[1]), np.nan)
     mean_e = np.zeros(nb)
     seconds = np.zeros(nb)
     v = np.concatenate([s.row_speed_m_s for s in samples]) if samples else np.zeros(0)
-    rho = np.concatenate([s.rho_abs_rad for s in samples]) if samples else np.zeros((0, 2))
+    rho = np.concatenate([s.rho_abs_rad for s in samples]) if samples else np.zeros((0, N_RES))
     e = np.concatenate([s.excitation_rad for s in samples]) if samples else np.zeros(0)
     which = np.searchsorted(edges[1:-1], v)
     for b in range(nb):
@@ -230,9 +239,9 @@ def log_stats(
         if not sel.any():
             continue
         seconds[b] = sel.sum() * T_s
-        peak[b, :2] = rho[sel].max(axis=0)
-        for j in (0, 1):
-            bound[b, j] = (rho[sel, j, None] - e[sel, None] * GAIN_GRID[None, :]).max(axis=0)
+        peak[b, :N_RES] = rho[sel].max(axis=0)
+        for j in range(N_RES):
+            bound[b, j] = (rho[sel, j, None] - e[sel, None] * GAIN_GRID[j][None, :]).max(axis=0)
         mean_e[b] = e[sel].mean()
     stats = NoFaultStats(speeds, ("logs",), peak, bound, mean_e, peak[:, None, :])
     return stats, seconds
@@ -247,7 +256,7 @@ def staircase(thr: Thresholds, edges: np.ndarray, covered: np.ndarray) -> Thresh
         lo = edges[b] if b == 0 else edges[b] * (1.0 + EDGE_GAP)
         for v in (lo, edges[b + 1]):
             speeds.append(float(v))
-            thr0.append(thr.thr0[b] if covered[b] else (math.nan, math.nan))
-            gain.append(thr.gain[b] if covered[b] else (math.nan, math.nan))
+            thr0.append(thr.thr0[b] if covered[b] else (math.nan,) * N_RES)
+            gain.append(thr.gain[b] if covered[b] else (math.nan,) * N_RES)
     raw = np.full((len(speeds), 2), np.nan)
     return Thresholds(tuple(speeds), np.array(thr0), np.array(gain), raw, thr.margin)

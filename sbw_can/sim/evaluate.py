@@ -1,0 +1,197 @@
+"""`sbw-can evaluate`: the diagnosis measured over a campaign, for a calibration engineer.
+
+Every fault of the plant (the paper's four sudden ones and their ramps) at magnitudes
+from a quarter to three times the paper's sizes, at speeds over the calibrated range,
+over the manoeuvre set, seeds, parameter mismatch and sensor noise (1x and 2x the
+plant's), each run once per calibration variant; and fault-free driving for the false
+alarms per hour. Runs are independent and spread over the machine's cores; what comes
+back is one `Outcome` per run, which `sbw_can.sim.report` turns into the report.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, replace
+
+import firmware_model as fm
+from sbw_can.sim.campaign import (
+    current_flowing_onset,
+    fit_thresholds,
+    no_fault_stats,
+    noise_fields,
+    onset_for,
+    pool_map,
+    shipped_choice,
+    with_thresholds,
+)  # fmt: skip
+from sbw_can.sim.design import DesignChoice
+from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, DRIFTS, NO_FAULT_SET, Scenario
+
+SUDDEN = ("steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
+EXPECTED = {  # every fault and the diagnosis that names it
+    "steer-angle-bias": "STEER_ANGLE_SENSOR",
+    "yaw-rate-bias": "YAW_RATE_SENSOR",
+    "current-sensor-bias": "MOTOR_OR_CURRENT_SENSOR",
+    "motor-constant-drop": "MOTOR_OR_CURRENT_SENSOR",
+}
+EXPECTED |= {drift: EXPECTED[sudden] for drift, sudden in DRIFTS.items()}
+DIAGNOSES = tuple(d.name for d in fm.Diagnosis)  # the confusion matrix's columns
+MOTOR_DROP_MAX = 0.9  # a drop of k_m is a fraction: 3 x the paper's 50 % is capped here
+SUDDEN_AFTER_S = 3.0  # a sudden fault's run lasts this long after its onset
+DRIFT_AFTER_S = 25.0  # a ramp's: its target is 20 s
+ONSET_S = 5.0  # past the 1 s warm-up and the driver's first manoeuvre
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What the campaign runs: the product of its axes, per variant."""
+
+    name: str
+    faults: tuple[str, ...]
+    scales: tuple[float, ...]  # multiples of the paper's size (DEFAULT_MAGNITUDE)
+    speeds_m_s: tuple[float, ...]
+    maneuvers: tuple[str, ...]
+    seeds: int
+    mismatches: tuple[float, ...]
+    noises: tuple[float, ...]  # multiples of the plant's sensor noise
+    fault_free_s: float  # length of each fault-free run
+    fault_free_seeds: int  # fault-free runs per speed, manoeuvre, mismatch and noise
+    # at a noise other than the plant's, the thresholds are refit on this many fault-free
+    # seeds x 60 s per breakpoint and manoeuvre at that noise, and the noise ratios scaled
+    # by 1 / noise^2, as `sbw-can calibrate` does on a vehicle's logs
+    calibration_seeds: int = 20
+    variants: tuple[str, ...] = ("shipped", "paper-rule", "paper")
+
+    def fault_runs(self) -> int:
+        axes = (self.faults, self.scales, self.speeds_m_s, self.maneuvers, self.mismatches, self.noises)
+        return math.prod(len(a) for a in axes) * self.seeds * len(self.variants)
+
+    def fault_free_hours(self) -> float:
+        n = len(self.speeds_m_s) * len(self.maneuvers) * len(self.mismatches) * len(self.noises)
+        return n * self.fault_free_seeds * self.fault_free_s / 3600.0
+
+
+ALL_FAULTS = SUDDEN + tuple(DRIFTS)
+# 3.5-39 m/s: the threshold breakpoints' span, inside the calibrated 3-40 m/s so that the
+# speed sensor's noise does not suspend the core at the ends
+SPEEDS_M_S = (3.5, 6.5, 15.0, 30.0, 39.0)
+PLANS = {
+    # about 3 minutes on two cores: a smaller grid, the same axes
+    "quick": Plan(
+        "quick", ALL_FAULTS, (0.25, 0.5, 1.0, 3.0), SPEEDS_M_S, ("slalom", "lane-change"),
+        4, (0.1,), (1.0, 2.0), 60.0, 2, 5,
+    ),
+    # the issue's campaign: 20 seeds, the manoeuvre set, 10 fault-free hours per noise level
+    "full": Plan(
+        "full", ALL_FAULTS, (0.25, 0.5, 1.0, 2.0, 3.0), SPEEDS_M_S, NO_FAULT_SET,
+        20, (0.1, 0.2), (1.0, 2.0), 60.0, 15, 20,
+    ),
+}  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """One run: what was done and what the monitor concluded (delay from the onset, s)."""
+
+    variant: str
+    fault: str
+    scale: float
+    magnitude: float
+    speed_m_s: float
+    maneuver: str
+    seed: int
+    mismatch: float
+    noise: float
+    onset_s: float | None
+    duration_s: float
+    diagnosis: str
+    delay_s: float | None
+    false_alarm: bool
+
+    @property
+    def expected(self) -> str:
+        return EXPECTED.get(self.fault, "NONE")
+
+    @property
+    def wrong(self) -> bool:
+        """Named a component, and not the faulty one (a false alarm is counted apart)."""
+        named = self.diagnosis not in ("NONE", "FAULT_UNISOLATED")
+        return named and not self.false_alarm and self.diagnosis != self.expected
+
+    @property
+    def correct(self) -> bool:
+        return self.diagnosis == self.expected and not self.false_alarm and self.fault != "none"
+
+    def row(self) -> dict:
+        return asdict(self)
+
+
+def magnitude_of(fault: str, scale: float) -> float:
+    m = DEFAULT_MAGNITUDE[fault] * scale
+    return min(m, MOTOR_DROP_MAX) if fault == "motor-constant-drop" else m
+
+
+def _scenario(fault: str, scale: float, v: float, maneuver: str, seed: int, mismatch: float, noise: float):
+    noisy = noise_fields(noise)
+    after = DRIFT_AFTER_S if fault in DRIFTS else SUDDEN_AFTER_S
+    return Scenario(
+        fault=fault, magnitude=magnitude_of(fault, scale) if fault != "none" else None, onset_s=ONSET_S,
+        speed_m_s=v, maneuver=maneuver, duration_s=ONSET_S + after, seed=seed, mismatch=mismatch, **noisy,
+    )  # fmt: skip
+
+
+def _job(args: tuple[DesignChoice, str, Scenario, float, float, int, int]) -> Outcome:
+    from sbw_can.sim.campaign import calibration_for
+    from sbw_can.sim.simulate import run_scenario
+
+    choice, variant, sc, scale, noise, j, n = args
+    if sc.fault == "motor-constant-drop":  # a multiplicative fault: onset where current flows
+        sc = replace(sc, onset_s=current_flowing_onset(sc, choice, j, n))
+    elif sc.fault != "none":
+        sc = replace(sc, onset_s=onset_for(j, n, ONSET_S))
+    s = run_scenario(sc, calibration_for(choice)).summary()
+    return Outcome(
+        variant, sc.fault, scale, sc.magnitude_value, sc.speed_m_s, sc.maneuver, sc.seed, sc.mismatch, noise,
+        s["onset_s"], sc.duration_s, s["diagnosis"], s["detection_delay_s"], s["false_alarm"],
+    )  # fmt: skip
+
+
+def choice_at_noise(variant: str, noise: float, seeds: int) -> DesignChoice:
+    """The variant's design; at a noise other than the plant's, recalibrated for it: noise
+    ratios Q/R scaled by 1 / noise^2 (R grows with the noise's square), thresholds refit
+    on fault-free runs at that noise (adaptive where the variant is)."""
+    choice = shipped_choice(variant)
+    if noise == 1.0:
+        return choice
+    k = 1.0 / noise**2
+    choice = replace(choice, ratio1=choice.ratio1 * k, ratio2=choice.ratio2 * k, ratio3=choice.ratio3 * k)
+    stats = no_fault_stats(choice, seeds=range(seeds), noise=noise)
+    adaptive = any(g > 0 for g in (*choice.threshold_gain1, *choice.threshold_gain2))
+    return with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
+
+
+def jobs(plan: Plan) -> list[tuple]:
+    """Every run of the plan, fault runs then fault-free ones, per variant."""
+    out = []
+    for variant in plan.variants:
+        choices = {n: choice_at_noise(variant, n, plan.calibration_seeds) for n in plan.noises}
+        for fault, scale, v, m, mis, noise in itertools.product(
+            plan.faults, plan.scales, plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
+        ):
+            choice = choices[noise]
+            for j in range(plan.seeds):
+                sc = _scenario(fault, scale, v, m, 1000 + j, mis, noise)
+                out.append((choice, variant, sc, scale, noise, j, plan.seeds))
+        for v, m, mis, noise in itertools.product(
+            plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
+        ):
+            for j in range(plan.fault_free_seeds):
+                sc = replace(_scenario("none", 0.0, v, m, 2000 + j, mis, noise), duration_s=plan.fault_free_s)
+                out.append((choice, variant, sc, 0.0, noise, j, plan.fault_free_seeds))
+    return out
+
+
+def evaluate(plan: Plan, workers: int | None = None) -> list[Outcome]:
+    """Run the plan on the machine's cores (`workers`: at most this many processes)."""
+    return pool_map(_job, jobs(plan), workers)
