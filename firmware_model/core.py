@@ -279,9 +279,10 @@ def step_kernel(
     rho3 = s[X1 + DELTA] - s[X3 + DELTA]  # no measured steer angle in it
     rho_b = s[XB + 1] - r  # rad/s; no current in it
     # second difference of the raw rho1: a step of the measured angle shows in it at once
-    # (observer 1 barely reacts to the yaw rate, so its prediction is smooth)
+    # (observer 1 barely reacts to the yaw rate, so its prediction is smooth); across a
+    # gap ridden through (previous step INPUT_INVALID) the spacing is not one step: none
     d1 = rho1 - s[RAW1]
-    jump = abs(d1 - s[S_D1]) >= c[C_JUMP]
+    jump = abs(d1 - s[S_D1]) >= c[C_JUMP] and s[S_STATUS] != Status.INPUT_INVALID.value
     s[S_D1] = d1
     _advance(c, s, n, k0, w, i, r, d)
     y1 = biquad(c, s, W1, rho1)

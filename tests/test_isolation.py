@@ -118,7 +118,7 @@ def test_a_steer_bias_below_the_detectable_is_never_the_motor(speed):
     assert seen <= {"STEER_ANGLE_SENSOR", "FAULT_UNISOLATED", "NONE"}, seen
 
 
-def test_a_small_campaign_never_names_the_wrong_component():
+def test_a_small_campaign_never_names_the_wrong_component(tmp_path):
     """Every sudden fault from half to three times the paper's size, three speeds, four
     seeds: the right component, FAULT_UNISOLATED or nothing; and the paper's sizes are
     named (the targets' figures are scripts/targets.py's)."""
@@ -133,3 +133,14 @@ def test_a_small_campaign_never_names_the_wrong_component():
     assert not any(o.false_alarm for o in out)
     paper_size = [o for o in faulty if o.scale == 1.0 and o.fault in ("steer-angle-bias", "yaw-rate-bias")]
     assert all(o.correct for o in paper_size)
+    # the report counts every run once: each confusion row sums to its fault's runs
+    from sbw_can.sim.report import write_report
+
+    s = write_report(out, plan, tmp_path, 1.0)
+    confusion = s["variants"]["shipped"]["confusion"]
+    for fault in sudden:
+        assert sum(confusion[fault].values()) == sum(o.fault == fault for o in out)
+    assert s["variants"]["shipped"]["wrong_component"] == 0
+    text = (tmp_path / "report.md").read_text()
+    assert "FAULT_UNISOLATED" in text and (tmp_path / "delays.png").stat().st_size > 10_000
+    assert len((tmp_path / "runs.csv").read_text().splitlines()) == len(out) + 1

@@ -34,6 +34,7 @@ def feed(lg, t0, t1, diag=D.NONE, state=S.ACTIVE, dt=0.005):
         (D.STEER_ANGLE_SENSOR, Mode.REDUNDANT_STEER_ANGLE_SENSOR),
         (D.YAW_RATE_SENSOR, Mode.REDUNDANT_YAW_RATE_SENSOR),
         (D.MOTOR_OR_CURRENT_SENSOR, Mode.BACKUP_MOTOR_CHANNEL),
+        (D.FAULT_UNISOLATED, Mode.SAFE_STOP),  # a fault nobody can place: no channel to switch
     ],
 )
 def test_diagnosis_selects_its_redundancy(diag, mode):
