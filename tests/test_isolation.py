@@ -94,7 +94,7 @@ def _structured(cal, meas, **offset):
 def test_rho3_takes_no_measured_steer_angle_and_rho_b_no_current():
     """The decoupling is structural: an offset on the measured steer angle leaves rho3,
     one on the current leaves the bicycle's rho_b, unchanged bit for bit."""
-    cal = default_calibration()
+    cal = default_calibration("shipped")
     meas = measurements(Scenario(speed_m_s=15.0, duration_s=4.0, seed=3), cal.T_s_s)
     base = _structured(cal, meas)
     steer = _structured(cal, meas, steer_angle_rad=math.radians(1.0))
@@ -109,7 +109,7 @@ def test_rho3_takes_no_measured_steer_angle_and_rho_b_no_current():
 def test_a_steer_bias_below_the_detectable_is_never_the_motor(speed):
     """The issue's case: 0.5-0.95 deg steer-angle biases at low speed crossed rho1 only and
     the paper's rule named the motor. Named now the steer-angle sensor, or nothing."""
-    cal = default_calibration()
+    cal = default_calibration("shipped")
     seen = set()
     for seed, magnitude in itertools.product(range(6), (0.5, 0.75, 0.95)):
         sc = Scenario(fault="steer-angle-bias", magnitude=magnitude, speed_m_s=speed, seed=seed,

@@ -105,7 +105,7 @@ def test_the_signature_rule_never_names_another_component_for_motor_side_faults(
     longer than the paper's rho1 alone."""
     from sbw_can.sim.campaign import fault_runs, shipped_choice
 
-    runs = fault_runs(shipped_choice(), fault, [6.5, 15.0, 30.0], tuple(VAL_SEEDS))
+    runs = fault_runs(shipped_choice("shipped"), fault, [6.5, 15.0, 30.0], tuple(VAL_SEEDS))
     assert {r.diagnosis for r in runs} <= {"MOTOR_OR_CURRENT_SENSOR", "FAULT_UNISOLATED", "NONE"}
     assert not any(r.false_alarm for r in runs)
     assert sum(r.diagnosis == "MOTOR_OR_CURRENT_SENSOR" for r in runs) >= len(runs) // 2
