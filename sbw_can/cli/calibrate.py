@@ -75,7 +75,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     from sbw_can.diag.inputs import NotDiagnosableError
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
-    from sbw_can.sim.campaign import MARGIN, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
+    from sbw_can.sim.campaign import MARGIN, RESIDUALS, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
     from sbw_can.sim.design import choice_from_settings, design
     from sbw_can.sim.params import load_settings, load_vehicle
     from sbw_can.sim.thresholds import (
@@ -137,7 +137,8 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         threshold_gain1=zero, threshold_gain2=zero, threshold_gain3=zero, threshold_gain_b=zero,
     ))  # fmt: skip
     # the residuals the variant's rule decides on (columns of the replay's rho_deg)
-    used = [0, 2, 3] if choice.isolation == "signature" else [0, 1]
+    rule = ("rho1", "rho3", "rhob") if choice.isolation == "signature" else ("rho1", "rho2")
+    used = [RESIDUALS.index(name) for name in rule]
     T_s = probe.T_s_s
     samples, problems, e_max = [], [], 0.0
     for log in args.logs:

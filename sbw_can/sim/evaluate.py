@@ -15,6 +15,7 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 import firmware_model as fm
+from sbw_can.sim.campaign import EXPECTED as SUDDEN_EXPECTED
 from sbw_can.sim.campaign import (
     current_flowing_onset,
     fit_thresholds,
@@ -29,13 +30,8 @@ from sbw_can.sim.design import DesignChoice
 from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, DRIFTS, NO_FAULT_SET, Scenario
 
 SUDDEN = ("steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
-EXPECTED = {  # every fault and the diagnosis that names it
-    "steer-angle-bias": "STEER_ANGLE_SENSOR",
-    "yaw-rate-bias": "YAW_RATE_SENSOR",
-    "current-sensor-bias": "MOTOR_OR_CURRENT_SENSOR",
-    "motor-constant-drop": "MOTOR_OR_CURRENT_SENSOR",
-}
-EXPECTED |= {drift: EXPECTED[sudden] for drift, sudden in DRIFTS.items()}
+# every fault and the diagnosis that names it: the sudden ones', and each ramp its sudden fault's
+EXPECTED = SUDDEN_EXPECTED | {drift: SUDDEN_EXPECTED[sudden] for drift, sudden in DRIFTS.items()}
 DIAGNOSES = tuple(d.name for d in fm.Diagnosis)  # the confusion matrix's columns
 MOTOR_DROP_MAX = 0.9  # a drop of k_m is a fraction: 3 x the paper's 50 % is capped here
 SUDDEN_AFTER_S = 3.0  # a sudden fault's run lasts this long after its onset

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sbw_can.sim.evaluate import DIAGNOSES, DRIFTS, EXPECTED, SUDDEN, Outcome, Plan
+from sbw_can.sim.evaluate import DIAGNOSES, DRIFTS, SUDDEN, Outcome, Plan
 from sbw_can.sim.scenario import FAULT_UNITS
 
 SHORT = {"NONE": "none", "STEER_ANGLE_SENSOR": "steer", "YAW_RATE_SENSOR": "yaw",
@@ -260,6 +260,3 @@ def write_report(outcomes: list[Outcome], plan: Plan, out_dir: Path, took_s: flo
     (out_dir / "report.md").write_text("\n".join(lines))
     (out_dir / "report.json").write_text(json.dumps(s, indent=1))
     return s
-
-
-__all__ = ["EXPECTED", "summary", "write_report"]
