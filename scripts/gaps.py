@@ -6,7 +6,7 @@ paper's magnitudes x 3 speeds x seeds, one gap covering the onset, starting righ
 it, or ending right before it). G = 0 is the core before ride-through: it re-initialises
 on every gap (1 s warm-up, blind). Prints a table and a JSON last line.
 
-Usage: python scripts/gaps.py [--seeds 3] [--lengths 1 2 4] [--settle 0]
+Usage: python scripts/gaps.py [--seeds 3] [--lengths 1 2 4] [--settle 0] [--variant V]
 """
 
 from __future__ import annotations
@@ -22,16 +22,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4])
     ap.add_argument("--settle", type=int, default=0, help="steps decisions wait after a gap")
+    ap.add_argument("--variant", default=None, help="calibration variant (default: the default one)")
     args = ap.parse_args()
     seeds = range(args.seeds)
-    ref = fault_campaign(0, 0, 0, seeds)
+    ref = fault_campaign(0, 0, 0, seeds, args.variant)
     print(f"no gaps: faults isolated {sum(r.isolated for r in ref)}/{sum(r.runs for r in ref)}, "
-          f"wrong {sum(r.wrong for r in ref)}")  # fmt: skip
+          f"wrong {sum(r.wrong for r in ref)}, unisolated {sum(r.unisolated for r in ref)}")  # fmt: skip
     rows = []
     for length in args.lengths:
         for ride in (0, length):
-            nf = no_fault_campaign(length, ride, args.settle, seeds)
-            fr = fault_campaign(length, ride, args.settle, seeds)
+            nf = no_fault_campaign(length, ride, args.settle, seeds, variant=args.variant)
+            fr = fault_campaign(length, ride, args.settle, seeds, args.variant)
             row = {
                 "gap_steps": length,
                 "ride_through_steps": ride,
@@ -42,13 +43,15 @@ def main() -> None:
                 "fault_runs": sum(r.runs for r in fr),
                 "isolated": sum(r.isolated for r in fr),
                 "wrong": sum(r.wrong for r in fr),
+                "unisolated": sum(r.unisolated for r in fr),
             }
             rows.append(row)
             print(
                 f"gap {length} steps, ride-through {ride}: false diagnoses in {row['false_diagnosis_runs']}"
                 f"/{row['fault_free_runs']} fault-free runs ({row['gaps']} gaps), blind "
                 f"{100 * row['blind_fraction']:.1f} % of the steps; faults isolated "
-                f"{row['isolated']}/{row['fault_runs']}, wrong {row['wrong']}",
+                f"{row['isolated']}/{row['fault_runs']}, wrong {row['wrong']}, "
+                f"unisolated {row['unisolated']}",
                 flush=True,
             )
     print(json.dumps(rows))

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import firmware_model as fm
+from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.gaps import fault_campaign, no_fault_campaign, with_gaps
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements
@@ -23,8 +24,8 @@ def run(cal):
     sc = Scenario(fault="yaw-rate-bias", onset_s=3.0, duration_s=5.0, seed=7)
     meas = measurements(sc, cal.T_s_s)
 
-    def go(starts, length, ride):
-        c = replace(cal, ride_through_steps=ride)
+    def go(starts, length, ride, settle=cal.settle_steps):
+        c = replace(cal, ride_through_steps=ride, settle_steps=settle)
         return fm.run(c, fm.State(), *with_gaps(meas, np.array(starts, dtype=int), length))
 
     return go
@@ -32,13 +33,18 @@ def run(cal):
 
 def test_shipped_calibration_rides_over_one_step(cal):
     assert cal.ride_through_steps == round(0.005 / cal.T_s_s) == 1
+    # the signature variant waits 20 ms after a gap (rho3's transient); the paper's rule none
+    assert default_calibration("shipped").settle_steps == round(0.02 / cal.T_s_s) == 4
+    assert default_calibration("paper-rule").settle_steps == 0
 
 
 def test_a_gap_within_the_budget_costs_no_warm_up(run, cal):
     k = 2 * cal.warmup_steps
     tr = run([k], 1, ride=1)
+    settle = cal.settle_steps  # decisions held off after the gap (the paper's rule: none)
     assert tr.status[k] == fm.Status.INPUT_INVALID
-    assert tr.status[k + 1] == fm.Status.ACTIVE  # not INIT: no re-initialisation
+    assert np.all(tr.status[k + 1 : k + 1 + settle] == fm.Status.INIT)
+    assert tr.status[k + 1 + settle] == fm.Status.ACTIVE
     assert np.all(tr.status[cal.warmup_steps + 1 : k] == fm.Status.ACTIVE)
 
 
@@ -52,7 +58,7 @@ def test_a_gap_beyond_the_budget_re_initialises(run, cal):
 def test_the_budget_leaks_back_one_step_per_valid_step(run, cal):
     """Gaps of one step every other step use the budget up and never pay it back beyond."""
     k = 2 * cal.warmup_steps
-    tr = run(list(range(k, k + 40, 2)), 1, ride=2)
+    tr = run(list(range(k, k + 40, 2)), 1, ride=2, settle=0)
     assert np.all(tr.status[k + 1 : k + 40 : 2] == fm.Status.ACTIVE)
 
 

@@ -221,7 +221,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f"bin_active_s = [{', '.join(f'{s:.1f}' for s in seconds)}]",
     ])  # fmt: skip
     ratios = (choice.ratio1, choice.ratio2, choice.ratio3)
-    write_section(out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios)
+    write_section(
+        out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios, make_default=True
+    )
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
         "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),

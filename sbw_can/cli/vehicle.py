@@ -126,4 +126,11 @@ def use_calibration(args: argparse.Namespace, profile=None) -> None:
                 f"--calibration {path} was made for the profile {made.get('profile')!r}, this run's is "
                 f"{profile.name!r} ({profile.path}): calibrate for it (sbw-can calibrate LOG... --profile P)"
             )
+        fitted = made.get("variant")
+        wanted = getattr(args, "variant", None)
+        if wanted is not None and fitted is not None and wanted != fitted:
+            raise ValueError(
+                f"--calibration {path} was fitted for the variant {fitted!r}; --variant {wanted} would "
+                f"run thresholds not fitted on this vehicle (calibrate again with --variant {wanted})"
+            )
     os.environ[SETTINGS_ENV] = str(path)

@@ -72,11 +72,16 @@ def _no_fault_job(args: tuple) -> tuple[int, int, float]:
 
 
 def no_fault_campaign(
-    length: int, ride_steps: int, settle: int, seeds: range = range(5), duration_s: float = 20.0
+    length: int,
+    ride_steps: int,
+    settle: int,
+    seeds: range = range(5),
+    duration_s: float = 20.0,
+    variant: str | None = None,
 ) -> NoFaultResult:
     """Fault-free runs over SPEEDS_M_S x NO_FAULT_SET x seeds, a gap of `length` steps every
     GAP_EVERY_S on average, the core riding through up to `ride_steps`."""
-    choice = shipped_choice()
+    choice = shipped_choice(variant)
     jobs = [
         (
             choice,
@@ -102,7 +107,8 @@ class FaultResult:
     where: str
     runs: int
     isolated: int  # the expected diagnosis
-    wrong: int  # another diagnosis
+    wrong: int  # another component named
+    unisolated: int  # FAULT_UNISOLATED: detected, no component named
     worst_delay_s: float | None  # onset to the diagnosis, over the isolated runs
 
 
@@ -119,10 +125,12 @@ def _fault_job(args: tuple) -> tuple[str, str, int, float]:
     return sc.fault, where, int(tr.diagnosis[-1]), float(meas.t_s[flagged[0]] - sc.onset_s)
 
 
-def fault_campaign(length: int, ride_steps: int, settle: int, seeds: range = range(5)) -> list[FaultResult]:
+def fault_campaign(
+    length: int, ride_steps: int, settle: int, seeds: range = range(5), variant: str | None = None
+) -> list[FaultResult]:
     """Each fault at the paper's magnitude, at each speed, on the slalom, onset at 5 s plus
     a seed-dependent phase, with one gap of `length` steps placed as in WHERE."""
-    choice = shipped_choice()
+    choice = shipped_choice(variant)
     jobs = [
         (choice, Scenario(fault=f, speed_m_s=v, onset_s=5.0 + 0.37 * s, duration_s=8.0, seed=s), length,
          ride_steps, where, settle)
@@ -138,7 +146,11 @@ def fault_campaign(length: int, ride_steps: int, settle: int, seeds: range = ran
             rows = [o for o in out if o[0] == f and o[1] == where]
             want = fm.Diagnosis[EXPECTED[f]]
             ok = [o for o in rows if o[2] == want]
-            wrong = [o for o in rows if o[2] not in (fm.Diagnosis.NONE, want)]
+            unnamed = (fm.Diagnosis.NONE, fm.Diagnosis.FAULT_UNISOLATED)
+            wrong = [o for o in rows if o[2] != want and o[2] not in unnamed]
+            unisolated = sum(o[2] == fm.Diagnosis.FAULT_UNISOLATED for o in rows)
             delays = [o[3] for o in ok]
-            results.append(FaultResult(f, where, len(rows), len(ok), len(wrong), max(delays, default=None)))
+            results.append(
+                FaultResult(f, where, len(rows), len(ok), len(wrong), unisolated, max(delays, default=None))
+            )
     return results

@@ -132,13 +132,16 @@ def write_section(
     provenance: str | None = None,
     fresh: bool = False,
     ratios: tuple[float, ...] | None = None,
+    make_default: bool = False,
 ) -> None:
     """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
     missing file starts as a copy of `base` (default: the bundled calibration.toml).
     Written whole under a temporary name, then renamed. Refuses the package's own files.
     `provenance`: the marked [calibrated] block (`sbw-can calibrate`), replaced or appended;
     `fresh`: start from `base` even where `path` exists; `ratios`: the variant's noise
-    ratios (observers 1, 2, 3) written in its [variant.<variant>] table."""
+    ratios (observers 1, 2, 3) written in its [variant.<variant>] table; `make_default`:
+    the file's default_variant becomes this one (a vehicle's calibration runs what was
+    fitted, not the bundled default with thresholds of our own plant)."""
     path = Path(path)
     if in_package(path):
         raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
@@ -164,6 +167,12 @@ def write_section(
             if not found:  # a variant that left it at its default: written, so that it scales
                 body = body.rstrip("\n") + f"\n{line}\n" + ("\n" if body.endswith("\n\n") else "")
         text = text[: match.start(1)] + body + text[match.end(1) :]
+    if make_default:
+        text, found = re.subn(
+            r"^default_variant = .*$", f'default_variant = "{variant}"', text, count=1, flags=re.M
+        )
+        if not found:
+            raise ValueError(f"{path}: no default_variant line")
     if provenance is not None:
         made = re.compile(r"# BEGIN calibrated\n.*?# END calibrated\n?", re.S)
         block = f"# BEGIN calibrated\n{provenance.strip()}\n# END calibrated\n"
