@@ -81,3 +81,47 @@ def test_the_calibration_is_refused_for_another_profile(calibrated):
     logs, cal, _ = calibrated
     out = sbw("replay", logs[3], "--calibration", cal, "--json")
     assert out.returncode == 2 and "was made for the profile" in out.stderr
+
+
+def _lose_yaw_frames(src: Path, dst: Path, seed: int) -> int:
+    """src with one YAW_SENSOR frame (0x130, the steps' clock) dropped every 0.25-0.75 s from
+    2 s on; returns how many."""
+    import random
+
+    rng = random.Random(seed)
+    lines = src.read_text().splitlines(keepends=True)
+    t0, kept, next_drop = float(lines[0][1 : lines[0].index(")")]), [], 2.0 + rng.uniform(0.0, 0.5)
+    for line in lines:
+        t = float(line[1 : line.index(")")]) - t0
+        if " 130#" in line and t >= next_drop:
+            next_drop = t + rng.uniform(0.25, 0.75)
+            continue
+        kept.append(line)
+    dst.write_text("".join(kept))
+    return len(lines) - len(kept)
+
+
+def test_the_signature_variant_rides_over_lost_yaw_frames(calibrated, tmp_path):
+    """Calibrated for the signature rule (`--variant shipped`), the file runs it. Clean
+    slaloms stay NONE with one YAW_SENSOR frame lost every 0.5 s: the variant's 20 ms wait
+    after a gap covers rho3's transient (seed 20 drew FAULT_UNISOLATED without it,
+    docs/isolation.md). A yaw-rate bias on such a log is named."""
+    logs, _, _ = calibrated
+    cal = tmp_path / "signature.toml"
+    out = sbw("calibrate", *logs[:3], "--profile", PROFILE, "--variant", "shipped", "--output", cal)
+    assert out.returncode == 0, out.stderr
+    for seed in (17, 18, 20):
+        log, gappy = tmp_path / f"clean{seed}.log", tmp_path / f"gappy{seed}.log"
+        out = sbw("emulate", "--profile", PROFILE, "--speed", 15, "--duration", 14, "--seed", seed,
+                  "--output", log)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        assert _lose_yaw_frames(log, gappy, seed) >= 20
+        for p in (log, gappy):
+            s = sbw("replay", p, "--profile", PROFILE, "--calibration", cal, "--json")
+            assert s.returncode == 0 and json.loads(s.stdout)["diagnosis"] == "NONE", (p.name, s.stdout)
+    faulty = tmp_path / "faulty.log"
+    out = sbw("inject", gappy, "--profile", PROFILE, "--fault", "yaw-rate-bias", "--magnitude", "2.8",
+              "--onset", "9", "--output", faulty)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    s = json.loads(sbw("replay", faulty, "--profile", PROFILE, "--calibration", cal, "--json").stdout)
+    assert s["diagnosis"] == "YAW_RATE_SENSOR" and 9.0 <= s["detection_time_s"] <= 9.06, s
