@@ -12,7 +12,7 @@ from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements
 
 ONSET_S = 3.0
-DETECT_S = ONSET_S + 0.0175  # the clean log's detection of this scenario
+DETECT_S = ONSET_S + 0.0075  # the clean log's detection of this scenario (the bicycle's yaw residual)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ import itertools
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import time
@@ -55,10 +56,28 @@ if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
 
 
+def reinitialised_before(monitor_err: str, onset_step: int, steps: int) -> bool:
+    """The monitor re-initialised (a gap beyond its ride-through) in the `steps` before the
+    fault's onset or at it: its observers then start on the faulty sensor, and the run
+    says nothing of the diagnosis."""
+    resets = [int(k) for k in re.findall(r"step (\d+) status INPUT_INVALID -> INIT", monitor_err)]
+    return any(onset_step - steps <= k <= onset_step + 2 for k in resets)
+
+
 @pytest.fixture(scope="module")
 def session(ids):
     """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
-    yaw-rate fault; SIGTERM ends the monitor before the emulator stops."""
+    yaw-rate fault; SIGTERM ends the monitor before the emulator stops. A guest stall that
+    re-initialises the monitor in the second before the onset runs it once more."""
+    onset_step = round(SESSION["onset"] / 0.005)
+    for _ in range(2):
+        out = _session(ids)
+        if not reinitialised_before(out["monitor_err"], onset_step, round(1.0 / 0.005)):
+            break
+    return out
+
+
+def _session(ids):
     d = workdir()
     rec = d / "candump.log"
     dump = record(rec)
@@ -287,13 +306,24 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     Tail(d / "supervisor.err").wait_for("SAFE_STOP: monitor silent", timeout=120)
     mon_log.wait_for("-> ACTIVE", timeout=120)  # re-initialised after the silence
     assert sup.poll() is None and mon.poll() is None and emu.poll() is None
-    sup.send_signal(signal.SIGUSR1)
-    Tail(d / "supervisor.err").wait_for("reset from SAFE_STOP", timeout=60)
-    time.sleep(1.0)  # the reset's start-up window: the monitor is ACTIVE already
-    rec = d / "after.log"
-    dump = record(rec)
-    time.sleep(3.0)
-    end_record(dump)
+    sup_log = Tail(d / "supervisor.err")
+    # NORMAL again for a second at least after the reset. The guest stalls now and then for
+    # over the 50 ms silence limit, and the supervisor rightly goes SAFE_STOP then: such a
+    # stall after the reset is reset once more (twice at most), as an operator would.
+    for attempt in range(3):
+        sup.send_signal(signal.SIGUSR1)
+        sup_log.wait_for("reset from SAFE_STOP", timeout=60)
+        time.sleep(1.0)  # the reset's start-up window: the monitor is ACTIVE already
+        rec = d / f"after{attempt}.log"
+        dump = record(rec)
+        time.sleep(3.0)
+        end_record(dump)
+        modes = [sig["Mode"] for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
+        stalled = (
+            "SAFE_STOP: monitor silent" in (d / "supervisor.err").read_text().rpartition("reset from")[2]
+        )
+        if modes.count(0) > 100 or not stalled:
+            break
     mon_rc, _ = stop(mon)
     sup_rc, _ = stop(sup)
     emu.kill()
@@ -301,10 +331,9 @@ def test_interface_down_and_up_the_daemons_survive_and_a_reset_restores_normal(c
     err = (d / "supervisor.err").read_text()
     assert mon_rc == 0 and sup_rc == 0, err
     assert err.count("receive failed") <= 1 and err.count("SUP_State send failed") <= 1, err
-    modes = [sig["Mode"] for _, _, sig in good(read_candump(rec), contract, "SUP_State")]
-    print(f"after the reset: {len(modes)} SUP_State frames, modes {sorted(set(modes))}")
-    # NORMAL again for a second at least (the guest stalls now and then for over the 50 ms
-    # silence limit, and the supervisor rightly goes SAFE_STOP then)
+    print(
+        f"after the reset ({attempt + 1} resets): {len(modes)} SUP_State frames, modes {sorted(set(modes))}"
+    )
     assert modes.count(0) > 100, f"{err[-2000:]}\nmonitor:\n{(d / 'monitor.err').read_text()[-3000:]}"
 
 
@@ -340,7 +369,6 @@ def test_a_foreign_vehicle_profile_live(contract):
     0x7A1 in our layout, one status frame per 10 ms step. A guest stall that re-initialises
     the monitor in the second before the onset (its observers then start on the faulty
     sensor: a run that says nothing of the profile) runs the session once more."""
-    import re
 
     from e2e.p01 import e2e_p01_check
 
@@ -350,8 +378,7 @@ def test_a_foreign_vehicle_profile_live(contract):
     onset_step = round(FOREIGN["onset"] / 0.01)
     for _ in range(2):
         frames, sup_err, mon_err = _foreign_session(cal, workdir())
-        resets = [int(k) for k in re.findall(r"step (\d+) status INPUT_INVALID -> INIT", mon_err)]
-        if not any(onset_step - 100 <= k <= onset_step for k in resets):
+        if not reinitialised_before(mon_err, onset_step, 100):
             break
     logs = f"supervisor:\n{sup_err[-2500:]}\nmonitor:\n{mon_err[-3000:]}"
     status = [(t, b) for t, i, b in frames if i == 0x7A0 and e2e_p01_check(bytearray(b), 0x7A0)]
