@@ -6,7 +6,7 @@ paper's magnitudes x 3 speeds x seeds, one gap covering the onset, starting righ
 it, or ending right before it). G = 0 is the core before ride-through: it re-initialises
 on every gap (1 s warm-up, blind). Prints a table and a JSON last line.
 
-Usage: python scripts/gaps.py [--seeds 3] [--lengths 1 2 4] [--settle 0] [--variant V]
+Usage: python scripts/gaps.py [--seeds 3] [--lengths 1 2 4] [--settle STEPS] [--variant V]
 """
 
 from __future__ import annotations
@@ -21,7 +21,9 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=3)
     ap.add_argument("--lengths", type=int, nargs="+", default=[1, 2, 4])
-    ap.add_argument("--settle", type=int, default=0, help="steps decisions wait after a gap")
+    ap.add_argument(
+        "--settle", type=int, default=None, help="steps decisions wait after a gap (default: the variant's)"
+    )
     ap.add_argument("--variant", default=None, help="calibration variant (default: the default one)")
     args = ap.parse_args()
     seeds = range(args.seeds)

@@ -80,12 +80,13 @@ def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated():
     average: no diagnosis. Faults: 4 faults x 3 speeds x 2 seeds x 3 placements of the
     gap at the onset: isolated as often as without any gap, but for at most one run, and
     no wrong component that the same runs without gaps do not name (the motor-constant
-    drop's misreadings at 6.5 m/s are the paper's rule's, docs/method.md)."""
-    nf = no_fault_campaign(1, 1, 0, seeds=range(2))
+    drop's misreadings at 6.5 m/s are the paper's rule's, docs/method.md). The shipped
+    calibration as it is: riding through one step, waiting its own 20 ms after a gap."""
+    nf = no_fault_campaign(1, 1, None, seeds=range(2))
     assert nf.runs == 24 and nf.gaps > 800 and nf.false_diagnoses == 0
     assert nf.blind_fraction < 0.05  # without ride-through: over 0.8
     ref = fault_campaign(0, 0, 0, seeds=range(2))
-    gap = fault_campaign(1, 1, 0, seeds=range(2))
+    gap = fault_campaign(1, 1, None, seeds=range(2))
     assert sum(r.isolated for r in gap) >= sum(r.isolated for r in ref) - 1
     assert sum(r.wrong for r in gap) <= sum(r.wrong for r in ref)
     worst = max(r.worst_delay_s for r in gap if r.worst_delay_s is not None)

@@ -227,11 +227,17 @@ def test_canplayer_log_is_diagnosed_live_like_replay(contract, ids):
     assert live_diag and live_diag[0][1] == 2
     # Compare where in the data, not at which step: canplayer in a slow guest falls behind
     # and catches up in bursts, which the live monitor's clock (the frames' arrival) sees
-    # as fewer steps. The n-th actuator frame on the bus is the log's n-th.
+    # as fewer steps. The n-th actuator frame on the bus is the log's n-th. Live, the
+    # decision's place is its step's time (the monitor's log, on the frames' clock), not
+    # the status frame's: a guest stall can hold that frame back by tens of ms.
     played = [t for t, i, _ in recorded if i == ids.actuator]
     logged = [t for t, i, _ in read_candump(log) if i == ids.actuator]
     assert len(played) == len(logged)  # canplayer sent every frame, candump saw it
-    n_live = sum(t < live_diag[0][0] for t in played)
+    decided = re.search(
+        r"t=([\d.]+) step \d+ diagnosis NONE -> YAW_RATE_SENSOR", (d / "monitor.err").read_text()
+    )
+    assert decided is not None and float(decided[1]) <= live_diag[0][0]
+    n_live = sum(t < float(decided[1]) for t in played)
     n_replay = sum(t < rep["detection_time_s"] for t in logged)
     print(f"diagnosis after actuator frame {n_live} live, {n_replay} in replay")
     # Within two actuator frames (10 ms): where canplayer bunches frames, the live steps

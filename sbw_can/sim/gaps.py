@@ -45,6 +45,12 @@ def with_gaps(meas: Measurements, starts: np.ndarray, length: int) -> tuple[np.n
     return (*cols, np.asarray(meas.handwheel_rad, dtype=np.float64))
 
 
+def _with_gap_rules(cal: fm.Calibration, ride_steps: int, settle: int | None) -> fm.Calibration:
+    """cal riding through `ride_steps`, waiting `settle` steps after a gap (None: its own)."""
+    cal = replace(cal, ride_through_steps=ride_steps)
+    return cal if settle is None else replace(cal, settle_steps=settle)
+
+
 def _run(cal: fm.Calibration, inputs: tuple[np.ndarray, ...]) -> fm.Trace:
     return fm.run(cal, fm.State(), *inputs)
 
@@ -59,7 +65,7 @@ class NoFaultResult:
 
 def _no_fault_job(args: tuple) -> tuple[int, int, float]:
     choice, sc, length, ride_steps, seed, settle = args
-    cal = replace(calibration_for(choice), ride_through_steps=ride_steps, settle_steps=settle)
+    cal = _with_gap_rules(calibration_for(choice), ride_steps, settle)
     meas = measurements(sc, cal.T_s_s)
     n = meas.t_s.shape[0]
     rng = np.random.default_rng(seed)
@@ -74,7 +80,7 @@ def _no_fault_job(args: tuple) -> tuple[int, int, float]:
 def no_fault_campaign(
     length: int,
     ride_steps: int,
-    settle: int,
+    settle: int | None,
     seeds: range = range(5),
     duration_s: float = 20.0,
     variant: str | None = None,
@@ -114,7 +120,7 @@ class FaultResult:
 
 def _fault_job(args: tuple) -> tuple[str, str, int, float]:
     choice, sc, length, ride_steps, where, settle = args
-    cal = replace(calibration_for(choice), ride_through_steps=ride_steps, settle_steps=settle)
+    cal = _with_gap_rules(calibration_for(choice), ride_steps, settle)
     meas = measurements(sc, cal.T_s_s)
     k_on = round(sc.onset_s / cal.T_s_s)
     start = {WHERE[0]: k_on - length // 2, WHERE[1]: k_on + 1, WHERE[2]: k_on - length}[where]
@@ -126,7 +132,7 @@ def _fault_job(args: tuple) -> tuple[str, str, int, float]:
 
 
 def fault_campaign(
-    length: int, ride_steps: int, settle: int, seeds: range = range(5), variant: str | None = None
+    length: int, ride_steps: int, settle: int | None, seeds: range = range(5), variant: str | None = None
 ) -> list[FaultResult]:
     """Each fault at the paper's magnitude, at each speed, on the slalom, onset at 5 s plus
     a seed-dependent phase, with one gap of `length` steps placed as in WHERE."""
