@@ -14,7 +14,7 @@ import pytest
 
 import firmware_model as fm
 from sbw_can.sim.calibration import default_calibration
-from sbw_can.sim.gaps import fault_campaign, no_fault_campaign, with_gaps
+from sbw_can.sim.gaps import GAP_EVERY_S, fault_campaign, no_fault_campaign, with_gaps
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.simulate import measurements
 
@@ -75,7 +75,7 @@ def test_a_gap_right_before_the_onset_no_longer_hides_the_fault(run, cal):
 
 
 @pytest.mark.slow
-def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated():
+def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated(cal):
     """Fault-free: 3 speeds x 4 manoeuvres x 2 seeds x 20 s, a one-step gap every 0.5 s on
     average: no diagnosis. Faults: 4 faults x 3 speeds x 2 seeds x 3 placements of the
     gap at the onset: isolated as often as without any gap, but for at most one run, and
@@ -84,7 +84,9 @@ def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated():
     calibration as it is: riding through one step, waiting its own 20 ms after a gap."""
     nf = no_fault_campaign(1, 1, None, seeds=range(2))
     assert nf.runs == 24 and nf.gaps > 800 and nf.false_diagnoses == 0
-    assert nf.blind_fraction < 0.05  # without ride-through: over 0.8
+    # each gap leaves the gap and the 20 ms wait after it undiagnosed (5 % at one gap per
+    # 0.5 s); without ride-through, the 1 s warm-up: over 0.8
+    assert nf.blind_fraction < 2 * (1 + cal.settle_steps) * cal.T_s_s / GAP_EVERY_S
     ref = fault_campaign(0, 0, 0, seeds=range(2))
     gap = fault_campaign(1, 1, None, seeds=range(2))
     assert sum(r.isolated for r in gap) >= sum(r.isolated for r in ref) - 1

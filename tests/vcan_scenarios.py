@@ -29,17 +29,22 @@ def emulate_args(sc: dict) -> list[str]:
 
 
 def foreign_calibration() -> Path:
-    """The foreign vehicle's calibration, in the disk cache under its profile's fingerprint:
-    made (emulated fault-free logs, `sbw-can calibrate`) where it is not there yet."""
+    """The foreign vehicle's calibration, in the disk cache under its profile's fingerprint
+    and the settings and code that make it: made (emulated fault-free logs, `sbw-can
+    calibrate`) where it is not there yet."""
     import subprocess
     import sys
     import tempfile
 
-    from sbw_can._cache import cache_dir, store
+    from sbw_can._cache import cache_dir, source_hash, store
     from sbw_can.bus.profile import load_profile
 
     profile = load_profile(FOREIGN_PROFILE)
-    out = cache_dir() / f"vcan-foreign-{profile.fingerprint[:16]}.toml"
+    code = source_hash(
+        "sbw_can.cli.calibrate", "sbw_can.sim.thresholds", "sbw_can.sim.design", "sbw_can.sim.plant",
+        data=("calibration.toml",),
+    )  # fmt: skip
+    out = cache_dir() / f"vcan-foreign-{profile.fingerprint[:16]}-{code}.toml"
     if out.exists():
         return out
     sbw = [sys.executable, "-m", "sbw_can"]
