@@ -49,6 +49,7 @@ from tests.vcan_support import (
 # host, tests/test_coverage.py) would read as blindness. Here the supervisor's silence
 # rule is what is measured, so the budget is wider.
 GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]
+SETTLE_MAX_STEPS = 10  # the longest wait after a gap ridden through (4 steps shipped)
 REASON = vcan_reason()
 if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
     # CI runs these inside the VM and must not pass by skipping them.
@@ -59,9 +60,22 @@ pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=RE
 def reinitialised_before(monitor_err: str, onset_step: int, steps: int) -> bool:
     """The monitor re-initialised (a gap beyond its ride-through) in the `steps` before the
     fault's onset or at it: its observers then start on the faulty sensor, and the run
-    says nothing of the diagnosis."""
-    resets = [int(k) for k in re.findall(r"step (\d+) status INPUT_INVALID -> INIT", monitor_err)]
-    return any(onset_step - steps <= k <= onset_step + 2 for k in resets)
+    says nothing of the diagnosis. A re-initialisation is told by its warm-up: ACTIVE
+    comes back more than SETTLE_MAX_STEPS after the last INPUT_INVALID -> INIT of a run
+    of them, whereas the wait after a gap ridden through ends in a few steps."""
+    chain: list[int] = []  # the INPUT_INVALID -> INIT steps since the last ACTIVE
+    for k, a, b in re.findall(r"step (\d+) status (\S+) -> (\S+)", monitor_err):
+        if (a, b) == ("INPUT_INVALID", "INIT"):
+            chain.append(int(k))
+        elif b == "ACTIVE":
+            if chain and int(k) - chain[-1] > SETTLE_MAX_STEPS and _within(chain, onset_step, steps):
+                return True
+            chain = []
+    return _within(chain, onset_step, steps)  # still warming up at the end
+
+
+def _within(chain: list[int], onset_step: int, steps: int) -> bool:
+    return any(onset_step - steps <= k <= onset_step + 2 for k in chain)
 
 
 @pytest.fixture(scope="module")
