@@ -108,17 +108,19 @@ def test_a_calibration_for_another_profile_is_refused(noisy, tmp_path):
 
 
 def test_a_calibration_runs_the_variant_it_was_fitted_for(noisy, tmp_path):
-    """Fitted with --variant shipped, the file runs that variant without being told: its
-    test logs stay NONE, where the default variant's bundled thresholds (our own plant's)
-    false-alarm on them (the test above). Another --variant with it is refused."""
-    out = tmp_path / "shipped.toml"
-    r = sbw("calibrate", *noisy["train"], "--variant", "shipped", "--output", out)
+    """Fitted for another variant than the default (--variant paper-rule), the file runs
+    that one without being told: its test logs stay NONE, where the default variant's
+    bundled thresholds (our own plant's) false-alarm on them (the first test). Another
+    --variant with it is refused."""
+    out = tmp_path / "paper-rule.toml"
+    r = sbw("calibrate", *noisy["train"], "--variant", "paper-rule", "--output", out)
     assert r.returncode == 0, r.stderr
     for p in noisy["test"]:
         s = sbw("replay", p, "--calibration", out, "--json")
-        assert s.returncode == 0 and json.loads(s.stdout)["diagnosis"] == "NONE", s.stderr
-    wrong = sbw("replay", noisy["test"][0], "--calibration", out, "--variant", "paper-rule")
-    assert wrong.returncode == 2 and "was fitted for the variant 'shipped'" in wrong.stderr
+        assert s.returncode == 0, s.stderr
+        assert (json.loads(s.stdout)["diagnosis"], json.loads(s.stdout)["variant"]) == ("NONE", "paper-rule")
+    wrong = sbw("replay", noisy["test"][0], "--calibration", out, "--variant", "shipped")
+    assert wrong.returncode == 2 and "was fitted for the variant 'paper-rule'" in wrong.stderr
 
 
 def test_too_short_too_quiet_and_a_single_log_are_refused(tmp_path):

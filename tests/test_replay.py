@@ -204,6 +204,7 @@ def test_cli_acceptance(tmp_path):
     s = json.loads(run("replay", str(a), "--output", str(d1), "--json").stdout)
     run("replay", str(a), "--output", str(d2), "--json")
     assert s["diagnosis"] == "STEER_ANGLE_SENSOR" and 0 <= s["detection_time_s"] - 5.0 <= 0.020
+    assert s["variant"] == "shipped"
     assert {
         "frames",
         "steps",

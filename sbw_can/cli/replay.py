@@ -18,6 +18,7 @@ if TYPE_CHECKING:
     from sbw_can.diag.engine import MonitorEngine
 
 SHOWN = (
+    "variant",
     "frames",
     "steps",
     "diagnosis",

@@ -189,6 +189,7 @@ def summary(engine: MonitorEngine, report: ReplayReport) -> dict:
     first = engine.first_diagnosis
     parts = sessions(engine)
     return {
+        "variant": engine.cal.variant,
         "frames": report.frames,
         "steps": engine.stats.steps,
         "diagnosis": next((p["diagnosis"] for p in parts if p["diagnosis"] != "NONE"), "NONE"),
