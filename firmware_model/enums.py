@@ -14,6 +14,11 @@ class Diagnosis(IntEnum):
     # calibration's margin: the monitor does not guess (firmware_model.isolation).
     FAULT_UNISOLATED = 4
 
+    @property
+    def names_component(self) -> bool:
+        """A component named (neither NONE nor FAULT_UNISOLATED)."""
+        return self not in (Diagnosis.NONE, Diagnosis.FAULT_UNISOLATED)
+
 
 class Status(IntEnum):
     """Core status, as the DBC's `MonitorState` value table."""

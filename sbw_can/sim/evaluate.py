@@ -112,7 +112,7 @@ class Outcome:
     @property
     def wrong(self) -> bool:
         """Named a component, and not the faulty one (a false alarm is counted apart)."""
-        named = self.diagnosis not in ("NONE", "FAULT_UNISOLATED")
+        named = fm.Diagnosis[self.diagnosis].names_component
         return named and not self.false_alarm and self.diagnosis != self.expected
 
     @property

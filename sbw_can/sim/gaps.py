@@ -152,8 +152,7 @@ def fault_campaign(
             rows = [o for o in out if o[0] == f and o[1] == where]
             want = fm.Diagnosis[EXPECTED[f]]
             ok = [o for o in rows if o[2] == want]
-            unnamed = (fm.Diagnosis.NONE, fm.Diagnosis.FAULT_UNISOLATED)
-            wrong = [o for o in rows if o[2] != want and o[2] not in unnamed]
+            wrong = [o for o in rows if o[2] != want and fm.Diagnosis(o[2]).names_component]
             unisolated = sum(o[2] == fm.Diagnosis.FAULT_UNISOLATED for o in rows)
             delays = [o[3] for o in ok]
             results.append(
