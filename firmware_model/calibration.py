@@ -13,6 +13,9 @@ from firmware_model.layout import (
     C_B0,
     C_BIKE,
     C_CAP,
+    C_CU_AR,
+    C_CU_K,
+    C_CUSUM,
     C_DECAY,
     C_INV_RS,
     C_INVDLOG,
@@ -30,11 +33,30 @@ from firmware_model.layout import (
     C_VMIN,
     C_WARMUP,
     C_WINDOW,
+    CU_A1,
+    CU_A2,
+    CU_INV_H,
+    CU_INV_SIGMA,
     ISO_PAPER,
     ISO_SIGNATURE,
     N_BROW,
+    N_CU,
+    N_CU_C,
     N_ROW,
 )  # fmt: skip
+
+
+def write_constants(
+    head: np.ndarray, k: float, ar: tuple[tuple[float, float, float], ...], h: tuple[float, ...]
+) -> None:
+    """Write the change detection's constants into a calibration header (on when h is
+    given): Page's k, and per residual its whitening a1, a2, 1 / sigma_e and 1 / h."""
+    head[C_CUSUM], head[C_CU_K] = (1.0 if h else 0.0), k
+    for q, ((a1, a2, sigma_e), h_q) in enumerate(zip(ar, h, strict=False)):
+        cq = C_CU_AR + q * N_CU_C
+        head[cq + CU_A1], head[cq + CU_A2] = a1, a2
+        head[cq + CU_INV_SIGMA], head[cq + CU_INV_H] = 1.0 / sigma_e, 1.0 / h_q
+
 
 _RULES = {"paper": ISO_PAPER, "signature": ISO_SIGNATURE}
 _TABLES = (
@@ -93,6 +115,12 @@ class Calibration:
     # The shortcut for a steer-angle sensor's step (rad): a second difference of the raw
     # rho1 beyond what the whole motor torque can give (0: no shortcut).
     jump_rad: float = 0.0
+    # Change detection beside the thresholds (firmware_model.cusum, signature rule only):
+    # Page's reference k (whitened sigmas), per structured residual (rho_b, rho3, rho1) its
+    # AR(2) whitening (a1, a2, sigma_e) and threshold h; off when `cusum_h` is empty.
+    cusum_k: float = 1.0
+    cusum_ar: tuple[tuple[float, float, float], ...] = ()
+    cusum_h: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         n = self.n_grid
@@ -122,6 +150,15 @@ class Calibration:
                 problems.append("the signature rule's margin must exceed 1 (else two components can fit)")
             if self.signature_window_steps < 1:
                 problems.append("the signature rule's window must be >= 1 step")
+        if self.cusum_h:
+            ar_ok = len(self.cusum_ar) == N_CU and all(len(a) == 3 and a[2] > 0 for a in self.cusum_ar)
+            if self.isolation != "signature" or len(self.cusum_h) != N_CU or not ar_ok:
+                problems.append(
+                    "CUSUM needs the signature rule, and per structured residual an AR(2) whitening "
+                    "(a1, a2, sigma_e > 0) and a threshold h"
+                )
+            elif not (min(self.cusum_h) > 0 and self.cusum_k >= 0 and all(map(math.isfinite, self.cusum_h))):
+                problems.append("CUSUM thresholds h must be positive and finite, the reference k >= 0")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
         steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
@@ -180,6 +217,7 @@ class Calibration:
         head[C_RULE] = _RULES[self.isolation]
         head[C_MARGIN], head[C_SIGWIN] = self.isolation_margin, self.signature_window_steps
         head[C_JUMP] = self.jump_rad if self.jump_rad > 0.0 else math.inf
+        write_constants(head, self.cusum_k, self.cusum_ar, self.cusum_h)
         buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel()])
         buf.flags.writeable = False
         return buf

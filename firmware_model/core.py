@@ -24,10 +24,10 @@ and speed V:
    while the command does not react to a fault in the sensors or the motor; with
    g_j = 0 this is the paper's fixed threshold. Decisions (`firmware_model.isolation`):
    the paper's rule on rho1, rho2, or the signature rule on rho_b, rho3, rho1, which
-   names a component only when its signature fits by a margin (else
-   FAULT_UNISOLATED). The first crossing opens an isolation window; the decision is
-   latched until `reset`, because the high-pass filter returns the residuals to zero
-   while the fault persists.
+   names a component only when its signature fits by a margin (else FAULT_UNISOLATED),
+   on |rho'| / thr or the larger of it and a CUSUM (`firmware_model.cusum`). The first
+   crossing opens an isolation window; the decision is latched until `reset`, because
+   the high-pass filter returns the residuals to zero while the fault persists.
 
 The arithmetic is a numba-compiled kernel over two preallocated float64 buffers,
 the calibration's and the state's (two arguments keep the call from Python cheap):
@@ -46,6 +46,7 @@ from numba import njit
 
 from firmware_model.blocks import bicycle, biquad, command_start, excitation, grid, observer, threshold
 from firmware_model.calibration import Calibration
+from firmware_model.cusum import cusum, cusum_clear
 from firmware_model.enums import Diagnosis, Status
 from firmware_model.isolation import paper_rule, signature_rule
 from firmware_model.kernel_cache import flush_stale
@@ -53,6 +54,7 @@ from firmware_model.layout import (
     BETA,
     C_BIKE,
     C_CAP,
+    C_CUSUM,
     C_JUMP,
     C_OBS,
     C_RIDE,
@@ -64,6 +66,9 @@ from firmware_model.layout import (
     C_WARMUP,
     COL1,
     COL2,
+    CU_1,
+    CU_3,
+    CU_B,
     DELTA,
     DELTA_DOT,
     EXC,
@@ -268,6 +273,7 @@ def step_kernel(
         else:
             s[EXC] = c[C_CAP]
             s[S_EXC_STANDIN] = 1.0
+        cusum_clear(s, True)
         s[S_NEED_INIT] = 0.0
         s[S_GAP] = 0.0
         s[S_WARM] = c[C_WARMUP]
@@ -305,16 +311,23 @@ def step_kernel(
     s[FILT2] = y2
     s[FILT3] = y3
     s[FILTB] = yb
+    # the signature rule's normalised residuals; with change detection on, each is the
+    # larger of |rho'| / thr and its CUSUM statistic g / h (firmware_model.cusum)
+    zb, z3, z1 = yb / s[THRB], y3 / s[THR3], y1 / t1
+    gb = g3 = g1 = 0.0
+    if c[C_CUSUM] != 0.0:
+        gb, g3, g1 = cusum(c, s, CU_B, zb), cusum(c, s, CU_3, z3), cusum(c, s, CU_1, z1)
 
     if s[S_WARM] > 0.0:
         s[S_WARM] -= 1.0
         s[S_STATUS] = Status.INIT.value
+        cusum_clear(s, False)  # the observers' transient is no change to accumulate
         return y1, y2, int(s[S_DIAG]), Status.INIT.value
     s[S_STATUS] = Status.ACTIVE.value
     if s[S_DIAG] != Diagnosis.NONE.value:
         return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
     if c[C_RULE] == ISO_SIGNATURE:
-        signature_rule(c, s, abs(yb) / s[THRB], abs(y3) / s[THR3], abs(y1) / t1, jump)
+        signature_rule(c, s, max(abs(zb), gb), max(abs(z3), g3), max(abs(z1), g1), jump)
     else:
         paper_rule(c, s, abs(y1) > t1, abs(y2) > t2)
     return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value

@@ -26,7 +26,16 @@ C_NGRID, C_WINDOW, C_WARMUP, C_RIDE, C_SETTLE, C_THR = range(12, 18)
 # isolation rule (ISO_PAPER, ISO_SIGNATURE), its margin and window (steps); index of bike[0]
 C_RULE, C_MARGIN, C_SIGWIN, C_BIKE = range(18, 22)
 C_JUMP = 22  # the signature rule's shortcut: the least second difference of a sensor step (rad)
-C_OBS = C_JUMP + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
+# Change detection beside the thresholds (firmware_model.cusum): on (1) or off (0), Page's
+# reference k (in whitened sigmas), then per structured residual, in the order CU_B, CU_3,
+# CU_1 of the signature rule, its AR(2) whitening a1, a2, 1 / sigma_e and 1 / h.
+C_CUSUM, C_CU_K = 23, 24
+C_CU_AR = 25
+CU_A1, CU_A2, CU_INV_SIGMA, CU_INV_H = range(4)
+N_CU_C = 4  # constants per residual
+CU_B, CU_3, CU_1 = range(3)
+N_CU = 3
+C_OBS = C_CU_AR + N_CU * N_CU_C  # first observer row: observer 1's n rows, then observer 2's, then 3's
 N_OBS = 3
 # Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order:
 # rho1, rho2 (the paper's), rho3 = delta_hat1 - delta_hat3 and the bicycle's yaw residual.
@@ -53,7 +62,12 @@ PK_B, PK_3, PK_1 = range(49, 52)  # peaks of rho_b, rho3, rho1 (normalised)
 S_D_HOLD = 52  # the last valid steer angle (the bicycle's input while riding through)
 S_D1 = 53  # the last first difference of the raw rho1 (rad per step)
 S_EXC_STANDIN = 54  # E holds the cap for a command unknown since the start
-N_S = 55
+# CUSUM state per structured residual (order CU_B, CU_3, CU_1): the last two normalised
+# residuals z[k-1], z[k-2] (the whitening's memory) and Page's g+ and g-.
+S_CU = 55
+SZ1, SZ2, SG_UP, SG_DOWN = range(4)
+N_CU_S = 4
+N_S = S_CU + N_CU * N_CU_S
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1

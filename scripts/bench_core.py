@@ -7,11 +7,15 @@ allocate a new array each step). Also measured: allocated blocks per step of the
 shipped step (tracemalloc), the batch form `run`, and numba's start-up cost (import
 and first call, from the on-disk compile cache, in a fresh interpreter).
 
-Last line: {"step_us": ..., "baseline_step_us": ..., "alloc_blocks_per_step": ...}
+`--variant cusum` measures a variant of calibration.toml (default: the shipped default),
+e.g. the change detection's cost beside the thresholds.
+
+Last line: {"variant": ..., "step_us": ..., "baseline_step_us": ..., "alloc_blocks_per_step": ...}
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import subprocess
@@ -92,7 +96,9 @@ def startup_cost_s() -> tuple[float, float]:
 
 
 def main() -> None:
-    cal = default_calibration()
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default=None, help="a variant of calibration.toml (default: its default)")
+    cal = default_calibration(ap.parse_args().variant)
     meas = run_scenario(Scenario(duration_s=N * cal.T_s_s, fault="none"), cal).meas
     cols = [meas.current_A, meas.yaw_rate_rad_s, meas.steer_angle_rad, meas.speed_m_s, meas.handwheel_rad]
     rows = list(zip(*(c.tolist() for c in cols), strict=True))
@@ -131,6 +137,7 @@ def main() -> None:
 
     import_s, first_call_s = startup_cost_s()
     saved_us = baseline_us - step_us
+    print(f"variant {cal.variant}")
     print(f"step (numba kernel, called from Python): {step_us:.3f} us/step over {len(rows)} steps")
     print(f"baseline (allocating numpy, same arithmetic): {baseline_us:.3f} us/step over {m} steps")
     print(f"batch run() over the same inputs: {run_us:.3f} us/step")
@@ -144,6 +151,7 @@ def main() -> None:
     print(
         json.dumps(
             {
+                "variant": cal.variant,
                 "step_us": round(step_us, 3),
                 "baseline_step_us": round(baseline_us, 3),
                 "alloc_blocks_per_step": blocks_per_step,

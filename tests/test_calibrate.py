@@ -123,6 +123,27 @@ def test_a_calibration_runs_the_variant_it_was_fitted_for(noisy, tmp_path):
     assert wrong.returncode == 2 and "was fitted for the variant 'paper-rule'" in wrong.stderr
 
 
+def test_a_cusum_variant_is_whitened_on_the_vehicles_own_logs(noisy, tmp_path):
+    """--variant cusum: the change detection's whitening and h are fitted on these logs (a
+    noisier plant: not the bundled fit of our own), h at least the 10 h horizon's at the
+    profile's step and a margin above the logs' peak g; the test logs replay NONE with it."""
+    from sbw_can.sim.cusum import horizon_threshold
+    from sbw_can.sim.params import load_settings
+
+    out = tmp_path / "cusum.toml"
+    r = sbw("calibrate", *noisy["train"], "--variant", "cusum", "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    fit = json.loads(r.stdout)["cusum"]
+    assert fit["h_theory"] == pytest.approx(horizon_threshold(1.0, 10.0, 0.005))
+    for h, peak in zip(fit["h"], fit["peak"], strict=True):
+        assert h >= max(fit["h_theory"], 1.25 * peak) - 1e-9
+    written, bundled = load_settings(out)["cusum"]["cusum"], load_settings(None)["cusum"]["cusum"]
+    assert written["ar_1"] != bundled["ar_1"] and written["h"] == pytest.approx(fit["h"], abs=1e-3)
+    for p in noisy["test"]:
+        s = json.loads(sbw("replay", p, "--calibration", out, "--json").stdout)
+        assert (s["diagnosis"], s["variant"]) == ("NONE", "cusum")
+
+
 def test_too_short_too_quiet_and_a_single_log_are_refused(tmp_path):
     short = log(tmp_path / "short.log", speed_m_s=15.0, duration_s=5.0)
     quiet = [log(tmp_path / f"q{k}.log", speed_m_s=15.0, maneuver="straight", duration_s=30.0, seed=k)

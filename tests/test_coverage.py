@@ -119,6 +119,9 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
     channel = f"cov-{uuid.uuid4().hex[:6]}"
     emu, mon, sup_bus, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(4))
     engine, supervisor, stop = MonitorEngine(cal, layout), Supervisor(layout), threading.Event()
+    # Three Python threads share one GIL here: a 50 ms scheduling pause of this host would be a
+    # silent monitor (SAFE_STOP, tested elsewhere), not the blind steps this test is about.
+    supervisor.logic.silence_s = 0.5
     threads = [
         threading.Thread(target=run_monitor, args=(mon, engine, stop)),
         threading.Thread(target=supervisor.run, args=(sup_bus, stop)),

@@ -76,7 +76,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.campaign import MARGIN, RESIDUALS, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
-    from sbw_can.sim.design import choice_from_settings, design
+    from sbw_can.sim.cusum import RESIDUAL_NAMES as CUSUM_RESIDUALS
+    from sbw_can.sim.cusum import CusumFit, fit_on_series, render_section
+    from sbw_can.sim.design import DesignChoice, choice_from_settings, design
     from sbw_can.sim.params import load_settings, load_vehicle
     from sbw_can.sim.thresholds import (
         MIN_BIN_S,
@@ -102,6 +104,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     variant = args.variant or settings["default_variant"]
     # designed at the profile's step, for its vehicle file
     choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
+    # a variant's change detection is whitened on these logs too, after their thresholds
+    with_cusum = bool(choice.cusum_h)
+    choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     layout = profile.layout()
     # The yaw-rate sensor's noise on these logs sets the observers' noise ratios Q/R; its
     # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
@@ -170,8 +175,22 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
 
     held = [k for k in range(len(samples)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(samples) - 1]
     kept = [s for k, s in enumerate(samples) if k not in held]
+
+    def with_fit(chosen: list[int], thr) -> tuple[DesignChoice, CusumFit | None]:
+        """The variant on these thresholds; its change detection fitted on these logs."""
+        on = with_thresholds(choice, thr)
+        if not with_cusum:
+            return on, None
+        series = []
+        for k in chosen:
+            _, _, tr = replay(args.logs[k], design(vehicle, on), layout, keep=True, spec=spec)
+            z = tr.rho_deg / tr.threshold_deg
+            series.append(z[tr.status == fm.Status.ACTIVE][:, [RESIDUALS.index(r) for r in CUSUM_RESIDUALS]])
+        got = fit_on_series(series, profile.step_s, margin=margin)
+        return dataclasses.replace(on, cusum_k=got.k, cusum_ar=got.ar, cusum_h=got.h), got
+
     thr_kept, _, _, _ = fit(kept)
-    cal_kept = design(vehicle, with_thresholds(choice, thr_kept))
+    cal_kept = design(vehicle, with_fit([k for k in range(len(samples)) if k not in held], thr_kept)[0])
     holdout = []
     for k in held:
         engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True, spec=spec)
@@ -184,6 +203,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
             "steps_over_threshold": int(over.any(axis=1).sum()),
         })  # fmt: skip
     thr, covered, seconds, stats = fit(samples)
+    _, cusum = with_fit(list(range(len(samples))), thr)
     deg = math.degrees
     bins = [
         {
@@ -221,9 +241,11 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f"bin_active_s = [{', '.join(f'{s:.1f}' for s in seconds)}]",
     ])  # fmt: skip
     ratios = (choice.ratio1, choice.ratio2, choice.ratio3)
+    block = None if cusum is None else render_section(variant, cusum)
     write_section(
-        out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios, make_default=True
-    )
+        out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios, make_default=True,
+        cusum=block,
+    )  # fmt: skip
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
         "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
@@ -232,6 +254,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         "ratio3": choice.ratio3, "isolation": choice.isolation,
         "held_out": holdout, "held_out_false_diagnoses": false,
         "min_bin_s": MIN_BIN_S, "output": str(args.output),
+        "cusum": None if cusum is None else {"h": cusum.h, "h_theory": cusum.h_theory, "peak": cusum.peak},
     }  # fmt: skip
 
 

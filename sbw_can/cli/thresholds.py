@@ -74,12 +74,24 @@ def run(args: argparse.Namespace) -> int:
     )
     print(f"variant {choice.variant}, {args.seeds} seeds x {args.duration:g} s per speed and manoeuvre")
     print(format_table(stats, fixed, adaptive))
+    settings = load_settings(settings_path())
+    var = settings["variant"][choice.variant]
+    use_adaptive = bool(var.get("adaptive_thresholds", False))
+    thr = adaptive if use_adaptive else fixed
+    block = None
+    if var.get("evaluation", "threshold") == "cusum":  # its change detection, on these thresholds
+        from sbw_can.sim.campaign import with_thresholds
+        from sbw_can.sim.cusum import fit_cusum, format_fit, render_section
+
+        fit = fit_cusum(with_thresholds(choice, thr), seeds=range(args.seeds), duration_s=args.duration)
+        print(format_fit(fit))
+        block = render_section(choice.variant, fit)
     if target is not None:
-        settings = load_settings(settings_path())
-        use_adaptive = bool(settings["variant"][choice.variant].get("adaptive_thresholds", False))
-        write_section(target, choice.variant, adaptive if use_adaptive else fixed, settings_path())
+        write_section(target, choice.variant, thr, settings_path(), cusum=block)
         kind = "adaptive" if use_adaptive else "fixed"
-        print(f"wrote thresholds.{choice.variant} ({kind}) to {target}")
+        print(
+            f"wrote thresholds.{choice.variant} ({kind}){' and its CUSUM fit' if block else ''} to {target}"
+        )
         if settings_path() is None or os.path.realpath(settings_path()) != os.path.realpath(target):
             print(f"the programs run with it when {SETTINGS_ENV}={target} is set")
     return 0

@@ -54,7 +54,7 @@ def _from_json(raw: dict) -> Calibration:
     fields = {}
     for f in dataclasses.fields(Calibration):
         v = raw[f.name]
-        if f.name in ("obs1", "obs2", "obs3", "bicycle"):
+        if f.name in ("obs1", "obs2", "obs3", "bicycle", "cusum_ar"):
             v = tuple(tuple(float(x) for x in row) for row in v)
         elif isinstance(v, list):
             v = tuple(v)

@@ -125,10 +125,40 @@ class DesignChoice:
     threshold_gain_b: tuple[float, ...] = (0.0, 0.0)
     excitation_tau_s: float = 1.0
     excitation_cap_deg: float = 5.0
+    # Change detection beside the thresholds (firmware_model.cusum; empty h: off): Page's
+    # reference k, per structured residual (rho_b, rho3, rho1) the AR(2) whitening
+    # (a1, a2, sigma_e) and h, fitted from fault-free runs (sbw_can.sim.cusum).
+    cusum_k: float = 1.0
+    cusum_ar: tuple[tuple[float, float, float], ...] = ()
+    cusum_h: tuple[float, ...] = ()
 
 
-def choice_from_settings(settings: dict, variant: str | None = None) -> DesignChoice:
-    """Build a `DesignChoice` from calibration.toml for one of its variants."""
+def _cusum_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> dict:
+    """The DesignChoice fields of a variant's change detection: none unless its
+    `evaluation` is "cusum", then its fit from the settings' [cusum.<variant>] (without
+    one and not `need_fit`: off, as the campaign that makes the fit runs)."""
+    evaluation = var.get("evaluation", "threshold")
+    if evaluation == "threshold":
+        return {}
+    if evaluation != "cusum":
+        raise ValueError(
+            f"variant {variant!r}: evaluation must be 'threshold' or 'cusum', not {evaluation!r}"
+        )
+    fit = settings.get("cusum", {}).get(variant)
+    if fit is None and not need_fit:
+        return {}
+    if fit is None:
+        raise ValueError(
+            f"variant {variant!r} evaluates by CUSUM but the settings hold no [cusum.{variant}] fit: "
+            f"`sbw-can thresholds --write --variant {variant}` makes it"
+        )
+    rows = tuple(tuple(float(x) for x in fit[f"ar_{name}"]) for name in ("b", "3", "1"))
+    return {"cusum_k": float(fit["k"]), "cusum_ar": rows, "cusum_h": tuple(float(h) for h in fit["h"])}
+
+
+def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: bool = True) -> DesignChoice:
+    """Build a `DesignChoice` from calibration.toml for one of its variants; `cusum_fit`
+    False: a CUSUM variant without its fit yet runs on its thresholds alone."""
     try:
         variant = variant or settings["default_variant"]
         core = settings["core"]
@@ -171,6 +201,7 @@ def choice_from_settings(settings: dict, variant: str | None = None) -> DesignCh
             threshold_gain_b=row("gainb", float, 0.0),
             excitation_tau_s=float(core["excitation_tau_s"]),
             excitation_cap_deg=float(core["excitation_cap_deg"]),
+            **_cusum_fields(settings, variant, var, cusum_fit),
         )
     except KeyError as exc:
         raise ValueError(f"calibration settings: missing {exc} (variant {variant!r})") from exc
@@ -239,4 +270,7 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         * choice.jump_current_A
         * p.torque_per_amp_N_m_A
         / p.J_w_kg_m2,
+        cusum_k=choice.cusum_k,
+        cusum_ar=choice.cusum_ar,
+        cusum_h=choice.cusum_h,
     )

@@ -164,7 +164,13 @@ def choice_at_noise(variant: str, noise: float, seeds: int) -> DesignChoice:
     choice = replace(choice, ratio1=choice.ratio1 * k, ratio2=choice.ratio2 * k, ratio3=choice.ratio3 * k)
     stats = no_fault_stats(choice, seeds=range(seeds), noise=noise)
     adaptive = any(g > 0 for g in (*choice.threshold_gain1, *choice.threshold_gain2))
-    return with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
+    choice = with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
+    if choice.cusum_h:  # its change detection refit on the new thresholds at that noise
+        from sbw_can.sim.cusum import fit_cusum
+
+        fit = fit_cusum(choice, seeds=range(seeds), noise=noise)
+        choice = replace(choice, cusum_k=fit.k, cusum_ar=fit.ar, cusum_h=fit.h)
+    return choice
 
 
 def jobs(plan: Plan) -> list[tuple]:
@@ -184,7 +190,7 @@ def jobs(plan: Plan) -> list[tuple]:
         ):
             for j in range(plan.fault_free_seeds):
                 sc = replace(_scenario("none", 0.0, v, m, 2000 + j, mis, noise), duration_s=plan.fault_free_s)
-                out.append((choice, variant, sc, 0.0, noise, j, plan.fault_free_seeds))
+                out.append((choices[noise], variant, sc, 0.0, noise, j, plan.fault_free_seeds))
     return out
 
 

@@ -54,7 +54,7 @@ def recompute(
     """Run the campaign; returns the design choice, the statistics, fixed and adaptive fits."""
     settings = load_settings(settings_path())
     variant = variant or settings["default_variant"]
-    choice = choice_from_settings(settings, variant)
+    choice = choice_from_settings(settings, variant, cusum_fit=False)  # thresholds first, on |rho'|
     stats = no_fault_stats(choice, speeds, seeds=seeds, duration_s=duration_s)
     return choice, stats, fit_thresholds(stats, adaptive=False), fit_thresholds(stats, adaptive=True)
 
@@ -133,6 +133,7 @@ def write_section(
     fresh: bool = False,
     ratios: tuple[float, ...] | None = None,
     make_default: bool = False,
+    cusum: str | None = None,
 ) -> None:
     """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
     missing file starts as a copy of `base` (default: the bundled calibration.toml).
@@ -141,7 +142,8 @@ def write_section(
     `fresh`: start from `base` even where `path` exists; `ratios`: the variant's noise
     ratios (observers 1, 2, 3) written in its [variant.<variant>] table; `make_default`:
     the file's default_variant becomes this one (a vehicle's calibration runs what was
-    fitted, not the bundled default with thresholds of our own plant)."""
+    fitted, not the bundled default with thresholds of our own plant); `cusum`: the
+    variant's marked [cusum.<variant>] block (`sbw_can.sim.cusum`), replaced or appended."""
     path = Path(path)
     if in_package(path):
         raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
@@ -173,6 +175,11 @@ def write_section(
         )
         if not found:
             raise ValueError(f"{path}: no default_variant line")
+    if cusum is not None:
+        fit = re.compile(rf"# BEGIN cusum\.{re.escape(variant)}\n.*?# END cusum\.{re.escape(variant)}", re.S)
+        text = (
+            fit.sub(lambda _: cusum, text) if fit.search(text) else text.rstrip("\n") + "\n\n" + cusum + "\n"
+        )
     if provenance is not None:
         made = re.compile(r"# BEGIN calibrated\n.*?# END calibrated\n?", re.S)
         block = f"# BEGIN calibrated\n{provenance.strip()}\n# END calibrated\n"
