@@ -89,9 +89,11 @@ from firmware_model.layout import (
     S_DIAG,
     S_EXC_STANDIN,
     S_GAP,
+    S_GAP_RUN,
     S_I_HOLD,
     S_NEED_INIT,
     S_PENDING,
+    S_R_HOLD,
     S_STATUS,
     S_STEPS,
     S_V_HOLD,
@@ -123,6 +125,7 @@ from firmware_model.layout import (
     XB,
     R,
 )  # fmt: skip
+from firmware_model.ride import restore_missed, ride_through
 
 
 def _fresh() -> np.ndarray:
@@ -192,32 +195,6 @@ def _advance(c, s, n, k0, w, i, r, d):
 
 
 @njit(cache=True, nogil=True)
-def _ride_through(c, s, hw):
-    """An invalid step within the ride-through budget: each observer predicts open loop,
-    on the last valid current and its own yaw-rate estimate in place of the measurement
-    (so the innovation L (r_hat - r) of eq. (5) is zero), the bicycle model on the last
-    valid steer angle, all at the last valid speed; each residual filter runs on, on its
-    last residual held. No decision: a gap of a few steps costs no warm-up, and a fault
-    that starts in it shows once the inputs return."""
-    n, k0, w, _ = grid(c, s[S_V_HOLD])
-    obs = C_OBS + k0 * N_ROW
-    i_hold = s[S_I_HOLD]
-    observer(c, obs, w, s, X1, i_hold, s[X1 + R])
-    observer(c, obs + n * N_ROW, w, s, X2, i_hold, s[X2 + R])
-    observer(c, obs + 2 * n * N_ROW, w, s, X3, i_hold, s[X3 + R])
-    bicycle(c, int(c[C_BIKE]) + k0 * N_BROW, w, s, XB, s[S_D_HOLD])
-    biquad(c, s, W1, s[RAW1])
-    biquad(c, s, W2, s[RAW2])
-    biquad(c, s, W4, s[RAW3])
-    biquad(c, s, W5, s[RAWB])
-    excitation(c, s, hw)
-    s[S_STATUS] = Status.INPUT_INVALID.value
-    for q in (FILT1, FILT2, FILT3, FILTB):
-        s[q] = 0.0
-    return 0.0, 0.0, int(s[S_DIAG]), Status.INPUT_INVALID.value
-
-
-@njit(cache=True, nogil=True)
 def step_kernel(
     c: np.ndarray, s: np.ndarray, i: float, r: float, d: float, v: float, hw: float
 ) -> tuple[float, float, int, int]:
@@ -236,7 +213,7 @@ def step_kernel(
     if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
         if s[S_NEED_INIT] == 0.0 and s[S_GAP] < c[C_RIDE]:
             s[S_GAP] += 1.0
-            return _ride_through(c, s, hw)
+            return ride_through(c, s, hw)
         return _not_running(s, Status.INPUT_INVALID.value)
     if not (v >= c[C_VMIN] and v <= c[C_VMAX]):
         return _not_running(s, Status.SUSPENDED.value)
@@ -244,12 +221,15 @@ def step_kernel(
     if not math.isfinite(c[int(c[C_THR]) + k]):  # a speed the calibration had no data for
         return _not_running(s, Status.SUSPENDED.value)
     if s[S_GAP] > 0.0:
+        if s[S_STATUS] == Status.INPUT_INVALID.value:
+            restore_missed(c, s, i, r, d)  # the lost sample's share of the prediction
         if s[S_STATUS] == Status.INPUT_INVALID.value and s[S_WARM] < c[C_SETTLE]:
             # back from a gap: the observers' correction of what they predicted is a
             # transient of the residuals, not a fault; decisions wait it out (INIT)
             s[S_WARM] = c[C_SETTLE]
         s[S_GAP] -= 1.0  # a valid step pays back one step of the ride-through budget
     s[S_I_HOLD] = i
+    s[S_R_HOLD] = r
     s[S_V_HOLD] = v
     s[S_D_HOLD] = d
     if s[S_NEED_INIT] != 0.0:
@@ -276,6 +256,7 @@ def step_kernel(
         cusum_clear(s, True)
         s[S_NEED_INIT] = 0.0
         s[S_GAP] = 0.0
+        s[S_GAP_RUN] = 0.0
         s[S_WARM] = c[C_WARMUP]
         s[S_PENDING] = 0.0
 

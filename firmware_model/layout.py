@@ -67,7 +67,12 @@ S_EXC_STANDIN = 54  # E holds the cap for a command unknown since the start
 S_CU = 55
 SZ1, SZ2, SG_UP, SG_DOWN = range(4)
 N_CU_S = 4
-N_S = S_CU + N_CU * N_CU_S
+# Riding through a gap (firmware_model.ride): the last valid yaw rate, the yaw rate each
+# observer was advanced on in the gap, and the invalid steps in a row ridden through.
+S_R_HOLD = S_CU + N_CU * N_CU_S
+S_R_USED = S_R_HOLD + 1  # N_OBS values
+S_GAP_RUN = S_R_USED + N_OBS
+N_S = S_GAP_RUN + 1
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1

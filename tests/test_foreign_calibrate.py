@@ -103,22 +103,31 @@ def _lose_yaw_frames(src: Path, dst: Path, seed: int) -> int:
 
 def test_the_signature_variant_rides_over_lost_yaw_frames(calibrated, tmp_path):
     """Calibrated for the signature rule (`--variant shipped`), the file runs it. Clean
-    slaloms stay NONE with one YAW_SENSOR frame lost every 0.5 s: the variant's 20 ms wait
-    after a gap covers rho3's transient (seed 20 drew FAULT_UNISOLATED without it,
-    docs/isolation.md). A yaw-rate bias on such a log is named."""
+    slaloms stay NONE with one YAW_SENSOR frame lost every 0.5 s, with the variant's 20 ms
+    wait after a gap and without it: the lost sample's correction restored once the frames
+    return (firmware_model.ride) takes rho3's transient away (seed 20 drew FAULT_UNISOLATED
+    with neither, docs/isolation.md). A yaw-rate bias on such a log is named."""
     logs, _, _ = calibrated
     cal = tmp_path / "signature.toml"
     out = sbw("calibrate", *logs[:3], "--profile", PROFILE, "--variant", "shipped", "--output", cal)
     assert out.returncode == 0, out.stderr
+    text = cal.read_text()
+    no_wait = tmp_path / "no-wait.toml"
+    no_wait.write_text(text.replace("\nsettle_s = 0.02\n", "\nsettle_s = 0.0\n", 1))
+    assert no_wait.read_text() != text
     for seed in (17, 18, 20):
         log, gappy = tmp_path / f"clean{seed}.log", tmp_path / f"gappy{seed}.log"
         out = sbw("emulate", "--profile", PROFILE, "--speed", 15, "--duration", 14, "--seed", seed,
                   "--output", log)  # fmt: skip
         assert out.returncode == 0, out.stderr
         assert _lose_yaw_frames(log, gappy, seed) >= 20
-        for p in (log, gappy):
-            s = sbw("replay", p, "--profile", PROFILE, "--calibration", cal, "--json")
-            assert s.returncode == 0 and json.loads(s.stdout)["diagnosis"] == "NONE", (p.name, s.stdout)
+        for p, c in ((log, cal), (gappy, cal), (gappy, no_wait)):
+            s = sbw("replay", p, "--profile", PROFILE, "--calibration", c, "--json")
+            assert s.returncode == 0 and json.loads(s.stdout)["diagnosis"] == "NONE", (
+                p.name,
+                c.name,
+                s.stdout,
+            )
     faulty = tmp_path / "faulty.log"
     out = sbw("inject", gappy, "--profile", PROFILE, "--fault", "yaw-rate-bias", "--magnitude", "2.8",
               "--onset", "9", "--output", faulty)  # fmt: skip

@@ -94,3 +94,34 @@ def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated(cal
     worst = max(r.worst_delay_s for r in gap if r.worst_delay_s is not None)
     assert worst <= max(r.worst_delay_s for r in ref if r.worst_delay_s is not None) + 0.010
     assert all(math.isfinite(r.worst_delay_s) for r in gap if r.worst_delay_s is not None)
+
+
+def test_after_a_one_step_gap_the_observers_stand_where_the_neighbours_mean_puts_them(cal):
+    """The lost sample's correction restored (firmware_model.ride): a run with step k's
+    inputs lost (NaN) and one with them replaced by the mean of steps k-1 and k+1 leave
+    every observer and the bicycle model in the same state after step k+1, to rounding,
+    since the models are linear. Without the restore the states differ by the missed
+    correction: what the residuals read as a transient after each gap."""
+    from firmware_model.layout import DELTA, X1, X2, X3, XB
+
+    sc = Scenario(speed_m_s=15.0, maneuver="slalom", duration_s=3.0, seed=3)
+    meas = measurements(sc, cal.T_s_s)
+    cols = [meas.current_A, meas.yaw_rate_rad_s, meas.steer_angle_rad, meas.speed_m_s, meas.handwheel_rad]
+    k = 2 * cal.warmup_steps + 37
+    lost = [c.copy() for c in cols]
+    mean = [c.copy() for c in cols]
+    for c_lost, c_mean in zip(lost[:4], mean[:4], strict=True):
+        c_lost[k] = math.nan
+        c_mean[k] = 0.5 * (c_mean[k - 1] + c_mean[k + 1])
+    mean[3][k] = cols[3][k - 1]  # the gap step runs at the last valid speed
+    states = []
+    for inputs in (lost, mean):
+        state = fm.State()
+        for n in range(k + 2):
+            fm.step(cal, state, *(float(c[n]) for c in inputs))
+        states.append(state.s.copy())
+    got, want = states
+    for o in (X1, X2, X3):
+        assert np.allclose(got[o : o + 4], want[o : o + 4], rtol=0, atol=1e-12), o
+    assert np.allclose(got[XB : XB + 2], want[XB : XB + 2], rtol=0, atol=1e-12)
+    assert abs(want[X3 + DELTA]) > 1e-4  # a live state, not zeros
