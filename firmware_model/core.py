@@ -224,8 +224,8 @@ def step_kernel(
         if s[S_STATUS] == Status.INPUT_INVALID.value:
             restore_missed(c, s, i, r, d)  # the lost sample's share of the prediction
         if s[S_STATUS] == Status.INPUT_INVALID.value and s[S_WARM] < c[C_SETTLE]:
-            # back from a gap: the observers' correction of what they predicted is a
-            # transient of the residuals, not a fault; decisions wait it out (INIT)
+            # back from a gap: what the restore cannot know (samples a stalled bus left
+            # stale) is a transient of the residuals, not a fault; decisions wait (INIT)
             s[S_WARM] = c[C_SETTLE]
         s[S_GAP] -= 1.0  # a valid step pays back one step of the ride-through budget
     s[S_I_HOLD] = i

@@ -70,9 +70,11 @@ N_CU_S = 4
 # Riding through a gap (firmware_model.ride): the last valid yaw rate, the yaw rate each
 # observer was advanced on in the gap, and the invalid steps in a row ridden through.
 S_R_HOLD = S_CU + N_CU * N_CU_S
-S_R_USED = S_R_HOLD + 1  # N_OBS values
-S_GAP_RUN = S_R_USED + N_OBS
-N_S = S_GAP_RUN + 1
+RIDE_MAX = 4  # gaps up to this many steps have their lost samples' corrections restored
+S_R_USED = S_R_HOLD + 1  # [step of the gap][observer]: RIDE_MAX x N_OBS values
+S_GAP_RUN = S_R_USED + RIDE_MAX * N_OBS
+S_SCRATCH = S_GAP_RUN + 1  # a correction propagated: N_STATE values (the bicycle's first 2)
+N_S = S_SCRATCH + N_STATE
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1

@@ -7,15 +7,16 @@ no allocation; firmware_model.core calls these).
   angle, all at the last valid speed; each residual filter runs on, on its last residual
   held. No decision: a gap costs no warm-up, and a fault that starts in it shows once the
   inputs return.
-- `restore_missed`, the first valid step after a one-step gap: the gap cost each observer
-  one correction by the measured yaw rate and current, and the bicycle model one steer
-  angle. The models are linear, so the lost sample's share of the prediction is
-  Gamma_r (r_g - r_used) + Gamma_i (i_g - i_hold), and Gamma_d (d_g - d_hold) for the
-  bicycle. With the lost sample estimated as the mean of its two neighbours (the inputs
-  are smooth beside the step), it is added to the prediction before the step's residuals
-  are formed. Without it the transient of the missed correction is read by the residuals
-  for 2-4 steps (rho2 and rho3 reached their thresholds on a 10 ms profile with one lost
-  yaw frame every 0.5 s; docs/isolation.md).
+- `restore_missed`, the first valid step after the gap: the gap cost each observer its
+  corrections by the measured yaw rate and current, and the bicycle model its steer
+  angles. The models are linear, so the lost samples' share of the prediction is each
+  one's Gamma_r (r_g - r_used) + Gamma_i (i_g - i_hold) (Gamma_d (d_g - d_hold) for the
+  bicycle), propagated by the model's own step through the rest of the gap. With the lost
+  samples estimated on the line between the two valid neighbours (the inputs are smooth
+  beside the step), it is added to the prediction before the step's residuals are
+  formed. Without it the missed corrections' transient is read by the residuals: rho2 and
+  rho3 reached their thresholds on a 10 ms profile with one lost yaw frame every 0.5 s,
+  and 4-step gaps drew false diagnoses (docs/isolation.md, docs/coverage.md).
 """
 
 from __future__ import annotations
@@ -34,9 +35,6 @@ from firmware_model.layout import (  # fmt: skip
     FILT2,
     FILT3,
     FILTB,
-    G_I,
-    G_R,
-    GB_D,
     N_BROW,
     N_OBS,
     N_ROW,
@@ -45,12 +43,14 @@ from firmware_model.layout import (  # fmt: skip
     RAW2,
     RAW3,
     RAWB,
+    RIDE_MAX,
     S_D_HOLD,
     S_DIAG,
     S_GAP_RUN,
     S_I_HOLD,
     S_R_HOLD,
     S_R_USED,
+    S_SCRATCH,
     S_STATUS,
     S_V_HOLD,
     W1,
@@ -74,9 +74,11 @@ def ride_through(c, s, hw):
     n, k0, w, _ = grid(c, s[S_V_HOLD])
     obs = C_OBS + k0 * N_ROW
     i_hold = s[S_I_HOLD]
+    m = int(s[S_GAP_RUN])  # the gap's steps before this one
     for j in range(N_OBS):
         o = _OBSERVERS[j]
-        s[S_R_USED + j] = s[o + R]  # the stand-in for the yaw rate, kept for restore_missed
+        if m < RIDE_MAX:  # the stand-in for the yaw rate, kept for restore_missed
+            s[S_R_USED + m * N_OBS + j] = s[o + R]
         observer(c, obs + j * n * N_ROW, w, s, o, i_hold, s[o + R])
     bicycle(c, int(c[C_BIKE]) + k0 * N_BROW, w, s, XB, s[S_D_HOLD])
     biquad(c, s, W1, s[RAW1])
@@ -93,27 +95,34 @@ def ride_through(c, s, hw):
 
 @njit(cache=True, nogil=True)
 def restore_missed(c, s, i, r, d):
-    """The first valid step after a gap ridden through, before its residuals: after a
-    one-step gap, add the lost sample's correction (see the module); after a longer one,
-    nothing (the mean of the neighbours no longer stands for the samples lost)."""
-    if s[S_GAP_RUN] == 1.0:
-        n, k0, w, _ = grid(c, s[S_V_HOLD])  # the row the gap step was predicted at
-        di = 0.5 * (i - s[S_I_HOLD])  # the lost current, the neighbours' mean, less the held one
-        r_lost = 0.5 * (r + s[S_R_HOLD])
-        for j in range(N_OBS):
-            row = C_OBS + k0 * N_ROW + j * n * N_ROW
-            dr = r_lost - s[S_R_USED + j]
-            o = _OBSERVERS[j]
-            for q in range(N_STATE):
-                gi = c[row + G_I + q] + w * (c[row + G_I + q + N_ROW] - c[row + G_I + q])
-                gr = c[row + G_R + q] + w * (c[row + G_R + q + N_ROW] - c[row + G_R + q])
-                s[o + q] += gi * di + gr * dr
-        brow = int(c[C_BIKE]) + k0 * N_BROW
-        dd = 0.5 * (d - s[S_D_HOLD])
-        for q in range(2):
-            g = c[brow + GB_D + q] + w * (c[brow + GB_D + q + N_BROW] - c[brow + GB_D + q])
-            s[XB + q] += g * dd
+    """The first valid step after a gap ridden through, before its residuals: add what the
+    lost samples, interpolated linearly between the last valid sample and this one, would
+    have added to each prediction (see the module), each propagated by the models' own
+    step through the rest of the gap; nothing after a gap longer than RIDE_MAX."""
+    m = int(s[S_GAP_RUN])
     s[S_GAP_RUN] = 0.0
+    if m < 1 or m > RIDE_MAX:
+        return
+    n, k0, w, _ = grid(c, s[S_V_HOLD])  # the row the gap's steps were predicted at
+    for j in range(N_OBS):
+        row = C_OBS + k0 * N_ROW + j * n * N_ROW
+        for q in range(N_STATE):
+            s[S_SCRATCH + q] = 0.0
+        for g in range(m):  # e <- Phi e + Gamma_i di_g + Gamma_r dr_g: the linear step itself
+            a = (g + 1.0) / (m + 1.0)  # the lost sample's place between its neighbours
+            di = a * (i - s[S_I_HOLD])
+            dr = s[S_R_HOLD] + a * (r - s[S_R_HOLD]) - s[S_R_USED + g * N_OBS + j]
+            observer(c, row, w, s, S_SCRATCH, di, dr)
+        o = _OBSERVERS[j]
+        for q in range(N_STATE):
+            s[o + q] += s[S_SCRATCH + q]
+    brow = int(c[C_BIKE]) + k0 * N_BROW
+    s[S_SCRATCH] = 0.0
+    s[S_SCRATCH + 1] = 0.0
+    for g in range(m):
+        bicycle(c, brow, w, s, S_SCRATCH, (g + 1.0) / (m + 1.0) * (d - s[S_D_HOLD]))
+    s[XB] += s[S_SCRATCH]
+    s[XB + 1] += s[S_SCRATCH + 1]
 
 
 flush_stale(globals(), Path(__file__).parent.glob("*.py"))

@@ -96,28 +96,32 @@ def test_campaign_one_step_gaps_no_false_diagnosis_and_faults_still_isolated(cal
     assert all(math.isfinite(r.worst_delay_s) for r in gap if r.worst_delay_s is not None)
 
 
-def test_after_a_one_step_gap_the_observers_stand_where_the_neighbours_mean_puts_them(cal):
-    """The lost sample's correction restored (firmware_model.ride): a run with step k's
-    inputs lost (NaN) and one with them replaced by the mean of steps k-1 and k+1 leave
-    every observer and the bicycle model in the same state after step k+1, to rounding,
-    since the models are linear. Without the restore the states differ by the missed
-    correction: what the residuals read as a transient after each gap."""
+@pytest.mark.parametrize("length", [1, 2, 4])
+def test_after_a_gap_the_observers_stand_where_the_interpolated_samples_put_them(cal, length):
+    """The lost samples' corrections restored (firmware_model.ride): a run with `length`
+    steps of inputs lost (NaN) from step k, ridden through, and one with them replaced by
+    the line between steps k-1 and k+length leave every observer and the bicycle model in
+    the same state after step k+length, to rounding, since the models are linear. Without
+    the restore the states differ by the missed corrections: what the residuals read as
+    a transient after each gap."""
     from firmware_model.layout import DELTA, X1, X2, X3, XB
 
+    cal = replace(cal, ride_through_steps=length)
     sc = Scenario(speed_m_s=15.0, maneuver="slalom", duration_s=3.0, seed=3)
     meas = measurements(sc, cal.T_s_s)
     cols = [meas.current_A, meas.yaw_rate_rad_s, meas.steer_angle_rad, meas.speed_m_s, meas.handwheel_rad]
-    k = 2 * cal.warmup_steps + 37
+    k, end = 2 * cal.warmup_steps + 37, 2 * cal.warmup_steps + 37 + length
     lost = [c.copy() for c in cols]
-    mean = [c.copy() for c in cols]
-    for c_lost, c_mean in zip(lost[:4], mean[:4], strict=True):
-        c_lost[k] = math.nan
-        c_mean[k] = 0.5 * (c_mean[k - 1] + c_mean[k + 1])
-    mean[3][k] = cols[3][k - 1]  # the gap step runs at the last valid speed
+    line = [c.copy() for c in cols]
+    for c_lost, c_line in zip(lost[:4], line[:4], strict=True):
+        c_lost[k:end] = math.nan
+        a = np.arange(1, length + 1) / (length + 1)
+        c_line[k:end] = c_line[k - 1] + a * (c_line[end] - c_line[k - 1])
+    line[3][k:end] = cols[3][k - 1]  # the gap's steps run at the last valid speed
     states = []
-    for inputs in (lost, mean):
+    for inputs in (lost, line):
         state = fm.State()
-        for n in range(k + 2):
+        for n in range(end + 1):
             fm.step(cal, state, *(float(c[n]) for c in inputs))
         states.append(state.s.copy())
     got, want = states

@@ -103,9 +103,11 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     settings = load_settings(settings_path())
     variant = args.variant or settings["default_variant"]
     # designed at the profile's step, for its vehicle file
-    choice = dataclasses.replace(choice_from_settings(settings, variant), T_s_s=profile.step_s)
+    choice = dataclasses.replace(
+        choice_from_settings(settings, variant, cusum_fit=False), T_s_s=profile.step_s
+    )
     # a variant's change detection is whitened on these logs too, after their thresholds
-    with_cusum = bool(choice.cusum_h)
+    with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     layout = profile.layout()
     # The yaw-rate sensor's noise on these logs sets the observers' noise ratios Q/R; its

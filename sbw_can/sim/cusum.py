@@ -41,15 +41,14 @@ from sbw_can.sim.campaign import (
     noise_fields,
     pool_map,
 )
-from sbw_can.sim.design import DesignChoice
+from sbw_can.sim.design import CUSUM_RESIDUALS, DesignChoice
 from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
 from sbw_can.sim.simulate import run_scenario
 
 CUSUM_K = 1.0  # Page's reference: half the 2 sigma_e change the detector is tuned to
 HORIZON_H = 10.0  # one false alarm per this many hours of driving (the horizon)
 N_TESTS = 2 * N_CU  # a g+ and a g- per structured residual share the horizon
-RESIDUALS = ("b", "3", "1")  # the order of firmware_model.layout's CU_B, CU_3, CU_1
-RESIDUAL_NAMES = ("rhob", "rho3", "rho1")  # the same, as sbw_can.sim.campaign.RESIDUALS names them
+RESIDUAL_NAMES = ("rhob", "rho3", "rho1")  # CUSUM_RESIDUALS as sbw_can.sim.campaign.RESIDUALS names them
 _SIEGMUND_B = 1.166  # the overshoot correction of Siegmund's approximation
 
 
@@ -244,7 +243,7 @@ def render_section(variant: str, fit: CusumFit) -> str:
         f"k = {fit.k:g}",
         f"horizon_h = {fit.horizon_h:g}",
     ]
-    for name, (a1, a2, sigma_e) in zip(RESIDUALS, fit.ar, strict=True):
+    for name, (a1, a2, sigma_e) in zip(CUSUM_RESIDUALS, fit.ar, strict=True):
         lines.append(f"ar_{name} = [{a1:.6f}, {a2:.6f}, {sigma_e:.6f}]")
     lines.append(f"peak = [{', '.join(f'{p:.3f}' for p in fit.peak)}]")
     lines.append(f"h = [{', '.join(f'{h:.3f}' for h in fit.h)}]")
@@ -259,6 +258,6 @@ def format_fit(fit: CusumFit) -> str:
         f"Siegmund ({N_TESTS} one-sided tests); fault-free steps {fit.samples}",
         f"{'residual':>9s} | {'a1':>8s} {'a2':>8s} {'sigma_e':>8s} | {'peak g':>7s} {'h':>7s}",
     ]
-    for name, (a1, a2, sigma_e), p, h in zip(RESIDUALS, fit.ar, fit.peak, fit.h, strict=True):
+    for name, (a1, a2, sigma_e), p, h in zip(CUSUM_RESIDUALS, fit.ar, fit.peak, fit.h, strict=True):
         lines.append(f"{'rho' + name:>9s} | {a1:8.4f} {a2:8.4f} {sigma_e:8.4f} | {p:7.2f} {h:7.2f}")
     return "\n".join(lines)

@@ -133,6 +133,11 @@ class DesignChoice:
     cusum_h: tuple[float, ...] = ()
 
 
+# The structured residuals of the change detection, in firmware_model.layout's order
+# (CU_B, CU_3, CU_1): the suffixes of a [cusum.<variant>] fit's ar_* rows.
+CUSUM_RESIDUALS = ("b", "3", "1")
+
+
 def _cusum_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> dict:
     """The DesignChoice fields of a variant's change detection: none unless its
     `evaluation` is "cusum", then its fit from the settings' [cusum.<variant>] (without
@@ -152,7 +157,7 @@ def _cusum_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> di
             f"variant {variant!r} evaluates by CUSUM but the settings hold no [cusum.{variant}] fit: "
             f"`sbw-can thresholds --write --variant {variant}` makes it"
         )
-    rows = tuple(tuple(float(x) for x in fit[f"ar_{name}"]) for name in ("b", "3", "1"))
+    rows = tuple(tuple(float(x) for x in fit[f"ar_{name}"]) for name in CUSUM_RESIDUALS)
     return {"cusum_k": float(fit["k"]), "cusum_ar": rows, "cusum_h": tuple(float(h) for h in fit["h"])}
 
 
