@@ -142,6 +142,21 @@ def test_a_cusum_variant_is_whitened_on_the_vehicles_own_logs(noisy, tmp_path):
     for p in noisy["test"]:
         s = json.loads(sbw("replay", p, "--calibration", out, "--json").stdout)
         assert (s["diagnosis"], s["variant"]) == ("NONE", "cusum")
+    # settings without a fit yet (a user's copy made before it): calibrate makes one
+    import os
+    import re
+
+    from sbw_can.sim.thresholds import bundled_settings_path
+
+    bare = tmp_path / "bare.toml"
+    text = bundled_settings_path().read_text()
+    bare.write_text(re.sub(r"# BEGIN cusum\.cusum\n.*?# END cusum\.cusum\n", "", text, flags=re.S))
+    assert "cusum" not in load_settings(bare).get("cusum", {})
+    again = tmp_path / "again.toml"
+    env = {**os.environ, "SBW_CAN_SETTINGS": str(bare)}
+    r = sbw("calibrate", *noisy["train"], "--variant", "cusum", "--output", again, env=env)
+    assert r.returncode == 0, r.stderr
+    assert load_settings(again)["cusum"]["cusum"]["h"] == pytest.approx(fit["h"], abs=1e-3)
 
 
 def test_too_short_too_quiet_and_a_single_log_are_refused(tmp_path):
