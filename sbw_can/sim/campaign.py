@@ -107,6 +107,20 @@ def noise_fields(noise: float) -> dict[str, float]:
     }
 
 
+def fault_free_runs(
+    speeds: Iterable[float], maneuvers: Iterable[str], seeds: Iterable[int], duration_s: float, noise: float
+) -> list[Scenario]:
+    """Fault-free scenarios for every speed x manoeuvre x seed, in that order; `noise`
+    scales the plant's steer-angle and yaw-rate sensor noise."""
+    noisy = noise_fields(noise) if noise != 1.0 else {}
+    return [
+        Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s, **noisy)
+        for v in speeds
+        for m in maneuvers
+        for s in seeds
+    ]
+
+
 def no_fault_stats(
     choice: DesignChoice,
     speeds: Iterable[float] = THRESHOLD_SPEEDS_M_S,
@@ -118,13 +132,7 @@ def no_fault_stats(
     """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them; `noise`
     scales the plant's steer-angle and yaw-rate sensor noise."""
     speeds, maneuvers, seeds = tuple(speeds), tuple(maneuvers), tuple(seeds)
-    noisy = noise_fields(noise) if noise != 1.0 else {}
-    jobs = [
-        (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s, **noisy))
-        for v in speeds
-        for m in maneuvers
-        for s in seeds
-    ]
+    jobs = [(choice, sc) for sc in fault_free_runs(speeds, maneuvers, seeds, duration_s, noise)]
     out = pool_map(_stats_job, jobs)
     shape = (len(speeds), len(maneuvers), len(seeds))
     peak = np.array([o[0] for o in out]).reshape(*shape, N_RES + 2)

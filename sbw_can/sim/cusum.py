@@ -38,7 +38,7 @@ from sbw_can.sim.campaign import (
     MARGIN,
     THRESHOLD_SPEEDS_M_S,
     calibration_for,
-    noise_fields,
+    fault_free_runs,
     pool_map,
 )
 from sbw_can.sim.design import CUSUM_RESIDUALS, DesignChoice
@@ -219,13 +219,7 @@ def fit_cusum(
     worker: only sums and peaks come back); `noise` scales the plant's sensor noise as in
     `no_fault_stats`."""
     base = replace(choice, cusum_ar=(), cusum_h=())
-    noisy = noise_fields(noise) if noise != 1.0 else {}
-    runs = [
-        Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s, **noisy)
-        for v in speeds
-        for m in maneuvers
-        for s in seeds
-    ]
+    runs = fault_free_runs(speeds, maneuvers, seeds, duration_s, noise)
     parts = pool_map(_sums_job, [(base, sc) for sc in runs])
     sums = sum(parts[1:], parts[0])
     ar = fit_ar2(sums)
