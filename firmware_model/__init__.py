@@ -9,7 +9,7 @@ from firmware_model.enums import Diagnosis, Status
 
 __all__ = ["Calibration", "Diagnosis", "State", "Status", "Trace", "reset", "run", "step"]
 # name -> the module that defines it, loaded on first use (the core loads numba)
-_HOMES = {"Calibration": "calibration", "State": "core", "Trace": "core", "reset": "core", "run": "core"}
+_HOMES = {"Calibration": "calibration", "State": "core", "Trace": "batch", "reset": "core", "run": "batch"}
 _HOMES |= {"step": "core", "core": None}
 
 

@@ -28,6 +28,11 @@ from firmware_model.layout import (
     C_RULE,
     C_SETTLE,
     C_SIGWIN,
+    C_SL_ALPHA,
+    C_SL_CAP,
+    C_SL_THR,
+    C_SL_WIN,
+    C_SLOW,
     C_THR,
     C_VMAX,
     C_VMIN,
@@ -59,6 +64,11 @@ def write_constants(
 
 
 _RULES = {"paper": ISO_PAPER, "signature": ISO_SIGNATURE}
+# the slow thresholds' block in its rows' order (SL_THR_B, SL_THR_3, SL_THR_1, then gains)
+_SLOW_TABLES = (
+    "slow_threshold_b_rad_s", "slow_threshold3_rad", "slow_threshold1_rad",
+    "slow_gain_b", "slow_gain3", "slow_gain1",
+)  # fmt: skip
 _TABLES = (
     "threshold1_rad", "threshold2_rad", "threshold_gain1", "threshold_gain2",
     "threshold3_rad", "threshold_gain3", "threshold_b_rad_s", "threshold_gain_b",
@@ -121,6 +131,20 @@ class Calibration:
     cusum_k: float = 1.0
     cusum_ar: tuple[tuple[float, float, float], ...] = ()
     cusum_h: tuple[float, ...] = ()
+    # Slow faults (firmware_model.drift, signature rule only; off at slow_alpha 0): the
+    # forgetting weight 1 - lambda per step, the slow window (steps), the command level
+    # assumed while the handwheel is unknown (rad), and per grid row the slow thresholds
+    # thr0 + g |command| of the offsets of rho_b (rad/s), rho3 and rho1 (rad); empty
+    # thresholds: the estimates run and decide nothing (a campaign that fits them).
+    slow_alpha: float = 0.0
+    slow_window_steps: int = 0
+    slow_cap_rad: float = 0.0
+    slow_threshold_b_rad_s: tuple[float, ...] = ()
+    slow_threshold3_rad: tuple[float, ...] = ()
+    slow_threshold1_rad: tuple[float, ...] = ()
+    slow_gain_b: tuple[float, ...] = ()
+    slow_gain3: tuple[float, ...] = ()
+    slow_gain1: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         n = self.n_grid
@@ -159,6 +183,16 @@ class Calibration:
                 )
             elif not (min(self.cusum_h) > 0 and self.cusum_k >= 0 and all(map(math.isfinite, self.cusum_h))):
                 problems.append("CUSUM thresholds h must be positive and finite, the reference k >= 0")
+        if self.slow_alpha:
+            tables = [getattr(self, name) for name in _SLOW_TABLES]
+            if self.isolation != "signature" or not 0.0 < self.slow_alpha < 1.0 or self.slow_window_steps < 1:
+                problems.append(
+                    "slow faults need the signature rule, 0 < slow_alpha < 1 and a window >= 1 step"
+                )
+            elif any(tables) and not all(len(t) == n for t in tables):
+                problems.append(f"slow threshold tables must hold {n} values each (or be empty)")
+            elif any(tables) and not all(x > 0 for t in tables[:3] for x in t if not math.isnan(x)):
+                problems.append("slow thresholds must be positive")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
         steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
@@ -218,6 +252,13 @@ class Calibration:
         head[C_MARGIN], head[C_SIGWIN] = self.isolation_margin, self.signature_window_steps
         head[C_JUMP] = self.jump_rad if self.jump_rad > 0.0 else math.inf
         write_constants(head, self.cusum_k, self.cusum_ar, self.cusum_h)
-        buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel()])
+        # unfitted slow thresholds are infinite: the estimates run, nothing crosses
+        slow = np.array(
+            [getattr(self, t) or (math.inf if q < 3 else 0.0,) * n for q, t in enumerate(_SLOW_TABLES)]
+        )
+        head[C_SLOW], head[C_SL_ALPHA] = (1.0 if self.slow_alpha else 0.0), self.slow_alpha
+        head[C_SL_WIN], head[C_SL_CAP] = self.slow_window_steps, self.slow_cap_rad
+        head[C_SL_THR] = head[C_BIKE] + bike.size
+        buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel(), slow.ravel()])
         buf.flags.writeable = False
         return buf

@@ -47,6 +47,7 @@ from numba import njit
 from firmware_model.blocks import bicycle, biquad, command_start, excitation, grid, observer, threshold
 from firmware_model.calibration import Calibration
 from firmware_model.cusum import cusum, cusum_clear
+from firmware_model.drift import slow_clear, slow_rule, slow_track
 from firmware_model.enums import Diagnosis, Status
 from firmware_model.isolation import paper_rule, signature_rule
 from firmware_model.kernel_cache import flush_stale
@@ -60,12 +61,11 @@ from firmware_model.layout import (
     C_RIDE,
     C_RULE,
     C_SETTLE,
+    C_SLOW,
     C_THR,
     C_VMAX,
     C_VMIN,
     C_WARMUP,
-    COL1,
-    COL2,
     CU_1,
     CU_3,
     CU_B,
@@ -94,14 +94,11 @@ from firmware_model.layout import (
     S_NEED_INIT,
     S_PENDING,
     S_R_HOLD,
+    S_SLOW,
     S_STATUS,
     S_STEPS,
     S_V_HOLD,
     S_WARM,
-    SC_RHO3,
-    SC_RHOB,
-    SC_THR3,
-    SC_THRB,
     T_GAIN1,
     T_GAIN2,
     T_GAIN3,
@@ -148,6 +145,11 @@ class State:
     @property
     def status(self) -> Status:
         return Status(int(self.s[S_STATUS]))
+
+    @property
+    def slow(self) -> bool:
+        """The diagnosis was drawn by the slow channel (firmware_model.drift)."""
+        return self.s[S_SLOW] != 0.0
 
     @property
     def rho_raw_rad(self) -> tuple[float, float]:
@@ -254,6 +256,7 @@ def step_kernel(
             s[EXC] = c[C_CAP]
             s[S_EXC_STANDIN] = 1.0
         cusum_clear(s, True)
+        slow_clear(s)
         s[S_NEED_INIT] = 0.0
         s[S_GAP] = 0.0
         s[S_GAP_RUN] = 0.0
@@ -305,32 +308,17 @@ def step_kernel(
         cusum_clear(s, False)  # the observers' transient is no change to accumulate
         return y1, y2, int(s[S_DIAG]), Status.INIT.value
     s[S_STATUS] = Status.ACTIVE.value
+    if c[C_SLOW] != 0.0:  # the offsets' estimates go on after a diagnosis: they size it
+        slow_track(c, s, rho_b, rho3, rho1, hw)
     if s[S_DIAG] != Diagnosis.NONE.value:
         return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
     if c[C_RULE] == ISO_SIGNATURE:
         signature_rule(c, s, max(abs(zb), gb), max(abs(z3), g3), max(abs(z1), g1), jump)
+        if c[C_SLOW] != 0.0 and s[S_DIAG] == Diagnosis.NONE.value:
+            slow_rule(c, s, k, n, hw)
     else:
         paper_rule(c, s, abs(y1) > t1, abs(y2) > t2)
     return y1, y2, int(s[S_DIAG]), Status.ACTIVE.value
-
-
-@njit(cache=True, nogil=True)
-def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status, out_struct):
-    for n in range(i.shape[0]):
-        y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
-        out_f[n, COL1] = y1
-        out_f[n, COL2] = y2
-        out_raw[n, COL1] = s[RAW1]
-        out_raw[n, COL2] = s[RAW2]
-        out_thr[n, COL1] = s[THR1]
-        out_thr[n, COL2] = s[THR2]
-        out_struct[n, SC_RHO3] = s[FILT3]
-        out_struct[n, SC_RHOB] = s[FILTB]
-        out_struct[n, SC_THR3] = s[THR3]
-        out_struct[n, SC_THRB] = s[THRB]
-        out_exc[n] = s[EXC]
-        out_diag[n] = dg
-        out_status[n] = st
 
 
 _DIAGNOSES = tuple(Diagnosis)
@@ -360,70 +348,6 @@ def step(
         cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad
     )
     return y1, y2, _DIAGNOSES[dg], _STATUSES[st]
-
-
-@dataclass(frozen=True, slots=True)
-class Trace:
-    """Per-step outputs of `run`: residuals and thresholds (rad), diagnosis, status."""
-
-    rho_f_rad: np.ndarray  # (n, 2)
-    rho_raw_rad: np.ndarray  # (n, 2)
-    threshold_rad: np.ndarray  # (n, 2) thresholds in force
-    excitation_rad: np.ndarray  # (n,) steering activity E that scaled them
-    diagnosis: np.ndarray  # (n,) int64, Diagnosis values
-    status: np.ndarray  # (n,) int64, Status values
-    # (n, 4) the structured residuals, filtered, and their thresholds (columns SC_*):
-    # rho3' (rad), the bicycle's rho_b' (rad/s), thr3 (rad), thr_b (rad/s)
-    structured: np.ndarray
-
-    def structured_abs(self) -> np.ndarray:
-        """(n, 4) |rho1'|, |rho2'|, |rho3'| (rad) and |rho_b'| (rad/s): every residual a
-        threshold is set on, in the order of the threshold tables."""
-        f = self.structured
-        return np.abs(np.column_stack([self.rho_f_rad, f[:, SC_RHO3], f[:, SC_RHOB]]))
-
-
-def run(
-    cal: Calibration,
-    state: State,
-    current_A: np.ndarray,
-    yaw_rate_rad_s: np.ndarray,
-    steer_angle_rad: np.ndarray,
-    speed_m_s: np.ndarray,
-    handwheel_angle_rad: np.ndarray | None = None,
-) -> Trace:
-    """Run `step` over whole input sequences with the same kernel (batch form)."""
-    n = np.shape(current_A)[0]
-    if handwheel_angle_rad is None:
-        handwheel_angle_rad = np.full(n, math.nan)
-    arrs = [
-        np.ascontiguousarray(a, dtype=np.float64)
-        for a in (current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad)
-    ]
-    if any(a.shape != (n,) for a in arrs):
-        raise ValueError("inputs must be one-dimensional and of equal length")
-    trace = Trace(
-        np.zeros((n, 2)),
-        np.zeros((n, 2)),
-        np.zeros((n, 2)),
-        np.zeros(n),
-        np.empty(n, np.int64),
-        np.empty(n, np.int64),
-        np.zeros((n, 4)),
-    )
-    _run(
-        cal.buffer,
-        state.s,
-        *arrs,
-        trace.rho_f_rad,
-        trace.rho_raw_rad,
-        trace.threshold_rad,
-        trace.excitation_rad,
-        trace.diagnosis,
-        trace.status,
-        trace.structured,
-    )
-    return trace
 
 
 # The kernels above compile in the layout's constants and the enums: their cached code is

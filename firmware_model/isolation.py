@@ -41,8 +41,6 @@ from firmware_model.layout import (  # fmt: skip
     C_MARGIN,
     C_SIGWIN,
     C_WINDOW,
-    PK_1,
-    PK_3,
     PK_B,
     S_DIAG,
     S_PENDING,
@@ -76,10 +74,45 @@ def paper_rule(c, s, c1, c2):
 
 
 @njit(cache=True, nogil=True)
-def _fits(zero, one_a, one_b, margin):
+def fits(zero, one_a, one_b, margin):
     """Both residuals the fault enters crossed, the one it cannot enter a margin below them."""
     lo = min(one_a, one_b)
     return lo >= 1.0 and zero * margin <= lo
+
+
+@njit(cache=True, nogil=True)
+def window_update(s, pending, waited, peaks, zb, z3, z1):
+    """Open an isolation window at the first crossing of zb, z3 or z1 (|rho| / threshold of
+    rho_b, rho3, rho1), or advance the open one: steps waited in s[waited], peaks in
+    s[peaks:peaks + 3] (order b, 3, 1). False while no window is open."""
+    if s[pending] == 0.0:
+        if not (zb > 1.0 or z3 > 1.0 or z1 > 1.0):
+            return False
+        s[pending] = 1.0
+        s[waited] = 0.0
+        s[peaks], s[peaks + 1], s[peaks + 2] = zb, z3, z1
+    else:
+        s[waited] += 1.0
+        s[peaks] = max(s[peaks], zb)
+        s[peaks + 1] = max(s[peaks + 1], z3)
+        s[peaks + 2] = max(s[peaks + 2], z1)
+    return True
+
+
+@njit(cache=True, nogil=True)
+def window_verdict(s, waited, peaks, margin, window):
+    """The Diagnosis value of an open window: the component whose signature fits its
+    peaks, FAULT_UNISOLATED once `window` steps passed without one, else NONE."""
+    pb, p3, p1 = s[peaks], s[peaks + 1], s[peaks + 2]
+    if fits(p3, pb, p1, margin):
+        return Diagnosis.STEER_ANGLE_SENSOR.value
+    if fits(p1, pb, p3, margin):
+        return Diagnosis.YAW_RATE_SENSOR.value
+    if fits(pb, p3, p1, margin):
+        return Diagnosis.MOTOR_OR_CURRENT_SENSOR.value
+    if s[waited] >= window:
+        return Diagnosis.FAULT_UNISOLATED.value
+    return Diagnosis.NONE.value
 
 
 @njit(cache=True, nogil=True)
@@ -87,31 +120,13 @@ def signature_rule(c, s, zb, z3, z1, jump):
     """The signature decision on this step's normalised residuals |rho| / threshold of the
     bicycle residual (zb), rho3 (z3) and rho1 (z1); `jump`: the raw rho1's second difference
     reached the calibration's C_JUMP this step."""
-    if s[S_PENDING] == 0.0:
-        if not (zb > 1.0 or z3 > 1.0 or z1 > 1.0):
-            return
-        s[S_PENDING] = 1.0
-        s[S_WAITED] = 0.0
-        s[PK_B] = zb
-        s[PK_3] = z3
-        s[PK_1] = z1
-        if jump and z1 >= 1.0 and z3 * c[C_MARGIN] <= z1:  # the step of a steer-angle sensor
-            s[S_DIAG] = Diagnosis.STEER_ANGLE_SENSOR.value
-            return
-    else:
-        s[S_WAITED] += 1.0
-        s[PK_B] = max(s[PK_B], zb)
-        s[PK_3] = max(s[PK_3], z3)
-        s[PK_1] = max(s[PK_1], z1)
-    pb, p3, p1, m = s[PK_B], s[PK_3], s[PK_1], c[C_MARGIN]
-    if _fits(p3, pb, p1, m):
+    opening = s[S_PENDING] == 0.0
+    if not window_update(s, S_PENDING, S_WAITED, PK_B, zb, z3, z1):
+        return
+    if opening and jump and z1 >= 1.0 and z3 * c[C_MARGIN] <= z1:  # the step of a steer-angle sensor
         s[S_DIAG] = Diagnosis.STEER_ANGLE_SENSOR.value
-    elif _fits(p1, pb, p3, m):
-        s[S_DIAG] = Diagnosis.YAW_RATE_SENSOR.value
-    elif _fits(pb, p3, p1, m):
-        s[S_DIAG] = Diagnosis.MOTOR_OR_CURRENT_SENSOR.value
-    elif s[S_WAITED] >= c[C_SIGWIN]:
-        s[S_DIAG] = Diagnosis.FAULT_UNISOLATED.value
+        return
+    s[S_DIAG] = window_verdict(s, S_WAITED, PK_B, c[C_MARGIN], c[C_SIGWIN])
 
 
 flush_stale(globals(), Path(__file__).parent.glob("*.py"))

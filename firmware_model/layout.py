@@ -35,7 +35,15 @@ CU_A1, CU_A2, CU_INV_SIGMA, CU_INV_H = range(4)
 N_CU_C = 4  # constants per residual
 CU_B, CU_3, CU_1 = range(3)
 N_CU = 3
-C_OBS = C_CU_AR + N_CU * N_CU_C  # first observer row: observer 1's n rows, then observer 2's, then 3's
+# Slow faults beside both (firmware_model.drift): on (1) or off (0), the forgetting
+# weight 1 - lambda per step, the slow window (steps), the command's slow level assumed
+# while the handwheel angle is unknown (rad), and the index of the slow thresholds'
+# block: rows SL_THR_B, SL_THR_3, SL_THR_1 then their gains, n values each.
+C_SLOW = C_CU_AR + N_CU * N_CU_C
+C_SL_ALPHA, C_SL_WIN, C_SL_CAP, C_SL_THR = range(C_SLOW + 1, C_SLOW + 5)
+SL_THR_B, SL_THR_3, SL_THR_1, SL_GAIN_B, SL_GAIN_3, SL_GAIN_1 = range(6)
+N_SL_ROWS = 6
+C_OBS = C_SL_THR + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
 N_OBS = 3
 # Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order:
 # rho1, rho2 (the paper's), rho3 = delta_hat1 - delta_hat3 and the bicycle's yaw residual.
@@ -58,7 +66,7 @@ S_GAP, S_I_HOLD, S_V_HOLD = range(30, 33)
 X3, XB = 33, 37  # x_hat_3 (4), x_b = [beta, r] (2)
 W4, W5 = 39, 41  # filter states of rho3 and of the bicycle residual rho_b
 RAW3, RAWB, FILT3, FILTB, THR3, THRB = range(43, 49)
-PK_B, PK_3, PK_1 = range(49, 52)  # peaks of rho_b, rho3, rho1 (normalised)
+PK_B, PK_3, PK_1 = range(49, 52)  # peaks of rho_b, rho3, rho1 (normalised; contiguous, in this order)
 S_D_HOLD = 52  # the last valid steer angle (the bicycle's input while riding through)
 S_D1 = 53  # the last first difference of the raw rho1 (rad per step)
 S_EXC_STANDIN = 54  # E holds the cap for a command unknown since the start
@@ -74,9 +82,19 @@ RIDE_MAX = 4  # gaps up to this many steps have their lost samples' corrections 
 S_R_USED = S_R_HOLD + 1  # [step of the gap][observer]: RIDE_MAX x N_OBS values
 S_GAP_RUN = S_R_USED + RIDE_MAX * N_OBS
 S_SCRATCH = S_GAP_RUN + 1  # a correction propagated: N_STATE values (the bicycle's first 2)
-N_S = S_SCRATCH + N_STATE
+# Slow faults (firmware_model.drift): the slow estimates of the raw rho_b, rho3, rho1 and
+# of the driver's road-wheel command, the slow window (open, steps waited, peaks of the
+# normalised estimates, contiguous in CU order as PK_*), and the flag of a diagnosis the slow channel drew.
+S_SL = S_SCRATCH + N_STATE
+SL_B, SL_3, SL_1, SL_CMD = range(S_SL, S_SL + 4)
+S_SL_PENDING, S_SL_WAITED, SPK_B, SPK_3, SPK_1, S_SLOW = range(S_SL + 4, S_SL + 10)
+N_S = S_SL + 10
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1
 # Columns of its (n, 4) structured output: rho3', rho_b', thr3, thr_b.
 SC_RHO3, SC_RHOB, SC_THR3, SC_THRB = range(4)
+# Columns of its (n, 5) slow output: the estimates of rho_b (rad/s), rho3, rho1 (rad),
+# the command's slow level (rad, firmware_model.drift.slow_level), and the slow flag
+# (1: the diagnosis is the slow channel's).
+SLC_B, SLC_3, SLC_1, SLC_CMD, SLC_FLAG = range(5)

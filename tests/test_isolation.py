@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 import firmware_model as fm
-from firmware_model.isolation import _fits, signature_rule
+from firmware_model.isolation import fits, signature_rule
 from firmware_model.layout import C_MARGIN, C_OBS, C_SIGWIN, N_S, S_DIAG, SC_RHO3, SC_RHOB
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.scenario import Scenario
@@ -75,8 +75,8 @@ def test_the_jump_shortcut_names_a_steer_step_only_with_rho3_quiet():
 @given(st.lists(st.floats(0.0, 50.0), min_size=3, max_size=3), st.floats(1.0001, 10.0))
 def test_no_two_components_fit_at_once(p, margin):
     pb, p3, p1 = p
-    fits = [_fits(p3, pb, p1, margin), _fits(p1, pb, p3, margin), _fits(pb, p3, p1, margin)]
-    assert sum(fits) <= 1
+    fit = [fits(p3, pb, p1, margin), fits(p1, pb, p3, margin), fits(pb, p3, p1, margin)]
+    assert sum(fit) <= 1
 
 
 def _structured(cal, meas, **offset):

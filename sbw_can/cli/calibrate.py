@@ -106,6 +106,12 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     choice = dataclasses.replace(
         choice_from_settings(settings, variant, cusum_fit=False), T_s_s=profile.step_s
     )
+    if choice.slow_tau_s > 0:  # the replay engine does not carry the slow estimates out yet
+        raise ValueError(
+            f"variant {variant!r} has a slow channel, which calibrate cannot fit from logs yet: "
+            "calibrate a variant without one (the default), or fit it in simulation with "
+            f"`sbw-can thresholds --write --variant {variant}`"
+        )
     # a variant's change detection is whitened on these logs too, after their thresholds
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
@@ -246,7 +252,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     block = None if cusum is None else render_section(variant, cusum)
     write_section(
         out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios, make_default=True,
-        cusum=block,
+        blocks=() if block is None else (("cusum", block),),
     )  # fmt: skip
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,

@@ -78,20 +78,26 @@ def run(args: argparse.Namespace) -> int:
     var = settings["variant"][choice.variant]
     use_adaptive = bool(var.get("adaptive_thresholds", False))
     thr = adaptive if use_adaptive else fixed
-    block = None
+    blocks = []
     if var.get("evaluation", "threshold") == "cusum":  # its change detection, on these thresholds
         from sbw_can.sim.campaign import with_thresholds
         from sbw_can.sim.cusum import fit_cusum, format_fit, render_section
 
         fit = fit_cusum(with_thresholds(choice, thr), seeds=range(args.seeds), duration_s=args.duration)
         print(format_fit(fit))
-        block = render_section(choice.variant, fit)
+        blocks.append(("cusum", render_section(choice.variant, fit)))
+    if choice.slow_tau_s > 0:  # its slow channel, from the same runs
+        from sbw_can.sim.campaign import fit_slow
+        from sbw_can.sim.thresholds import format_slow, render_slow_section
+
+        slow = fit_slow(stats)
+        print(format_slow(slow))
+        blocks.append(("slow", render_slow_section(choice.variant, slow)))
     if target is not None:
-        write_section(target, choice.variant, thr, settings_path(), cusum=block)
+        write_section(target, choice.variant, thr, settings_path(), blocks=tuple(blocks))
         kind = "adaptive" if use_adaptive else "fixed"
-        print(
-            f"wrote thresholds.{choice.variant} ({kind}){' and its CUSUM fit' if block else ''} to {target}"
-        )
+        extra = "".join(f" and its {'CUSUM fit' if k == 'cusum' else 'slow schedule'}" for k, _ in blocks)
+        print(f"wrote thresholds.{choice.variant} ({kind}){extra} to {target}")
         if settings_path() is None or os.path.realpath(settings_path()) != os.path.realpath(target):
             print(f"the programs run with it when {SETTINGS_ENV}={target} is set")
     return 0

@@ -20,6 +20,7 @@ from multiprocessing import get_context
 import numpy as np
 
 import firmware_model as fm
+import firmware_model.layout as fm_layout
 from sbw_can.sim.design import DesignChoice, choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
 from sbw_can.sim.plant import default_sensors as plant_sensors
@@ -64,6 +65,10 @@ N_RES = len(RESIDUALS)
 # Candidate threshold gains g per residual: 0-1 rad/rad for the angles; for the yaw-rate
 # residual 0-10 (rad/s)/rad, the span of the bicycle's yaw gain V / (L (1 + K V^2)).
 GAIN_GRID = np.linspace(0.0, 1.0, 201)[None, :] * np.array([1.0, 1.0, 1.0, 10.0])[:, None]
+# The slow channel's offsets (firmware_model.drift), in its order rho_b, rho3, rho1, with
+# the candidate gains of the same residuals (their g per rad of the command's slow level).
+SLOW_RESIDUALS = ("rhob", "rho3", "rho1")
+SLOW_GAIN_GRID = GAIN_GRID[[RESIDUALS.index(name) for name in SLOW_RESIDUALS]]
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,10 @@ class NoFaultStats:
     |rho1|, |rho2| (rad; rho_b's rad/s);
     bound: (speeds, N_RES, candidates) max_k(|rho_j'(k)| - g E(k)) for each candidate g of GAIN_GRID[j];
     mean_excitation: (speeds,) mean E over the active samples (rad);
-    by_maneuver: (speeds, manoeuvres, N_RES + 2) worst peaks per manoeuvre.
+    by_maneuver: (speeds, manoeuvres, N_RES + 2) worst peaks per manoeuvre;
+    slow_bound, slow_mean_command: the same bound and mean level for the slow channel's
+    offsets (SLOW_RESIDUALS) over the command's slow level; None where the variant has
+    no slow channel.
     """
 
     speeds: tuple[float, ...]
@@ -83,9 +91,17 @@ class NoFaultStats:
     bound: np.ndarray
     mean_excitation: np.ndarray
     by_maneuver: np.ndarray
+    slow_bound: np.ndarray | None = None
+    slow_mean_command: np.ndarray | None = None
 
 
-def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple[np.ndarray, np.ndarray, float]:
+def line_bound(f: np.ndarray, e: np.ndarray, gains: np.ndarray) -> np.ndarray:
+    """max_k(f[k, j] - g e[k]) per column j of f and candidate g of gains[j]: the lowest
+    thr0 of each line thr0 + g e above every sample."""
+    return np.stack([(f[:, j, None] - e[:, None] * gains[j][None, :]).max(axis=0) for j in range(f.shape[1])])
+
+
+def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:
     choice, sc = args
     tr = run_scenario(sc, calibration_for(choice)).trace
     act = tr.status == fm.Status.ACTIVE
@@ -94,8 +110,10 @@ def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple[np.ndarray, np.ndar
     f = tr.structured_abs()[act]
     e = tr.excitation_rad[act]
     peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
-    bound = np.stack([(f[:, j, None] - e[:, None] * GAIN_GRID[j][None, :]).max(axis=0) for j in range(N_RES)])
-    return peak, bound, float(e.mean())
+    slow = np.abs(tr.slow[act])
+    cmd = slow[:, fm_layout.SLC_CMD]
+    slow_bound = line_bound(slow[:, : len(SLOW_RESIDUALS)], cmd, SLOW_GAIN_GRID)
+    return peak, line_bound(f, e, GAIN_GRID), float(e.mean()), slow_bound, float(cmd.mean())
 
 
 def noise_fields(noise: float) -> dict[str, float]:
@@ -138,6 +156,9 @@ def no_fault_stats(
     peak = np.array([o[0] for o in out]).reshape(*shape, N_RES + 2)
     bound = np.array([o[1] for o in out]).reshape(*shape, N_RES, GAIN_GRID.shape[1])
     mean_e = np.array([o[2] for o in out]).reshape(shape)
+    slow = choice.slow_tau_s > 0
+    slow_bound = np.array([o[3] for o in out]).reshape(*shape, len(SLOW_RESIDUALS), -1) if slow else None
+    slow_cmd = np.array([o[4] for o in out]).reshape(shape) if slow else None
     return NoFaultStats(
         speeds,
         maneuvers,
@@ -145,6 +166,8 @@ def no_fault_stats(
         bound.max(axis=(1, 2)),
         mean_e.mean(axis=(1, 2)),
         peak.max(axis=2),
+        None if slow_bound is None else slow_bound.max(axis=(1, 2)),
+        None if slow_cmd is None else slow_cmd.mean(axis=(1, 2)),
     )
 
 
@@ -165,15 +188,55 @@ def fit_thresholds(stats: NoFaultStats, adaptive: bool, margin: float = MARGIN) 
     g minimises the mean threshold over the runs, thr0(g) + g mean(E); `adaptive=False`
     forces g = 0, the paper's fixed threshold (then thr0 = worst peak).
     """
-    thr0 = np.zeros((len(stats.speeds), N_RES))
-    gain = np.zeros_like(thr0)
-    for s in range(len(stats.speeds)):
-        for j in range(N_RES):
-            b = stats.bound[s, j]
-            cost = b + GAIN_GRID[j] * stats.mean_excitation[s]
-            q = int(np.argmin(cost)) if adaptive else 0
-            thr0[s, j], gain[s, j] = b[q], GAIN_GRID[j, q]
+    thr0, gain = _tightest(stats.bound, GAIN_GRID, stats.mean_excitation, adaptive)
     return Thresholds(stats.speeds, margin * thr0, margin * gain, margin * stats.peak[:, N_RES:], margin)
+
+
+def _tightest(bound: np.ndarray, gains: np.ndarray, mean_e: np.ndarray, adaptive: bool) -> tuple:
+    """Per speed and residual, the line of `bound` (speeds, residuals, candidates) with the
+    least mean threshold thr0 + g mean(e); not adaptive: g = 0. Returns (thr0, g)."""
+    thr0 = np.zeros(bound.shape[:2])
+    gain = np.zeros_like(thr0)
+    for s in range(bound.shape[0]):
+        for j in range(bound.shape[1]):
+            b = bound[s, j]
+            q = int(np.argmin(b + gains[j] * mean_e[s])) if adaptive else 0
+            thr0[s, j], gain[s, j] = b[q], gains[j, q]
+    return thr0, gain
+
+
+@dataclass(frozen=True)
+class SlowThresholds:
+    """The slow channel's schedule: thr_j = margin (thr0_j + g_j |command|) per speed, for
+    the offsets of SLOW_RESIDUALS (rho_b's rad/s, the others' rad)."""
+
+    speeds: tuple[float, ...]
+    thr0: np.ndarray  # (speeds, 3), margin included
+    gain: np.ndarray  # (speeds, 3), margin included
+
+
+def fit_slow(stats: NoFaultStats, margin: float = MARGIN) -> SlowThresholds:
+    """The tightest line above every fault-free offset estimate, times the margin, as
+    `fit_thresholds` sets the fast ones (always on the command: model error grows with it)."""
+    if stats.slow_bound is None or stats.slow_mean_command is None:
+        raise ValueError("these statistics hold no slow channel: the variant has slow_tau_s = 0")
+    thr0, gain = _tightest(stats.slow_bound, SLOW_GAIN_GRID, stats.slow_mean_command, adaptive=True)
+    return SlowThresholds(stats.speeds, margin * thr0, margin * gain)
+
+
+def with_slow(choice: DesignChoice, slow: SlowThresholds) -> DesignChoice:
+    rows = {name: tuple(float(t) for t in slow.thr0[:, j]) for j, name in enumerate(SLOW_RESIDUALS)}
+    gains = {name: tuple(float(t) for t in slow.gain[:, j]) for j, name in enumerate(SLOW_RESIDUALS)}
+    return replace(
+        choice,
+        slow_speeds_m_s=tuple(float(v) for v in slow.speeds),
+        slow_threshold_b_rad_s=rows["rhob"],
+        slow_threshold3_rad=rows["rho3"],
+        slow_threshold1_rad=rows["rho1"],
+        slow_gain_b=gains["rhob"],
+        slow_gain3=gains["rho3"],
+        slow_gain1=gains["rho1"],
+    )
 
 
 def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:
@@ -348,4 +411,8 @@ def smallest_detectable(
 
 
 def shipped_choice(variant: str | None = None) -> DesignChoice:
-    return choice_from_settings(load_settings(), variant)
+    """The variant's design from the settings the programs run with ($SBW_CAN_SETTINGS,
+    else the bundled calibration.toml), as the thresholds campaign reads them."""
+    from sbw_can.sim.calibration import settings_path
+
+    return choice_from_settings(load_settings(settings_path()), variant)

@@ -131,6 +131,28 @@ class DesignChoice:
     cusum_k: float = 1.0
     cusum_ar: tuple[tuple[float, float, float], ...] = ()
     cusum_h: tuple[float, ...] = ()
+    # Slow faults (firmware_model.drift; slow_tau_s 0: off): the estimates' time constant
+    # 1 / (1 - lambda) in s, the slow window, the command's slow level assumed while the
+    # handwheel is unknown, and the schedule fitted on fault-free runs (sbw_can.sim.campaign
+    # fit_slow; empty: the estimates run and decide nothing).
+    slow_tau_s: float = 0.0
+    slow_window_s: float = 10.0
+    slow_cap_deg: float = 5.0
+    slow_speeds_m_s: tuple[float, ...] = ()
+    slow_threshold_b_rad_s: tuple[float, ...] = ()
+    slow_threshold3_rad: tuple[float, ...] = ()
+    slow_threshold1_rad: tuple[float, ...] = ()
+    slow_gain_b: tuple[float, ...] = ()
+    slow_gain3: tuple[float, ...] = ()
+    slow_gain1: tuple[float, ...] = ()
+
+
+# The slow schedule's fields and their [slow.<variant>] keys (angles in degrees there).
+SLOW_KEYS = (
+    ("slow_threshold_b_rad_s", "rhob_deg_s"), ("slow_threshold3_rad", "rho3_deg"),
+    ("slow_threshold1_rad", "rho1_deg"),
+    ("slow_gain_b", "gainb"), ("slow_gain3", "gain3"), ("slow_gain1", "gain1"),
+)  # fmt: skip
 
 
 # The structured residuals of the change detection, in firmware_model.layout's order
@@ -161,9 +183,35 @@ def _cusum_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> di
     return {"cusum_k": float(fit["k"]), "cusum_ar": rows, "cusum_h": tuple(float(h) for h in fit["h"])}
 
 
+def _slow_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> dict:
+    """The DesignChoice fields of a variant's slow channel: none unless it sets slow_tau_s,
+    then its schedule from the settings' [slow.<variant>] (without one and not `need_fit`:
+    the estimates run undecided, as the campaign that fits them runs)."""
+    tau = float(var.get("slow_tau_s", 0.0))
+    if tau == 0.0:
+        return {}
+    if not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"variant {variant!r}: slow_tau_s must be a positive time, not {tau!r}")
+    out = {"slow_tau_s": tau, "slow_window_s": float(var.get("slow_window_s", 10.0))}
+    out["slow_cap_deg"] = float(var.get("slow_cap_deg", 5.0))
+    fit = settings.get("slow", {}).get(variant)
+    if fit is None and need_fit:
+        raise ValueError(
+            f"variant {variant!r} has a slow channel but the settings hold no [slow.{variant}] fit: "
+            f"`sbw-can thresholds --write --variant {variant}` makes it"
+        )
+    if fit is not None:
+        out["slow_speeds_m_s"] = tuple(float(v) for v in fit["speeds_m_s"])
+        for name, key in SLOW_KEYS:
+            scale = math.radians if key.endswith(("_deg", "_deg_s")) else float
+            out[name] = tuple(scale(float(x)) for x in fit[key])
+    return out
+
+
 def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: bool = True) -> DesignChoice:
     """Build a `DesignChoice` from calibration.toml for one of its variants; `cusum_fit`
-    False: a CUSUM variant without its fit yet runs on its thresholds alone."""
+    False: a CUSUM variant without its fit yet runs on its thresholds alone, a slow
+    channel without its schedule undecided (the campaigns that fit them)."""
     try:
         variant = variant or settings["default_variant"]
         core = settings["core"]
@@ -207,6 +255,7 @@ def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: 
             excitation_tau_s=float(core["excitation_tau_s"]),
             excitation_cap_deg=float(core["excitation_cap_deg"]),
             **_cusum_fields(settings, variant, var, cusum_fit),
+            **_slow_fields(settings, variant, var, cusum_fit),
         )
     except KeyError as exc:
         raise ValueError(f"calibration settings: missing {exc} (variant {variant!r})") from exc
@@ -278,4 +327,23 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         cusum_k=choice.cusum_k,
         cusum_ar=choice.cusum_ar,
         cusum_h=choice.cusum_h,
+        **_slow_calibration(grid, choice),
     )
+
+
+def _slow_calibration(grid: np.ndarray, choice: DesignChoice) -> dict:
+    """The Calibration fields of the slow channel: its schedule on the speed grid."""
+    if choice.slow_tau_s <= 0:
+        return {}
+    out = {
+        "slow_alpha": 1.0 - math.exp(-choice.T_s_s / choice.slow_tau_s),
+        "slow_window_steps": max(1, round(choice.slow_window_s / choice.T_s_s)),
+        "slow_cap_rad": math.radians(choice.slow_cap_deg),
+    }
+    if choice.slow_speeds_m_s:
+        for name, _ in SLOW_KEYS:
+            values = getattr(choice, name)
+            if len(values) != len(choice.slow_speeds_m_s):
+                raise ValueError("slow schedule: speeds, thresholds and gains must have equal length")
+            out[name] = tuple(float(t) for t in np.interp(grid, choice.slow_speeds_m_s, values))
+    return out

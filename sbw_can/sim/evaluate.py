@@ -15,17 +15,20 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 import firmware_model as fm
-from sbw_can.sim.campaign import EXPECTED as SUDDEN_EXPECTED
 from sbw_can.sim.campaign import (
+    CAL_SEEDS,
     current_flowing_onset,
+    fit_slow,
     fit_thresholds,
     no_fault_stats,
     noise_fields,
     onset_for,
     pool_map,
     shipped_choice,
+    with_slow,
     with_thresholds,
 )  # fmt: skip
+from sbw_can.sim.campaign import EXPECTED as SUDDEN_EXPECTED
 from sbw_can.sim.design import DesignChoice
 from sbw_can.sim.scenario import DEFAULT_MAGNITUDE, DRIFTS, NO_FAULT_SET, Scenario
 
@@ -162,9 +165,16 @@ def choice_at_noise(variant: str, noise: float, seeds: int) -> DesignChoice:
         return choice
     k = 1.0 / noise**2
     choice = replace(choice, ratio1=choice.ratio1 * k, ratio2=choice.ratio2 * k, ratio3=choice.ratio3 * k)
+    if choice.slow_tau_s > 0:
+        # the slow offsets' fault-free excursions follow each run's parameter mismatch (a few
+        # independent values per run, not thousands of samples): fewer draws than the
+        # shipped campaign's set its schedule too low (5 seeds: 4 false alarms in 0.3 h)
+        seeds = max(seeds, len(CAL_SEEDS))
     stats = no_fault_stats(choice, seeds=range(seeds), noise=noise)
     adaptive = any(g > 0 for g in (*choice.threshold_gain1, *choice.threshold_gain2))
     choice = with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
+    if choice.slow_tau_s > 0:  # its slow channel, from the same runs
+        choice = with_slow(choice, fit_slow(stats))
     if choice.cusum_h:  # its change detection refit on the new thresholds at that noise
         from sbw_can.sim.cusum import fit_cusum
 

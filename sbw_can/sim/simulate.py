@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 import firmware_model as fm
+from firmware_model.layout import SLC_FLAG
 from sbw_can._cache import cache_dir, source_hash, store
 from sbw_can.sim.calibration import default_calibration
 from sbw_can.sim.params import VehicleParams
@@ -141,6 +142,8 @@ def summarise(res: Result) -> dict:
         "mismatch": sc.mismatch,
         "variant": res.cal.variant,
         "diagnosis": fm.Diagnosis(int(tr.diagnosis[-1])).name,
+        # drawn by the slow channel (firmware_model.drift) rather than the thresholds
+        "slow": bool(tr.slow[-1, SLC_FLAG]),
         "detection_time_s": det,
         "detection_delay_s": (det - sc.onset_s) if (det is not None and sc.fault != "none") else None,
         "false_alarm": bool(det is not None and det < onset),

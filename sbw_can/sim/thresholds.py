@@ -28,8 +28,10 @@ from sbw_can.sim.campaign import (
     GAIN_GRID,
     MARGIN,
     N_RES,
+    SLOW_RESIDUALS,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
+    SlowThresholds,
     Thresholds,
     fit_thresholds,
     no_fault_stats,
@@ -103,6 +105,30 @@ def render_section(variant: str, thr: Thresholds) -> str:
     )
 
 
+def render_slow_section(variant: str, slow: SlowThresholds) -> str:
+    """The marked [slow.<variant>] block of a slow channel's schedule (angles in degrees)."""
+    deg = math.degrees
+    fmt = ", ".join
+    rows = [f"speeds_m_s = [{fmt(f'{v:.10g}' for v in slow.speeds)}]"]
+    for j, name in enumerate(SLOW_RESIDUALS):
+        suffix = "b" if name == "rhob" else name[-1]
+        unit = "deg_s" if name == "rhob" else "deg"
+        rows.append(f"{name}_{unit} = [{fmt(f'{deg(t):.4f}' for t in slow.thr0[:, j])}]")
+        rows.append(f"gain{suffix} = [{fmt(f'{g:.4f}' for g in slow.gain[:, j])}]")
+    return "\n".join([f"# BEGIN slow.{variant}", f"[slow.{variant}]", *rows, f"# END slow.{variant}"])
+
+
+def format_slow(slow: SlowThresholds) -> str:
+    """The slow schedule per speed: thr0 + g |command| of each offset."""
+    deg = math.degrees
+    lines = ["slow channel: offsets' thresholds thr0 + g C, C the command's slow level (deg)",
+             f"{'m/s':>6s} | {'rho_b (deg/s)':>20s} {'rho3 (deg)':>20s} {'rho1 (deg)':>20s}"]  # fmt: skip
+    for s, v in enumerate(slow.speeds):
+        cells = [f"{deg(slow.thr0[s, j]):8.3f} + {slow.gain[s, j]:.3f}C" for j in range(len(SLOW_RESIDUALS))]
+        lines.append(f"{v:6.1f} | " + " ".join(f"{c:>20s}" for c in cells))
+    return "\n".join(lines)
+
+
 def bundled_settings_path() -> Path:
     return Path(str(resources.files("sbw_can").joinpath("data", "calibration.toml")))
 
@@ -133,7 +159,7 @@ def write_section(
     fresh: bool = False,
     ratios: tuple[float, ...] | None = None,
     make_default: bool = False,
-    cusum: str | None = None,
+    blocks: tuple[tuple[str, str], ...] = (),
 ) -> None:
     """Replace the marked [thresholds.<variant>] block of the settings file at `path`; a
     missing file starts as a copy of `base` (default: the bundled calibration.toml).
@@ -142,8 +168,9 @@ def write_section(
     `fresh`: start from `base` even where `path` exists; `ratios`: the variant's noise
     ratios (observers 1, 2, 3) written in its [variant.<variant>] table; `make_default`:
     the file's default_variant becomes this one (a vehicle's calibration runs what was
-    fitted, not the bundled default with thresholds of our own plant); `cusum`: the
-    variant's marked [cusum.<variant>] block (`sbw_can.sim.cusum`), replaced or appended."""
+    fitted, not the bundled default with thresholds of our own plant); `blocks`: (kind,
+    text) of the variant's further marked blocks, [cusum.<variant>] (`sbw_can.sim.cusum`)
+    or [slow.<variant>] (`render_slow_section`), each replaced or appended."""
     path = Path(path)
     if in_package(path):
         raise ValueError(f"{path} is inside the installed package: write a user file (--write FILE)")
@@ -175,10 +202,13 @@ def write_section(
         )
         if not found:
             raise ValueError(f"{path}: no default_variant line")
-    if cusum is not None:
-        fit = re.compile(rf"# BEGIN cusum\.{re.escape(variant)}\n.*?# END cusum\.{re.escape(variant)}", re.S)
+    for kind, block in blocks:
+        name = re.escape(f"{kind}.{variant}")
+        fit = re.compile(rf"# BEGIN {name}\n.*?# END {name}", re.S)
         text = (
-            fit.sub(lambda _: cusum, text) if fit.search(text) else text.rstrip("\n") + "\n\n" + cusum + "\n"
+            fit.sub(lambda _, b=block: b, text)
+            if fit.search(text)
+            else text.rstrip("\n") + "\n\n" + block + "\n"
         )
     if provenance is not None:
         made = re.compile(r"# BEGIN calibrated\n.*?# END calibrated\n?", re.S)
