@@ -159,6 +159,51 @@ def test_a_cusum_variant_is_whitened_on_the_vehicles_own_logs(noisy, tmp_path):
     assert load_settings(again)["cusum"]["cusum"]["h"] == pytest.approx(fit["h"], abs=1e-3)
 
 
+def one_vehicle_log(path, vehicle, **kw):
+    """A log of one truth vehicle (`vehicle`, no draw of its own): the seed changes the
+    driver and the noise only, as a vehicle's own fleet of logs does."""
+    from sbw_can.sim.simulate import measurements
+
+    sc = Scenario(**{"duration_s": 60.0, "mismatch": 0.0, **NOISY, **kw})
+    write_log([measurements(sc, 0.005, nominal=vehicle)], load_layout(None), 0.005, path)
+    return path
+
+
+def test_a_slow_channel_is_fitted_on_the_vehicles_own_logs(tmp_path):
+    """--variant slow on eight fault-free minutes of one vehicle 5-8 % off the parameter
+    file (a noisier plant too): the slow schedule is fitted over the bin the logs cover,
+    NaN elsewhere; other logs of that vehicle replay NONE with it, and its steer-angle
+    drift of 0.1 deg/s is named within 20 s, flagged slow in the status frame."""
+    from sbw_can.sim.params import load_settings, load_vehicle
+
+    vehicle = load_vehicle().scaled(
+        m_kg=1.07, Iz_kg_m2=0.93, C_af_N_rad=0.92, C_ar_N_rad=1.08, t_p_m=1.06, J_w_kg_m2=0.94, k_m_N_m_A=1.05
+    )
+    train = [one_vehicle_log(tmp_path / f"t{k}.log", vehicle, speed_m_s=15.0, maneuver=NO_FAULT_SET[k % 4],
+                             seed=500 + k) for k in range(8)]  # fmt: skip
+    out = tmp_path / "slow.toml"
+    r = sbw("calibrate", *train, "--variant", "slow", "--output", out, "--json")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(r.stdout)
+    assert report["slow"] is True and report["held_out_false_diagnoses"] == 0
+    written, bundled = load_settings(out)["slow"]["slow"], load_settings(None)["slow"]["slow"]
+    speeds = written["speeds_m_s"]
+    fitted = [k for k, t in enumerate(written["rhob_deg_s"]) if not math.isnan(t)]
+    assert len(fitted) == 2 and all(12.0 < speeds[k] < 17.5 for k in fitted)  # the 15 m/s bin, flat
+    assert all(written["rho1_deg"][k] > 0 and written["gain3"][k] >= 0 for k in fitted)
+    assert written["rhob_deg_s"][fitted[0]] != pytest.approx(bundled["rhob_deg_s"][4])
+    for k in range(4):
+        m = NO_FAULT_SET[k]
+        p = one_vehicle_log(tmp_path / f"v{k}.log", vehicle, speed_m_s=15.0, maneuver=m, seed=600 + k)
+        s = json.loads(sbw("replay", p, "--calibration", out, "--json").stdout)
+        assert (s["diagnosis"], s["variant"]) == ("NONE", "slow"), NO_FAULT_SET[k]
+    drift = one_vehicle_log(tmp_path / "drift.log", vehicle, speed_m_s=15.0, fault="steer-angle-drift",
+                            onset_s=10.0, seed=700)  # fmt: skip
+    s = json.loads(sbw("replay", drift, "--calibration", out, "--json").stdout)
+    assert (s["diagnosis"], s["slow"]) == ("STEER_ANGLE_SENSOR", True)
+    assert s["detection_time_s"] - 10.0 <= 20.0
+
+
 def test_too_short_too_quiet_and_a_single_log_are_refused(tmp_path):
     short = log(tmp_path / "short.log", speed_m_s=15.0, duration_s=5.0)
     quiet = [log(tmp_path / f"q{k}.log", speed_m_s=15.0, maneuver="straight", duration_s=30.0, seed=k)

@@ -149,14 +149,16 @@ def test_frames_failing_e2e_count_as_silence(layout):
     sup = Supervisor(layout, start_s=0.0)
     tx = Transmitter(layout)
     arb, good = tx.encode(
-        "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1}
+        "DIAG_FaultStatus",
+        {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1, "SlowFault": 0},
     )
     sup.on_message(can.Message(timestamp=0.1, arbitration_id=arb, data=good, is_extended_id=False))
     t = 0.1
     for _ in range(20):
         t += 0.005
         _, data = tx.encode(
-            "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 2, "MonitorState": 1}
+            "DIAG_FaultStatus",
+            {"Residual1": 0, "Residual2": 0, "Diagnosis": 2, "MonitorState": 1, "SlowFault": 0},
         )
         bad = bytearray(data)
         bad[0] ^= 0xFF  # a wrong CRC: its YAW_RATE_SENSOR must not be believed
@@ -201,7 +203,8 @@ def test_a_stepped_frame_clock_is_no_silence(layout, step_s):
     for k in range(600):  # 3 s of status frames, the clock stepping at 1.5 s
         stamp = 1_700_000_000.0 + 0.005 * k + (step_s if k >= 300 else 0.0)
         _, data = tx.encode(
-            "DIAG_FaultStatus", {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1}
+            "DIAG_FaultStatus",
+            {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1, "SlowFault": 0},
         )
         arb = layout.frame_id("DIAG_FaultStatus")
         sup.on_message(

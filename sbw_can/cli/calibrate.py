@@ -75,7 +75,15 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     from sbw_can.diag.inputs import NotDiagnosableError
     from sbw_can.diag.replay import replay
     from sbw_can.sim.calibration import settings_path
-    from sbw_can.sim.campaign import MARGIN, RESIDUALS, THRESHOLD_SPEEDS_M_S, fit_thresholds, with_thresholds
+    from sbw_can.sim.campaign import (
+        MARGIN,
+        RESIDUALS,
+        THRESHOLD_SPEEDS_M_S,
+        fit_slow,
+        fit_thresholds,
+        with_slow,
+        with_thresholds,
+    )  # fmt: skip
     from sbw_can.sim.cusum import RESIDUAL_NAMES as CUSUM_RESIDUALS
     from sbw_can.sim.cusum import CusumFit, fit_on_series, render_section
     from sbw_can.sim.design import DesignChoice, choice_from_settings, design
@@ -87,7 +95,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         LogSamples,
         bin_edges,
         log_stats,
+        render_slow_section,
         row_speeds,
+        slow_staircase,
         staircase,
         write_section,
     )
@@ -106,12 +116,9 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     choice = dataclasses.replace(
         choice_from_settings(settings, variant, cusum_fit=False), T_s_s=profile.step_s
     )
-    if choice.slow_tau_s > 0:  # the replay engine does not carry the slow estimates out yet
-        raise ValueError(
-            f"variant {variant!r} has a slow channel, which calibrate cannot fit from logs yet: "
-            "calibrate a variant without one (the default), or fit it in simulation with "
-            f"`sbw-can thresholds --write --variant {variant}`"
-        )
+    # a slow channel's schedule is fitted on these logs too (its estimates run undecided)
+    with_slow_channel = choice.slow_tau_s > 0
+    choice = dataclasses.replace(choice, slow_speeds_m_s=())
     # a variant's change detection is whitened on these logs too, after their thresholds
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
@@ -166,7 +173,11 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
             )
         rows = row_speeds(probe.speed_grid_m_s(), trace.speed_m_s[act])
         rho = np.radians(np.abs(trace.rho_deg[act]))
-        samples.append(LogSamples(str(log), rows, rho, np.radians(trace.excitation_deg[act])))
+        slow = np.radians(np.abs(trace.slow_deg[act])) if with_slow_channel else None
+        samples.append(LogSamples(
+            str(log), rows, rho, np.radians(trace.excitation_deg[act]),
+            None if slow is None else slow[:, :3], None if slow is None else slow[:, 3],
+        ))  # fmt: skip
     if not problems and e_max < QUIET_EXCITATION_DEG:
         problems.append(
             f"the driver's filtered steering activity never exceeds {e_max:.3f} deg in these logs "
@@ -179,14 +190,19 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     def fit(chosen: list[LogSamples]):
         stats, seconds = log_stats(chosen, speeds, edges, T_s)
         covered = seconds >= MIN_BIN_S
-        return staircase(fit_thresholds(stats, adaptive, margin), edges, covered), covered, seconds, stats
+        thr = staircase(fit_thresholds(stats, adaptive, margin), edges, covered)
+        slow = slow_staircase(fit_slow(stats, margin), edges, covered) if with_slow_channel else None
+        return (thr, slow), covered, seconds, stats
 
     held = [k for k in range(len(samples)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(samples) - 1]
     kept = [s for k, s in enumerate(samples) if k not in held]
 
-    def with_fit(chosen: list[int], thr) -> tuple[DesignChoice, CusumFit | None]:
-        """The variant on these thresholds; its change detection fitted on these logs."""
+    def with_fit(chosen: list[int], fitted) -> tuple[DesignChoice, CusumFit | None]:
+        """The variant on these thresholds (and slow schedule); its change detection fitted
+        on these logs."""
+        thr, slow = fitted
         on = with_thresholds(choice, thr)
+        on = on if slow is None else with_slow(on, slow)
         if not with_cusum:
             return on, None
         series = []
@@ -210,8 +226,8 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
             "active_s": float(act.sum()) * T_s,
             "steps_over_threshold": int(over.any(axis=1).sum()),
         })  # fmt: skip
-    thr, covered, seconds, stats = fit(samples)
-    _, cusum = with_fit(list(range(len(samples))), thr)
+    (thr, slow), covered, seconds, stats = fit(samples)
+    _, cusum = with_fit(list(range(len(samples))), (thr, slow))
     deg = math.degrees
     bins = [
         {
@@ -249,10 +265,11 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f"bin_active_s = [{', '.join(f'{s:.1f}' for s in seconds)}]",
     ])  # fmt: skip
     ratios = (choice.ratio1, choice.ratio2, choice.ratio3)
-    block = None if cusum is None else render_section(variant, cusum)
+    blocks = [] if cusum is None else [("cusum", render_section(variant, cusum))]
+    blocks += [] if slow is None else [("slow", render_slow_section(variant, slow))]
     write_section(
         out, variant, thr, settings_path(), provenance, fresh=True, ratios=ratios, make_default=True,
-        blocks=() if block is None else (("cusum", block),),
+        blocks=tuple(blocks),
     )  # fmt: skip
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
@@ -263,6 +280,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         "held_out": holdout, "held_out_false_diagnoses": false,
         "min_bin_s": MIN_BIN_S, "output": str(args.output),
         "cusum": None if cusum is None else {"h": cusum.h, "h_theory": cusum.h_theory, "peak": cusum.peak},
+        "slow": slow is not None,
     }  # fmt: skip
 
 

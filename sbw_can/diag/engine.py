@@ -40,6 +40,7 @@ from sbw_can.diag.feed import (
     DG_DIAG,
     DG_R1,
     DG_R2,
+    DG_SLOW,
     DG_STATE,
     DIAG,
     EV_STATUS,
@@ -57,6 +58,7 @@ from sbw_can.diag.feed import (
     NEW_SESSIONS,
     O_RHO1,
     O_RHO2,
+    O_SLOW,
     O_T,
     O_THR1,
     O_THR2,
@@ -91,6 +93,7 @@ class StatusFrame:
     status: fm.Status
     threshold1_deg: float
     threshold2_deg: float
+    slow: bool = False  # the diagnosis is the slow channel's (the frame's SlowFault)
 
 
 @dataclass
@@ -158,6 +161,8 @@ class MonitorEngine:
         signals = ("Residual1", "Residual2", "Diagnosis", "MonitorState")
         for col, sig in zip((DG_R1, DG_R2, DG_DIAG, DG_STATE), signals, strict=True):
             sel[col] = lay.signal("DIAG_FaultStatus", sig)
+        names = lay.signal_names[lay.index("DIAG_FaultStatus")]
+        sel[DG_SLOW] = names.index("SlowFault") if "SlowFault" in names else -1
         stream_of = np.full(len(lay.names), -1, dtype=np.int64)
         stream_of[inp.stream_msg] = np.arange(len(inp.streams))
         self.grid = Grid(
@@ -279,6 +284,8 @@ class MonitorEngine:
         shifted by the idle frames sent, and the CRC over it.)"""
         lay, values, data, ei = self.layout, self._idle_values, self._idle_data, self.grid.ei
         values[lay.signal("DIAG_FaultStatus", "Diagnosis")] = int(self.state.diagnosis)
+        if self.grid.sel[DG_SLOW] >= 0:
+            values[self.grid.sel[DG_SLOW]] = float(self.state.slow)
         frame_id, _, first, count = self._diag_row
         wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, ei[TX_COUNTER], data)
         ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
@@ -290,7 +297,7 @@ class MonitorEngine:
         step, dg, st = self.out.i[n].tolist()
         return StatusFrame(
             f[O_T], step, self.diag_id, self.out.d[n].tobytes(), f[O_RHO1], f[O_RHO2],
-            fm.Diagnosis(dg), fm.Status(st), f[O_THR1], f[O_THR2],
+            fm.Diagnosis(dg), fm.Status(st), f[O_THR1], f[O_THR2], f[O_SLOW] != 0.0,
         )  # fmt: skip
 
     def _frames(self, fr: Frames, stop: int, t_until: float) -> list[StatusFrame]:

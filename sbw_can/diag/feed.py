@@ -19,9 +19,10 @@ from typing import NamedTuple
 import numpy as np
 
 from firmware_model.core import reset_kernel, step_kernel
+from firmware_model.drift import slow_level
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
-from firmware_model.layout import EXC, FILT3, FILTB, THR1, THR2, THR3, THRB
+from firmware_model.layout import EXC, FILT3, FILTB, S_SLOW, SL_1, SL_3, SL_B, THR1, THR2, THR3, THRB
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.inputs import (
@@ -63,30 +64,20 @@ LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
 # a jump of the clock starts a new session, with the core reset (its diagnosis unlatched);
 # BACK_RUN counts the frames in a row that came far behind the clock
 (
-    ANCHORED,
-    K,
-    STEPS,
-    FRAMES,
-    BACKWARDS,
-    JUMPS,
-    BAD_TS,
-    PREV_STATUS,
-    PREV_DIAG,
-    TX_COUNTER,
-    PHASE,
-    REANCHOR,
-    PEND_M,
-    NEW_SESSIONS,
-    BACK_RUN,
-    N_EI,
-) = range(16)
-# Grid.sel: the status message's index and value columns the engine writes
-DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, N_SEL = range(6)
+    ANCHORED, K, STEPS, FRAMES, BACKWARDS, JUMPS, BAD_TS, PREV_STATUS, PREV_DIAG, TX_COUNTER, PHASE,
+    REANCHOR, PEND_M, NEW_SESSIONS, BACK_RUN, N_EI,
+) = range(16)  # fmt: skip
+# Grid.sel: the status message's index and value columns the engine writes (DG_SLOW -1:
+# a DBC of our frames from before the slow flag)
+DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, DG_SLOW, N_SEL = range(7)
 # events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
 EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
 # Out.f columns
-# the structured residuals after: rho3' (deg), rho_b' (deg/s) and their thresholds
-O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, O_RHO3, O_RHOB, O_THR3, O_THRB, N_OF = range(12)
+# the structured residuals after: rho3' (deg), rho_b' (deg/s) and their thresholds; then
+# the slow channel's offset estimates of rho_b (deg/s), rho3, rho1 and the command's level
+# (deg), and its flag (firmware_model.drift; zeros without one)
+O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, O_RHO3, O_RHOB, O_THR3, O_THRB = range(11)
+O_SLB, O_SL3, O_SL1, O_SLC, O_SLOW, N_OF = range(11, 17)
 # Out.i columns
 O_STEP, O_DIAG, O_STATUS = range(3)
 
@@ -139,7 +130,7 @@ class Out(NamedTuple):
     """Preallocated status-frame rows and events of one call of the kernel."""
 
     # (cap, N_OF) float64: t, rho1, rho2, thr1, thr2 (deg), excitation E (deg), speed (m/s),
-    # rho3, rho_b, thr3, thr_b (deg; rho_b's deg/s)
+    # rho3, rho_b, thr3, thr_b (deg; rho_b's deg/s), the slow channel's columns O_SLB ..
     f: np.ndarray
     i: np.ndarray  # (cap, 3) int64: step, diagnosis, status
     d: np.ndarray  # (cap, 8) uint8: the DIAG_FaultStatus bytes
@@ -250,6 +241,8 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     scratch[sel[DG_R2]] = rho2
     scratch[sel[DG_DIAG]] = dg
     scratch[sel[DG_STATE]] = status
+    if sel[DG_SLOW] >= 0:
+        scratch[sel[DG_SLOW]] = core.s[S_SLOW]
     msg_i = codec.msg_i
     wire.encode_into(
         codec.sig_i, codec.sig_f, msg_i[dm, wire.M_FIRST], msg_i[dm, wire.M_COUNT], msg_i[dm, wire.M_ID],
@@ -269,6 +262,11 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     o_f[n, O_RHOB] = math.degrees(core.s[FILTB])
     o_f[n, O_THR3] = math.degrees(core.s[THR3])
     o_f[n, O_THRB] = math.degrees(core.s[THRB])
+    o_f[n, O_SLB] = math.degrees(core.s[SL_B])
+    o_f[n, O_SL3] = math.degrees(core.s[SL_3])
+    o_f[n, O_SL1] = math.degrees(core.s[SL_1])
+    o_f[n, O_SLC] = math.degrees(slow_level(core.c, core.s, hw))
+    o_f[n, O_SLOW] = core.s[S_SLOW]
     o_i[n, O_STEP] = step
     o_i[n, O_DIAG] = dg
     o_i[n, O_STATUS] = status

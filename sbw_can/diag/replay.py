@@ -31,6 +31,10 @@ from sbw_can.diag.feed import (
     O_RHO2,
     O_RHO3,
     O_RHOB,
+    O_SL1,
+    O_SL3,
+    O_SLB,
+    O_SLC,
     O_T,
     O_THR1,
     O_THR2,
@@ -78,6 +82,9 @@ class StatusTrace:
     status: np.ndarray
     excitation_deg: np.ndarray  # E, the driver's filtered steering activity the thresholds grow with
     speed_m_s: np.ndarray  # the speed the core stepped with (NaN: no valid input)
+    # (n, 4) the slow channel's offset estimates of rho_b (deg/s), rho3, rho1 (deg) and the
+    # command's level its thresholds used (deg); zeros without one (firmware_model.drift)
+    slow_deg: np.ndarray
 
 
 class _Sink:
@@ -106,7 +113,8 @@ class _Sink:
         f = np.concatenate([c[0] for c in self.chunks]) if self.chunks else np.zeros((0, N_OF))
         i = np.concatenate([c[1] for c in self.chunks]) if self.chunks else np.zeros((0, 3), dtype=np.int64)
         rho, thr = f[:, [O_RHO1, O_RHO2, O_RHO3, O_RHOB]], f[:, [O_THR1, O_THR2, O_THR3, O_THRB]]
-        return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V])
+        slow = f[:, [O_SLB, O_SL3, O_SL1, O_SLC]]
+        return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V], slow)
 
     def close(self) -> None:
         if self.file is not None:
@@ -195,6 +203,7 @@ def summary(engine: MonitorEngine, report: ReplayReport) -> dict:
         "diagnosis": next((p["diagnosis"] for p in parts if p["diagnosis"] != "NONE"), "NONE"),
         "detection_time_s": None if first is None else first.t_s,
         "detection_step": None if first is None else first.step,
+        "slow": None if first is None else first.slow,  # drawn by the slow channel
         "transitions": [
             {
                 "time": tr.t_s,

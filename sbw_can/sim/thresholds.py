@@ -28,12 +28,14 @@ from sbw_can.sim.campaign import (
     GAIN_GRID,
     MARGIN,
     N_RES,
+    SLOW_GAIN_GRID,
     SLOW_RESIDUALS,
     THRESHOLD_SPEEDS_M_S,
     NoFaultStats,
     SlowThresholds,
     Thresholds,
     fit_thresholds,
+    line_bound,
     no_fault_stats,
 )
 from sbw_can.sim.design import DesignChoice, choice_from_settings
@@ -243,12 +245,15 @@ EDGE_GAP = 1e-9  # relative step between a bin's last breakpoint and the next bi
 @dataclass(frozen=True)
 class LogSamples:
     """A log's ACTIVE steps: the speed row the core used (m/s), the |rho_j'| of RESIDUALS
-    (rad; rho_b's rad/s) and E (rad)."""
+    (rad; rho_b's rad/s) and E (rad); with a slow channel, the |offset estimates| of
+    SLOW_RESIDUALS and the command's level they scale with (rad)."""
 
     name: str
     row_speed_m_s: np.ndarray
     rho_abs_rad: np.ndarray  # (n, N_RES)
     excitation_rad: np.ndarray
+    slow_abs_rad: np.ndarray | None = None  # (n, 3)
+    slow_level_rad: np.ndarray | None = None  # (n,)
 
 
 def bin_edges(speeds: tuple[float, ...], v_min: float, v_max: float) -> np.ndarray:
@@ -280,16 +285,24 @@ def log_stats(
     rho = np.concatenate([s.rho_abs_rad for s in samples]) if samples else np.zeros((0, N_RES))
     e = np.concatenate([s.excitation_rad for s in samples]) if samples else np.zeros(0)
     which = np.searchsorted(edges[1:-1], v)
+    slow = bool(samples) and all(s.slow_abs_rad is not None for s in samples)
+    if slow:
+        sl = np.concatenate([s.slow_abs_rad for s in samples])
+        level = np.concatenate([s.slow_level_rad for s in samples])
+    slow_bound = np.full((nb, len(SLOW_RESIDUALS), SLOW_GAIN_GRID.shape[1]), np.nan) if slow else None
+    slow_level = np.zeros(nb) if slow else None
     for b in range(nb):
         sel = which == b
         if not sel.any():
             continue
         seconds[b] = sel.sum() * T_s
         peak[b, :N_RES] = rho[sel].max(axis=0)
-        for j in range(N_RES):
-            bound[b, j] = (rho[sel, j, None] - e[sel, None] * GAIN_GRID[j][None, :]).max(axis=0)
+        bound[b] = line_bound(rho[sel], e[sel], GAIN_GRID)
         mean_e[b] = e[sel].mean()
-    stats = NoFaultStats(speeds, ("logs",), peak, bound, mean_e, peak[:, None, :])
+        if slow:
+            slow_bound[b] = line_bound(sl[sel], level[sel], SLOW_GAIN_GRID)
+            slow_level[b] = level[sel].mean()
+    stats = NoFaultStats(speeds, ("logs",), peak, bound, mean_e, peak[:, None, :], slow_bound, slow_level)
     return stats, seconds
 
 
@@ -302,7 +315,14 @@ def staircase(thr: Thresholds, edges: np.ndarray, covered: np.ndarray) -> Thresh
         lo = edges[b] if b == 0 else edges[b] * (1.0 + EDGE_GAP)
         for v in (lo, edges[b + 1]):
             speeds.append(float(v))
-            thr0.append(thr.thr0[b] if covered[b] else (math.nan,) * N_RES)
-            gain.append(thr.gain[b] if covered[b] else (math.nan,) * N_RES)
+            thr0.append(thr.thr0[b] if covered[b] else (math.nan,) * thr.thr0.shape[1])
+            gain.append(thr.gain[b] if covered[b] else (math.nan,) * thr.gain.shape[1])
     raw = np.full((len(speeds), 2), np.nan)
     return Thresholds(tuple(speeds), np.array(thr0), np.array(gain), raw, thr.margin)
+
+
+def slow_staircase(slow: SlowThresholds, edges: np.ndarray, covered: np.ndarray) -> SlowThresholds:
+    """The slow schedule held flat across each bin as `staircase` holds the thresholds."""
+    flat = staircase(Thresholds(slow.speeds, slow.thr0, slow.gain, np.zeros((len(slow.speeds), 2)), 1.0),
+                     edges, covered)  # fmt: skip
+    return SlowThresholds(flat.speeds, flat.thr0, flat.gain)
