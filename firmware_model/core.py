@@ -28,6 +28,9 @@ and speed V:
    on |rho'| / thr or the larger of it and a CUSUM (`firmware_model.cusum`). The first
    crossing opens an isolation window; the decision is latched until `reset`, because
    the high-pass filter returns the residuals to zero while the fault persists.
+6. beside them, where the calibration has one, the slow channel (`firmware_model.drift`):
+   forgetting estimates of the raw structured residuals' offsets, for drifts the
+   high-pass filter hides, in the same signature test with a window of seconds.
 
 The arithmetic is a numba-compiled kernel over two preallocated float64 buffers,
 the calibration's and the state's (two arguments keep the call from Python cheap):

@@ -15,9 +15,10 @@ command gets the same estimate: the raw residuals' model error under parameter m
 grows with steady cornering, not with the weaving the fast thresholds' E measures.
 
 Decision: |theta_j| over its slow threshold thr0_j(V) + g_j(V) |command's estimate|,
-fitted as the fast thresholds are on fault-free runs (`sbw_can.sim.slow`), in the
-signature rule's test with a window of seconds (a drift grows into its second residual).
-A name drawn so is flagged `slow` (S_SLOW), the same Diagnosis values.
+fitted as the fast thresholds are on fault-free runs (`sbw_can.sim.campaign.fit_slow`;
+`sbw-can calibrate` on a vehicle's logs), in the signature rule's test with a window of
+seconds (a drift grows into its second residual). A name drawn so is flagged `slow`
+(S_SLOW) with the same Diagnosis values.
 """
 
 from __future__ import annotations

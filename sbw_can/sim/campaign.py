@@ -112,7 +112,8 @@ def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:
     peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
     slow = np.abs(tr.slow[act])
     cmd = slow[:, fm_layout.SLC_CMD]
-    slow_bound = line_bound(slow[:, : len(SLOW_RESIDUALS)], cmd, SLOW_GAIN_GRID)
+    offsets = slow[:, [fm_layout.SLC_B, fm_layout.SLC_3, fm_layout.SLC_1]]  # SLOW_RESIDUALS' order
+    slow_bound = line_bound(offsets, cmd, SLOW_GAIN_GRID)
     return peak, line_bound(f, e, GAIN_GRID), float(e.mean()), slow_bound, float(cmd.mean())
 
 
