@@ -32,7 +32,10 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--output", type=Path, required=True, metavar="FILE.toml", help="the calibration file to write"
     )
     p.add_argument(
-        "--margin", type=positive(float), default=None, help="thresholds over the worst sample (default 1.25)"
+        "--margin",
+        type=positive(float),
+        default=None,
+        help="thresholds over the worst sample (default 1.25; a slow channel's schedule keeps its 2)",
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     add_variant(p)
@@ -191,7 +194,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         stats, seconds = log_stats(chosen, speeds, edges, T_s)
         covered = seconds >= MIN_BIN_S
         thr = staircase(fit_thresholds(stats, adaptive, margin), edges, covered)
-        slow = slow_staircase(fit_slow(stats, margin), edges, covered) if with_slow_channel else None
+        slow = slow_staircase(fit_slow(stats), edges, covered) if with_slow_channel else None
         return (thr, slow), covered, seconds, stats
 
     held = [k for k in range(len(samples)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(samples) - 1]

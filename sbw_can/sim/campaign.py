@@ -68,6 +68,12 @@ GAIN_GRID = np.linspace(0.0, 1.0, 201)[None, :] * np.array([1.0, 1.0, 1.0, 10.0]
 # The slow channel's offsets (firmware_model.drift), in its order rho_b, rho3, rho1, with
 # the candidate gains of the same residuals (their g per rad of the command's slow level).
 SLOW_RESIDUALS = ("rhob", "rho3", "rho1")
+# The slow schedule's margin over the tightest fault-free line: 2, not the thresholds'
+# 1.25. A sensor's drift moves the vehicle itself (the true steer angle leaves the
+# command), and the model error that follows reached rho3's offset: at 1.25 the full
+# plan named 15 wrong components at +-10 % mismatch; at 2, steer and yaw drifts at 6.5
+# and 15 m/s (1,600 runs) named 0 wrong instead of 12, and 7 % fewer right.
+SLOW_MARGIN = 2.0
 SLOW_GAIN_GRID = GAIN_GRID[[RESIDUALS.index(name) for name in SLOW_RESIDUALS]]
 
 
@@ -216,7 +222,7 @@ class SlowThresholds:
     gain: np.ndarray  # (speeds, 3), margin included
 
 
-def fit_slow(stats: NoFaultStats, margin: float = MARGIN) -> SlowThresholds:
+def fit_slow(stats: NoFaultStats, margin: float = SLOW_MARGIN) -> SlowThresholds:
     """The tightest line above every fault-free offset estimate, times the margin, as
     `fit_thresholds` sets the fast ones (always on the command: model error grows with it)."""
     if stats.slow_bound is None or stats.slow_mean_command is None:
