@@ -21,7 +21,7 @@ import numpy as np
 
 import firmware_model as fm
 import firmware_model.layout as fm_layout
-from sbw_can.sim.design import DesignChoice, choice_from_settings, design
+from sbw_can.sim.design import SLOW_KEYS, DesignChoice, choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
 from sbw_can.sim.plant import default_sensors as plant_sensors
 from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
@@ -232,18 +232,10 @@ def fit_slow(stats: NoFaultStats, margin: float = SLOW_MARGIN) -> SlowThresholds
 
 
 def with_slow(choice: DesignChoice, slow: SlowThresholds) -> DesignChoice:
-    rows = {name: tuple(float(t) for t in slow.thr0[:, j]) for j, name in enumerate(SLOW_RESIDUALS)}
-    gains = {name: tuple(float(t) for t in slow.gain[:, j]) for j, name in enumerate(SLOW_RESIDUALS)}
-    return replace(
-        choice,
-        slow_speeds_m_s=tuple(float(v) for v in slow.speeds),
-        slow_threshold_b_rad_s=rows["rhob"],
-        slow_threshold3_rad=rows["rho3"],
-        slow_threshold1_rad=rows["rho1"],
-        slow_gain_b=gains["rhob"],
-        slow_gain3=gains["rho3"],
-        slow_gain1=gains["rho1"],
-    )
+    n = len(SLOW_RESIDUALS)  # SLOW_KEYS: the thresholds in SLOW_RESIDUALS' order, then the gains
+    tables = {name: tuple(float(t) for t in (slow.thr0 if q < n else slow.gain)[:, q % n])
+              for q, (name, _) in enumerate(SLOW_KEYS)}  # fmt: skip
+    return replace(choice, slow_speeds_m_s=tuple(float(v) for v in slow.speeds), **tables)
 
 
 def with_thresholds(choice: DesignChoice, thr: Thresholds) -> DesignChoice:

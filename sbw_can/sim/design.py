@@ -147,7 +147,8 @@ class DesignChoice:
     slow_gain1: tuple[float, ...] = ()
 
 
-# The slow schedule's fields and their [slow.<variant>] keys (angles in degrees there).
+# The slow schedule's fields and their [slow.<variant>] keys (angles in degrees there):
+# the thresholds of rho_b, rho3, rho1 (campaign.SLOW_RESIDUALS' order), then their gains.
 SLOW_KEYS = (
     ("slow_threshold_b_rad_s", "rhob_deg_s"), ("slow_threshold3_rad", "rho3_deg"),
     ("slow_threshold1_rad", "rho1_deg"),

@@ -38,7 +38,7 @@ from sbw_can.sim.campaign import (
     line_bound,
     no_fault_stats,
 )
-from sbw_can.sim.design import DesignChoice, choice_from_settings
+from sbw_can.sim.design import SLOW_KEYS, DesignChoice, choice_from_settings
 from sbw_can.sim.params import load_settings
 
 # The smallest campaign whose fit may be written: the one the shipped thresholds come
@@ -112,11 +112,10 @@ def render_slow_section(variant: str, slow: SlowThresholds) -> str:
     deg = math.degrees
     fmt = ", ".join
     rows = [f"speeds_m_s = [{fmt(f'{v:.10g}' for v in slow.speeds)}]"]
-    for j, name in enumerate(SLOW_RESIDUALS):
-        suffix = "b" if name == "rhob" else name[-1]
-        unit = "deg_s" if name == "rhob" else "deg"
-        rows.append(f"{name}_{unit} = [{fmt(f'{deg(t):.4f}' for t in slow.thr0[:, j])}]")
-        rows.append(f"gain{suffix} = [{fmt(f'{g:.4f}' for g in slow.gain[:, j])}]")
+    n = len(SLOW_RESIDUALS)  # SLOW_KEYS: the thresholds in SLOW_RESIDUALS' order, then the gains
+    for j in range(n):
+        rows.append(f"{SLOW_KEYS[j][1]} = [{fmt(f'{deg(t):.4f}' for t in slow.thr0[:, j])}]")
+        rows.append(f"{SLOW_KEYS[n + j][1]} = [{fmt(f'{g:.4f}' for g in slow.gain[:, j])}]")
     return "\n".join([f"# BEGIN slow.{variant}", f"[slow.{variant}]", *rows, f"# END slow.{variant}"])
 
 
