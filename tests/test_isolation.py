@@ -120,13 +120,13 @@ def test_a_steer_bias_below_the_detectable_is_never_the_motor(speed):
 
 def test_a_small_campaign_never_names_the_wrong_component(tmp_path):
     """Every sudden fault from half to three times the paper's size, three speeds, four
-    seeds: the right component, FAULT_UNISOLATED or nothing; and the paper's sizes are
-    named (the targets' figures are scripts/targets.py's)."""
+    seeds, on the shipped calibration: the right component, FAULT_UNISOLATED or nothing;
+    and the paper's sizes are named (the targets' figures are scripts/targets.py's)."""
     from sbw_can.sim.evaluate import Plan, evaluate
 
     sudden = ("steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop")
     plan = Plan("test", sudden, (0.5, 1.0, 3.0), (6.5, 15.0, 30.0), ("slalom",), 4, (0.1,), (1.0,), 10.0, 1,
-                variants=("shipped",))  # fmt: skip
+                variants=("shipped",), calibration="shipped")  # fmt: skip
     out = evaluate(plan)
     faulty = [o for o in out if o.fault != "none"]
     assert [o for o in faulty if o.wrong] == []

@@ -17,9 +17,10 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "and fault-free driving, for the shipped variant, its observers with the paper's rule and "
         "the paper's own calibration side by side; write report.md (confusion "
         "matrix, delays, smallest named faults, slow faults, false alarms per hour), report.json, "
-        "runs.csv and two figures into --output. At 2x noise each variant is recalibrated for it "
-        "(thresholds refit on fault-free runs at that noise), as `sbw-can calibrate` does on a "
-        "vehicle's logs.",
+        "runs.csv and two figures into --output. Thresholds are set as the paper sets them, from "
+        "fault-free runs: by default each test vehicle's from its own (--calibration vehicle, what "
+        "`sbw-can calibrate` does with a vehicle's logs); with --calibration shipped the shipped file on "
+        "every vehicle, refit at 2x noise.",
     )
     p.add_argument("--quick", action="store_true", help="the smaller plan (a few minutes)")
     p.add_argument("--output", type=Path, default=Path("report"), metavar="DIR", help="(default: report/)")
@@ -27,6 +28,13 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--variants",
         default="shipped,paper-rule,paper",
         help="calibration variants, side by side (default shipped,paper-rule,paper)",
+    )
+    p.add_argument(
+        "--calibration",
+        default="vehicle",
+        metavar="{vehicle,shipped}",
+        help="thresholds from each vehicle's own fault-free runs (vehicle, default) or the shipped "
+        "file's (shipped)",
     )
     p.add_argument("--workers", type=positive(int), default=None, help="processes (default: the cores)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
@@ -47,7 +55,9 @@ def run(args: argparse.Namespace) -> int:
         check_variant(v)
     if not variants:
         raise ValueError("--variants names no variant")
-    plan = dataclasses.replace(PLANS["quick" if args.quick else "full"], variants=variants)
+    plan = dataclasses.replace(
+        PLANS["quick" if args.quick else "full"], variants=variants, calibration=args.calibration
+    )
     t0 = time.perf_counter()
     outcomes = evaluate(plan, args.workers)
     s = write_report(outcomes, plan, args.output, time.perf_counter() - t0)

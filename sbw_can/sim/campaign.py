@@ -24,7 +24,7 @@ import firmware_model.layout as fm_layout
 from sbw_can.sim.design import SLOW_KEYS, DesignChoice, choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
 from sbw_can.sim.plant import default_sensors as plant_sensors
-from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.scenario import DESIGN_MISMATCH, NO_FAULT_SET, Scenario
 from sbw_can.sim.simulate import run_scenario
 
 # Breakpoints sit inside the calibrated 3-40 m/s so that speed noise does not suspend the
@@ -107,7 +107,7 @@ def line_bound(f: np.ndarray, e: np.ndarray, gains: np.ndarray) -> np.ndarray:
     return np.stack([(f[:, j, None] - e[:, None] * gains[j][None, :]).max(axis=0) for j in range(f.shape[1])])
 
 
-def _stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:
+def stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:
     choice, sc = args
     tr = run_scenario(sc, calibration_for(choice)).trace
     act = tr.status == fm.Status.ACTIVE
@@ -133,13 +133,29 @@ def noise_fields(noise: float) -> dict[str, float]:
 
 
 def fault_free_runs(
-    speeds: Iterable[float], maneuvers: Iterable[str], seeds: Iterable[int], duration_s: float, noise: float
+    speeds: Iterable[float],
+    maneuvers: Iterable[str],
+    seeds: Iterable[int],
+    duration_s: float,
+    noise: float,
+    mismatch: float = DESIGN_MISMATCH,
+    vehicle_seed: int | None = None,
 ) -> list[Scenario]:
     """Fault-free scenarios for every speed x manoeuvre x seed, in that order; `noise`
-    scales the plant's steer-angle and yaw-rate sensor noise."""
+    scales the plant's steer-angle and yaw-rate sensor noise, `mismatch` is the spread of
+    the vehicles about the parameter file: one per seed, or the one of `vehicle_seed`."""
     noisy = noise_fields(noise) if noise != 1.0 else {}
     return [
-        Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=duration_s, seed=s, **noisy)
+        Scenario(
+            fault="none",
+            speed_m_s=v,
+            maneuver=m,
+            duration_s=duration_s,
+            seed=s,
+            mismatch=mismatch,
+            vehicle_seed=vehicle_seed,
+            **noisy,
+        )
         for v in speeds
         for m in maneuvers
         for s in seeds
@@ -153,13 +169,25 @@ def no_fault_stats(
     seeds: Iterable[int] = CAL_SEEDS,
     duration_s: float = 60.0,
     noise: float = 1.0,
+    mismatch: float = DESIGN_MISMATCH,
+    vehicle_seed: int | None = None,
 ) -> NoFaultStats:
-    """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them; `noise`
-    scales the plant's steer-angle and yaw-rate sensor noise."""
+    """Run fault-free scenarios for every speed x manoeuvre x seed and reduce them; `noise`,
+    `mismatch` and `vehicle_seed` as in `fault_free_runs`."""
     speeds, maneuvers, seeds = tuple(speeds), tuple(maneuvers), tuple(seeds)
-    jobs = [(choice, sc) for sc in fault_free_runs(speeds, maneuvers, seeds, duration_s, noise)]
-    out = pool_map(_stats_job, jobs)
-    shape = (len(speeds), len(maneuvers), len(seeds))
+    jobs = [
+        (choice, sc)
+        for sc in fault_free_runs(speeds, maneuvers, seeds, duration_s, noise, mismatch, vehicle_seed)
+    ]
+    return reduce_stats(choice, speeds, maneuvers, len(seeds), pool_map(stats_job, jobs))
+
+
+def reduce_stats(
+    choice: DesignChoice, speeds: tuple[float, ...], maneuvers: tuple[str, ...], n_seeds: int, out: list
+) -> NoFaultStats:
+    """NoFaultStats from the `stats_job` results of fault_free_runs(speeds, maneuvers,
+    n_seeds seeds ...), in that order: worst over manoeuvres and seeds, per speed."""
+    shape = (len(speeds), len(maneuvers), n_seeds)
     peak = np.array([o[0] for o in out]).reshape(*shape, N_RES + 2)
     bound = np.array([o[1] for o in out]).reshape(*shape, N_RES, GAIN_GRID.shape[1])
     mean_e = np.array([o[2] for o in out]).reshape(shape)

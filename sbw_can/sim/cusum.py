@@ -42,7 +42,7 @@ from sbw_can.sim.campaign import (
     pool_map,
 )
 from sbw_can.sim.design import CUSUM_RESIDUALS, DesignChoice
-from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.scenario import DESIGN_MISMATCH, NO_FAULT_SET, Scenario
 from sbw_can.sim.simulate import run_scenario
 
 CUSUM_K = 1.0  # Page's reference: half the 2 sigma_e change the detector is tuned to
@@ -213,13 +213,15 @@ def fit_cusum(
     k: float = CUSUM_K,
     horizon_h: float = HORIZON_H,
     noise: float = 1.0,
+    mismatch: float = DESIGN_MISMATCH,
+    vehicle_seed: int | None = None,
 ) -> CusumFit:
     """Fit the whitening on fault-free runs of `choice`'s observers and thresholds (its own
     change detection off), then h over the same runs (two passes, each run simulated in a
-    worker: only sums and peaks come back); `noise` scales the plant's sensor noise as in
-    `no_fault_stats`."""
+    worker: only sums and peaks come back); `noise`, `mismatch` and `vehicle_seed` as in
+    `fault_free_runs`."""
     base = replace(choice, cusum_ar=(), cusum_h=())
-    runs = fault_free_runs(speeds, maneuvers, seeds, duration_s, noise)
+    runs = fault_free_runs(speeds, maneuvers, seeds, duration_s, noise, mismatch, vehicle_seed)
     parts = pool_map(_sums_job, [(base, sc) for sc in runs])
     sums = sum(parts[1:], parts[0])
     ar = fit_ar2(sums)

@@ -12,19 +12,25 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 
 import firmware_model as fm
 from sbw_can.sim.campaign import (
     CAL_SEEDS,
+    THRESHOLD_SPEEDS_M_S,
+    NoFaultStats,
     current_flowing_onset,
+    fault_free_runs,
     fit_slow,
     fit_thresholds,
     no_fault_stats,
     noise_fields,
     onset_for,
     pool_map,
+    reduce_stats,
     shipped_choice,
+    stats_job,
     with_slow,
     with_thresholds,
 )  # fmt: skip
@@ -40,6 +46,10 @@ MOTOR_DROP_MAX = 0.9  # a drop of k_m is a fraction: 3 x the paper's 50 % is cap
 SUDDEN_AFTER_S = 3.0  # a sudden fault's run lasts this long after its onset
 DRIFT_AFTER_S = 25.0  # a ramp's: its target is 20 s
 ONSET_S = 5.0  # past the 1 s warm-up and the driver's first manoeuvre
+CALIBRATIONS = ("vehicle", "shipped")  # Plan.calibration
+# Seeds of the runs (each run's noise and driver; a fault run's also its vehicle), kept
+# apart so that no calibration run repeats a test run
+FAULT_SEED, FAULT_FREE_SEED, VEHICLE_CAL_SEED = 1000, 2000, 3000
 
 
 @dataclass(frozen=True)
@@ -56,11 +66,18 @@ class Plan:
     noises: tuple[float, ...]  # multiples of the plant's sensor noise
     fault_free_s: float  # length of each fault-free run
     fault_free_seeds: int  # fault-free runs per speed, manoeuvre, mismatch and noise
-    # at a noise other than the plant's, the thresholds are refit on this many fault-free
-    # seeds x 60 s per breakpoint and manoeuvre at that noise, and the noise ratios scaled
-    # by 1 / noise^2, as `sbw-can calibrate` does on a vehicle's logs
-    calibration_seeds: int = 20
     variants: tuple[str, ...] = ("shipped", "paper-rule", "paper")
+    # "vehicle": each test vehicle calibrated on its own fault-free runs, vehicle_seeds x
+    # 60 s per breakpoint and manoeuvre (vehicle_choices), as a user runs `sbw-can
+    # calibrate` on the vehicle's logs; "shipped": the shipped file on every vehicle, refit
+    # away from the plant's noise on calibration_seeds runs of as many vehicles (choice_for)
+    calibration: str = "vehicle"
+    vehicle_seeds: int = 3
+    calibration_seeds: int = 20
+
+    def __post_init__(self) -> None:
+        if self.calibration not in CALIBRATIONS:
+            raise ValueError(f"calibration {self.calibration!r}: not one of {', '.join(CALIBRATIONS)}")
 
     def fault_runs(self) -> int:
         axes = (self.faults, self.scales, self.speeds_m_s, self.maneuvers, self.mismatches, self.noises)
@@ -100,6 +117,7 @@ class Outcome:
     speed_m_s: float
     maneuver: str
     seed: int
+    vehicle: int  # the seed its truth parameters were drawn from
     mismatch: float
     noise: float
     onset_s: float | None
@@ -151,56 +169,103 @@ def _job(args: tuple[DesignChoice, str, Scenario, float, float, int, int]) -> Ou
         sc = replace(sc, onset_s=onset_for(j, n, ONSET_S))
     s = run_scenario(sc, calibration_for(choice)).summary()
     return Outcome(
-        variant, sc.fault, scale, sc.magnitude_value, sc.speed_m_s, sc.maneuver, sc.seed, sc.mismatch, noise,
+        variant, sc.fault, scale, sc.magnitude_value, sc.speed_m_s, sc.maneuver, sc.seed,
+        sc.seed if sc.vehicle_seed is None else sc.vehicle_seed, sc.mismatch, noise,
         s["onset_s"], sc.duration_s, s["diagnosis"], s["detection_delay_s"], s["false_alarm"],
     )  # fmt: skip
 
 
-def choice_at_noise(variant: str, noise: float, seeds: int) -> DesignChoice:
-    """The variant's design; at a noise other than the plant's, recalibrated for it: noise
-    ratios Q/R scaled by 1 / noise^2 (R grows with the noise's square), thresholds refit
-    on fault-free runs at that noise (adaptive where the variant is)."""
+def _at_noise(choice: DesignChoice, noise: float) -> DesignChoice:
+    """Noise ratios Q/R scaled by 1 / noise^2: R grows with the noise's square."""
+    k = 1.0 / noise**2
+    return replace(choice, ratio1=choice.ratio1 * k, ratio2=choice.ratio2 * k, ratio3=choice.ratio3 * k)
+
+
+def _refit(choice: DesignChoice, stats: NoFaultStats, cusum_runs: dict) -> DesignChoice:
+    """`choice` with thresholds (adaptive where it is), slow schedule and change detection
+    refit on fault-free statistics; the CUSUM's on fault_free_runs(**cusum_runs)."""
+    adaptive = any(g > 0 for g in (*choice.threshold_gain1, *choice.threshold_gain2))
+    choice = with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
+    if choice.slow_tau_s > 0:  # its slow channel, from the same runs
+        choice = with_slow(choice, fit_slow(stats))
+    if choice.cusum_h:  # its change detection refit on the new thresholds
+        from sbw_can.sim.cusum import fit_cusum
+
+        fit = fit_cusum(choice, **cusum_runs)
+        choice = replace(choice, cusum_k=fit.k, cusum_ar=fit.ar, cusum_h=fit.h)
+    return choice
+
+
+def choice_for(variant: str, noise: float, seeds: int) -> DesignChoice:
+    """The variant's design from the shipped file, for any vehicle (calibration "shipped").
+    At the plant's noise that is the shipped calibration; at another, refit at that noise
+    on `seeds` fault-free runs, each of its own vehicle within the design's mismatch, as
+    `sbw-can thresholds` fits the shipped file."""
     choice = shipped_choice(variant)
     if noise == 1.0:
         return choice
-    k = 1.0 / noise**2
-    choice = replace(choice, ratio1=choice.ratio1 * k, ratio2=choice.ratio2 * k, ratio3=choice.ratio3 * k)
+    choice = _at_noise(choice, noise)
     if choice.slow_tau_s > 0:
         # the slow offsets' fault-free excursions follow each run's parameter mismatch (a few
         # independent values per run, not thousands of samples): fewer draws than the
         # shipped campaign's set its schedule too low (5 seeds: 4 false alarms in 0.3 h)
         seeds = max(seeds, len(CAL_SEEDS))
-    stats = no_fault_stats(choice, seeds=range(seeds), noise=noise)
-    adaptive = any(g > 0 for g in (*choice.threshold_gain1, *choice.threshold_gain2))
-    choice = with_thresholds(choice, fit_thresholds(stats, adaptive=adaptive))
-    if choice.slow_tau_s > 0:  # its slow channel, from the same runs
-        choice = with_slow(choice, fit_slow(stats))
-    if choice.cusum_h:  # its change detection refit on the new thresholds at that noise
-        from sbw_can.sim.cusum import fit_cusum
+    runs = {"seeds": range(seeds), "noise": noise}
+    return _refit(choice, no_fault_stats(choice, **runs), runs)
 
-        fit = fit_cusum(choice, seeds=range(seeds), noise=noise)
-        choice = replace(choice, cusum_k=fit.k, cusum_ar=fit.ar, cusum_h=fit.h)
-    return choice
+
+def vehicle_choices(
+    variant: str, noise: float, mismatch: float, vehicles: Sequence[int], seeds: int
+) -> dict[int, DesignChoice]:
+    """Each vehicle's design (calibration "vehicle"): the variant's observers at that noise,
+    thresholds and slow schedule refit on `seeds` fault-free runs of that vehicle alone per
+    breakpoint and manoeuvre, as `sbw-can calibrate` fits them from a vehicle's own logs.
+    All vehicles' runs go to the pool at once."""
+    base = _at_noise(shipped_choice(variant), noise)
+    cal = range(VEHICLE_CAL_SEED, VEHICLE_CAL_SEED + seeds)
+    speeds, maneuvers = THRESHOLD_SPEEDS_M_S, NO_FAULT_SET
+    runs = [fault_free_runs(speeds, maneuvers, cal, 60.0, noise, mismatch, v) for v in vehicles]
+    out = pool_map(stats_job, [(base, sc) for rs in runs for sc in rs])
+    n = len(runs[0])
+    return {
+        v: _refit(
+            base,
+            reduce_stats(base, speeds, maneuvers, seeds, out[i * n : (i + 1) * n]),
+            {"seeds": cal, "noise": noise, "mismatch": mismatch, "vehicle_seed": v},
+        )
+        for i, v in enumerate(vehicles)
+    }
 
 
 def jobs(plan: Plan) -> list[tuple]:
-    """Every run of the plan, fault runs then fault-free ones, per variant."""
+    """Every run of the plan, fault runs then fault-free ones, per variant. Run j's vehicle
+    is seed FAULT_SEED + j's; with calibration "vehicle" the fault-free runs drive the
+    same vehicles (run j: vehicle j mod seeds) with noise and driver of their own seeds."""
     out = []
+    own = plan.calibration == "vehicle"
+    vehicles = [FAULT_SEED + j for j in range(plan.seeds)]
     for variant in plan.variants:
-        choices = {n: choice_at_noise(variant, n, plan.calibration_seeds) for n in plan.noises}
+        choices = {}  # (noise, mismatch, vehicle) -> its design
+        shipped = {} if own else {n: choice_for(variant, n, plan.calibration_seeds) for n in plan.noises}
+        for n, mis in itertools.product(plan.noises, plan.mismatches):
+            own_choices = vehicle_choices(variant, n, mis, vehicles, plan.vehicle_seeds) if own else {}
+            choices.update({(n, mis, v): own_choices[v] if own else shipped[n] for v in vehicles})
         for fault, scale, v, m, mis, noise in itertools.product(
             plan.faults, plan.scales, plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
         ):
-            choice = choices[noise]
-            for j in range(plan.seeds):
-                sc = _scenario(fault, scale, v, m, 1000 + j, mis, noise)
-                out.append((choice, variant, sc, scale, noise, j, plan.seeds))
+            for j, vehicle in enumerate(vehicles):
+                sc = _scenario(fault, scale, v, m, vehicle, mis, noise)
+                out.append((choices[noise, mis, vehicle], variant, sc, scale, noise, j, plan.seeds))
         for v, m, mis, noise in itertools.product(
             plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
         ):
             for j in range(plan.fault_free_seeds):
-                sc = replace(_scenario("none", 0.0, v, m, 2000 + j, mis, noise), duration_s=plan.fault_free_s)
-                out.append((choices[noise], variant, sc, 0.0, noise, j, plan.fault_free_seeds))
+                sc = _scenario("none", 0.0, v, m, FAULT_FREE_SEED + j, mis, noise)
+                vehicle = vehicles[j % plan.seeds]
+                if own:
+                    sc = replace(sc, vehicle_seed=vehicle)
+                sc = replace(sc, duration_s=plan.fault_free_s)
+                out.append((choices[noise, mis, vehicle], variant, sc, 0.0, noise, j, plan.fault_free_seeds))
     return out
 
 

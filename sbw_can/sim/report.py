@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
+from sbw_can.sim.campaign import THRESHOLD_SPEEDS_M_S
 from sbw_can.sim.evaluate import DIAGNOSES, DRIFTS, SUDDEN, Outcome, Plan
-from sbw_can.sim.scenario import FAULT_UNITS
+from sbw_can.sim.scenario import DESIGN_MISMATCH, FAULT_UNITS, NO_FAULT_SET
 
 SHORT = {"NONE": "none", "STEER_ANGLE_SENSOR": "steer", "YAW_RATE_SENSOR": "yaw",
          "MOTOR_OR_CURRENT_SENSOR": "motor/current", "FAULT_UNISOLATED": "unisolated"}  # fmt: skip
@@ -54,6 +55,12 @@ def summary(outcomes: list[Outcome], plan: Plan) -> dict:
             "wrong_component": sum(o.wrong for o in faulty),
             "wrong_component_by_noise": {
                 str(n): sum(o.wrong for o in faulty if o.noise == n) for n in plan.noises
+            },
+            "wrong_component_by_mismatch": {
+                str(m): sum(o.wrong for o in faulty if o.mismatch == m) for m in plan.mismatches
+            },
+            "fault_free_alarms_by_mismatch": {
+                str(m): sum(o.diagnosis != "NONE" for o in free if o.mismatch == m) for m in plan.mismatches
             },
             "false_alarms_in_fault_runs": sum(o.false_alarm for o in faulty),
             "fault_free_hours": hours,
@@ -164,6 +171,22 @@ def _write_runs(outcomes: list[Outcome], path: Path) -> None:
             w.writerow([*o.row().values(), o.expected, o.wrong])
 
 
+def _calibration_text(plan: Plan) -> str:
+    if plan.calibration == "vehicle":
+        minutes = plan.vehicle_seeds * len(THRESHOLD_SPEEDS_M_S) * len(NO_FAULT_SET)
+        return (
+            f"Calibration `vehicle`: run j drives vehicle j of {plan.seeds}, its parameters drawn within the "
+            "mismatch about the parameter file. Each vehicle is calibrated on its own fault-free driving, "
+            f"{minutes} min ({plan.vehicle_seeds} runs of 60 s per threshold breakpoint and manoeuvre), as "
+            "`sbw-can calibrate` fits a vehicle's logs; the fault-free runs below drive the same vehicles."
+        )
+    return (
+        f"Calibration `shipped`: the shipped file, fit over vehicles within ±{100 * DESIGN_MISMATCH:g} % at "
+        f"the plant's noise, on every vehicle; at 2x noise refit on {plan.calibration_seeds} runs per "
+        "breakpoint and manoeuvre, each of its own vehicle. Every run draws its own vehicle."
+    )
+
+
 def write_report(outcomes: list[Outcome], plan: Plan, out_dir: Path, took_s: float) -> dict:
     """Write report.md, report.json and the figures into out_dir; returns the summary."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -184,6 +207,8 @@ def write_report(outcomes: list[Outcome], plan: Plan, out_dir: Path, took_s: flo
         f"{plan.fault_free_seeds} runs of {plan.fault_free_s:g} s per speed, manoeuvre, mismatch and noise. "
         f"{sum(v['fault_runs'] for v in s['variants'].values())} fault runs in {took_s:.0f} s.",
         "",
+        _calibration_text(plan),
+        "",
         "A diagnosis is *wrong* when it names a component that is not the faulty one; NONE (not "
         "detected) and FAULT_UNISOLATED (detected, not named) are not wrong. A diagnosis before "
         "the onset is a false alarm. Sudden faults are judged 3 s after their onset, ramps 25 s.",
@@ -200,6 +225,10 @@ def write_report(outcomes: list[Outcome], plan: Plan, out_dir: Path, took_s: flo
         ["**wrong component**", *(f"**{s['variants'][v]['wrong_component']}**" for v in V)],
         ["false alarm before the onset", *(s["variants"][v]["false_alarms_in_fault_runs"] for v in V)],
     ]
+    if len(plan.mismatches) > 1:
+        for m in plan.mismatches:
+            rows.append([f"wrong component at ±{100 * m:g} % mismatch",
+                         *(s["variants"][v]["wrong_component_by_mismatch"][str(m)] for v in V)])  # fmt: skip
     for n in plan.noises:
         k = str(n)
         rows.append([

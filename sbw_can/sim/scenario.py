@@ -49,6 +49,9 @@ DRIFTS = {  # a slow fault and the sudden one it ramps
 }
 MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius", "straight")
 NO_FAULT_SET = ("slalom", "slalom-1hz", "lane-change", "constant-radius")
+# The spread of the truth plant's parameters about the parameter file that the shipped
+# calibration is fit over (each seed draws one vehicle within it): the design's assumption.
+DESIGN_MISMATCH = 0.10
 
 
 @dataclass(frozen=True)
@@ -62,7 +65,9 @@ class Scenario:
     maneuver: str = "slalom"
     duration_s: float = 10.0
     seed: int = 0
-    mismatch: float = 0.10
+    mismatch: float = DESIGN_MISMATCH  # spread of the truth's parameters about the file's
+    # the vehicle: its parameters drawn within the spread from this seed (None: the run's)
+    vehicle_seed: int | None = None
     lat_accel_m_s2: float = 4.0
     # sensor noise (1 sigma) in place of the plant's (sbw_can.sim.plant.Sensors); None: its own
     yaw_noise_deg_s: float | None = None
