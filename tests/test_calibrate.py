@@ -170,7 +170,7 @@ def one_vehicle_log(path, vehicle, **kw):
 
 
 def test_a_slow_channel_is_fitted_on_the_vehicles_own_logs(tmp_path):
-    """--variant slow on eight fault-free minutes of one vehicle 5-8 % off the parameter
+    """The shipped variant on eight fault-free minutes of one vehicle 5-8 % off the parameter
     file (a noisier plant too): the slow schedule is fitted over the bin the logs cover,
     NaN elsewhere; other logs of that vehicle replay NONE with it, and its steer-angle
     drift of 0.1 deg/s is named within 20 s, flagged slow in the status frame."""
@@ -182,11 +182,11 @@ def test_a_slow_channel_is_fitted_on_the_vehicles_own_logs(tmp_path):
     train = [one_vehicle_log(tmp_path / f"t{k}.log", vehicle, speed_m_s=15.0, maneuver=NO_FAULT_SET[k % 4],
                              seed=500 + k) for k in range(8)]  # fmt: skip
     out = tmp_path / "slow.toml"
-    r = sbw("calibrate", *train, "--variant", "slow", "--output", out, "--json")
+    r = sbw("calibrate", *train, "--output", out, "--json")
     assert r.returncode == 0, r.stderr
     report = json.loads(r.stdout)
     assert report["slow"] is True and report["held_out_false_diagnoses"] == 0
-    written, bundled = load_settings(out)["slow"]["slow"], load_settings(None)["slow"]["slow"]
+    written, bundled = load_settings(out)["slow"]["shipped"], load_settings(None)["slow"]["shipped"]
     speeds = written["speeds_m_s"]
     fitted = [k for k, t in enumerate(written["rhob_deg_s"]) if not math.isnan(t)]
     assert len(fitted) == 2 and all(12.0 < speeds[k] < 17.5 for k in fitted)  # the 15 m/s bin, flat
@@ -196,7 +196,7 @@ def test_a_slow_channel_is_fitted_on_the_vehicles_own_logs(tmp_path):
         m = NO_FAULT_SET[k]
         p = one_vehicle_log(tmp_path / f"v{k}.log", vehicle, speed_m_s=15.0, maneuver=m, seed=600 + k)
         s = json.loads(sbw("replay", p, "--calibration", out, "--json").stdout)
-        assert (s["diagnosis"], s["variant"]) == ("NONE", "slow"), NO_FAULT_SET[k]
+        assert (s["diagnosis"], s["variant"]) == ("NONE", "shipped"), NO_FAULT_SET[k]
     drift = one_vehicle_log(tmp_path / "drift.log", vehicle, speed_m_s=15.0, fault="steer-angle-drift",
                             onset_s=10.0, seed=700)  # fmt: skip
     s = json.loads(sbw("replay", drift, "--calibration", out, "--json").stdout)

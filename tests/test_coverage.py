@@ -53,15 +53,20 @@ def test_a_300ms_yaw_gap_before_the_fault_leaves_normal_within_the_budget(
     cal, layout, yaw_lines, ids, tmp_path
 ):
     """The 0C0# frames of 2.0 <= t < 2.3 s dropped: the monitor re-initialises through the
-    gap and its warm-up covers the 3 s onset (diagnosis NONE, as the report found), but the
-    supervisor leaves NORMAL 100 ms into the blindness, before the fault."""
+    gap and its warm-up covers the 3 s onset, so the fast residuals never see the step (as
+    the report found), but the supervisor leaves NORMAL 100 ms into the blindness, before
+    the fault. The slow channel then finds the bias's offset after the warm-up and names
+    the yaw-rate sensor, flagged slow."""
     yaw = f"{ids.yaw:03X}#"
     lines = [ln for ln in yaw_lines if not (yaw in ln and 2.0 <= t_of(ln) < 2.3)]
     eng, logic = supervised(cal, layout, lines, tmp_path)
     change = left_normal(logic)
     assert change is not None and change.new is Mode.MONITOR_DEGRADED
     assert 2.0 < change.t_s <= 2.0 + BLIND_BUDGET_S + 0.030  # the 20 ms late-frame wait, a step
-    assert eng.state.diagnosis.name == "NONE" and logic.mode is Mode.MONITOR_DEGRADED  # held
+    assert (eng.state.diagnosis.name, eng.state.slow) == ("YAW_RATE_SENSOR", True)
+    named = logic.changes[-1]
+    assert (named.old, named.new) == (Mode.MONITOR_DEGRADED, Mode.REDUNDANT_YAW_RATE_SENSOR)
+    assert named.t_s > ONSET_S + 0.5  # after the warm-up: the offset's, not the step's
 
 
 def test_one_bad_yaw_frame_every_900ms_leaves_normal_or_diagnoses(cal, layout, yaw_lines, ids, tmp_path):

@@ -8,7 +8,14 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sbw_can.sim.campaign import fit_thresholds, no_fault_stats, shipped_choice, with_thresholds
+from sbw_can.sim.campaign import (
+    fit_slow,
+    fit_thresholds,
+    no_fault_stats,
+    shipped_choice,
+    with_slow,
+    with_thresholds,
+)
 from sbw_can.sim.evaluate import FAULT_SEED, VEHICLE_CAL_SEED, Plan, jobs, vehicle_choices
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.stream import PlantStream
@@ -38,7 +45,7 @@ def test_each_vehicle_is_calibrated_on_its_own_runs_alone():
     for v in vehicles:
         stats = no_fault_stats(base, seeds=range(VEHICLE_CAL_SEED, VEHICLE_CAL_SEED + 1), mismatch=0.2,
                                vehicle_seed=v)  # fmt: skip
-        alone = with_thresholds(base, fit_thresholds(stats, adaptive=True))
+        alone = with_slow(with_thresholds(base, fit_thresholds(stats, adaptive=True)), fit_slow(stats))
         assert both[v] == alone
     assert both[vehicles[0]].threshold1_rad != both[vehicles[1]].threshold1_rad
 

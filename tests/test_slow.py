@@ -23,7 +23,7 @@ ONSET_S = 2.0  # after the core's 1 s warm-up: every step from here on is ACTIVE
 
 @pytest.fixture(scope="module")
 def slow_cal():
-    return default_calibration("slow")
+    return default_calibration("shipped")
 
 
 def _run(cal, meas, **offset):
@@ -83,11 +83,10 @@ def test_a_current_offset_never_reaches_the_bicycle_offset(slow_cal):
 
 
 def test_without_a_slow_channel_the_core_is_unchanged():
-    """The shipped variant has none: its estimates stay zero and its outputs are those of a
-    calibration that differs only in the slow fields."""
-    shipped = default_calibration("shipped")
-    assert shipped.slow_alpha == 0.0
-    tr = run_scenario(Scenario(fault="steer-angle-drift", speed_m_s=15.0, duration_s=12.0), shipped).trace
+    """The variant without one (`fast`) keeps its estimates zero."""
+    fast = default_calibration("fast")
+    assert fast.slow_alpha == 0.0
+    tr = run_scenario(Scenario(fault="steer-angle-drift", speed_m_s=15.0, duration_s=12.0), fast).trace
     assert not tr.slow.any()
 
 
@@ -107,7 +106,7 @@ def test_drifts_at_the_issues_rates_are_named_slow_within_20_s(fault, expected, 
     and the lane change at +-10 % mismatch: every run names the faulty component or
     nothing (FAULT_UNISOLATED, NONE), and at least `least` of the 8 name it within 20 s,
     flagged slow (the fast thresholds name none of them: docs/isolation.md)."""
-    cal = calibration_for(shipped_choice("slow"))
+    cal = calibration_for(shipped_choice("shipped"))
     named = 0
     for seed in range(4):
         for maneuver in ("slalom", "lane-change"):
@@ -125,7 +124,7 @@ def test_drifts_at_the_issues_rates_are_named_slow_within_20_s(fault, expected, 
 def test_no_slow_diagnosis_in_fault_free_driving():
     """Fault-free runs of 60 s, the manoeuvre set at three speeds, seeds never used to set
     the slow schedule: no diagnosis at all."""
-    cal = calibration_for(shipped_choice("slow"))
+    cal = calibration_for(shipped_choice("shipped"))
     for speed in (6.5, 15.0, 30.0):
         for maneuver in ("slalom", "slalom-1hz", "lane-change", "constant-radius"):
             sc = Scenario(speed_m_s=speed, maneuver=maneuver, duration_s=60.0, seed=2003)
@@ -133,7 +132,7 @@ def test_no_slow_diagnosis_in_fault_free_driving():
 
 
 def test_the_slow_channel_needs_the_signature_rule_and_sane_constants():
-    cal = default_calibration("slow")
+    cal = default_calibration("shipped")
     with pytest.raises(ValueError, match="signature rule"):
         dataclasses.replace(cal, isolation="paper")
     with pytest.raises(ValueError, match="slow_alpha"):
@@ -151,9 +150,9 @@ def test_a_slow_variant_without_its_schedule_is_refused_by_name():
 
     settings = load_settings()
     settings = {**settings, "slow": {}}
-    with pytest.raises(ValueError, match=r"no \[slow\.slow\] fit.*thresholds --write --variant slow"):
-        choice_from_settings(settings, "slow")
-    undecided = choice_from_settings(settings, "slow", cusum_fit=False)
+    with pytest.raises(ValueError, match=r"no \[slow\.shipped\] fit.*thresholds --write --variant shipped"):
+        choice_from_settings(settings, "shipped")
+    undecided = choice_from_settings(settings, "shipped", cusum_fit=False)
     assert undecided.slow_tau_s > 0 and undecided.slow_speeds_m_s == ()
     cal = calibration_for(undecided)
     assert math.isinf(cal.buffer[int(cal.buffer[C_SL_THR])])
