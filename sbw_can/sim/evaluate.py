@@ -170,7 +170,7 @@ def _job(args: tuple[DesignChoice, str, Scenario, float, float, int, int]) -> Ou
     s = run_scenario(sc, calibration_for(choice)).summary()
     return Outcome(
         variant, sc.fault, scale, sc.magnitude_value, sc.speed_m_s, sc.maneuver, sc.seed,
-        sc.seed if sc.vehicle_seed is None else sc.vehicle_seed, sc.mismatch, noise,
+        sc.vehicle, sc.mismatch, noise,
         s["onset_s"], sc.duration_s, s["diagnosis"], s["detection_delay_s"], s["false_alarm"],
     )  # fmt: skip
 
@@ -248,8 +248,11 @@ def jobs(plan: Plan) -> list[tuple]:
         choices = {}  # (noise, mismatch, vehicle) -> its design
         shipped = {} if own else {n: choice_for(variant, n, plan.calibration_seeds) for n in plan.noises}
         for n, mis in itertools.product(plan.noises, plan.mismatches):
-            own_choices = vehicle_choices(variant, n, mis, vehicles, plan.vehicle_seeds) if own else {}
-            choices.update({(n, mis, v): own_choices[v] if own else shipped[n] for v in vehicles})
+            if own:
+                mine = vehicle_choices(variant, n, mis, vehicles, plan.vehicle_seeds)
+            else:
+                mine = dict.fromkeys(vehicles, shipped[n])
+            choices.update({(n, mis, v): c for v, c in mine.items()})
         for fault, scale, v, m, mis, noise in itertools.product(
             plan.faults, plan.scales, plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
         ):
@@ -260,11 +263,9 @@ def jobs(plan: Plan) -> list[tuple]:
             plan.speeds_m_s, plan.maneuvers, plan.mismatches, plan.noises
         ):
             for j in range(plan.fault_free_seeds):
-                sc = _scenario("none", 0.0, v, m, FAULT_FREE_SEED + j, mis, noise)
                 vehicle = vehicles[j % plan.seeds]
-                if own:
-                    sc = replace(sc, vehicle_seed=vehicle)
-                sc = replace(sc, duration_s=plan.fault_free_s)
+                sc = replace(_scenario("none", 0.0, v, m, FAULT_FREE_SEED + j, mis, noise),
+                             duration_s=plan.fault_free_s, vehicle_seed=vehicle if own else None)  # fmt: skip
                 out.append((choices[noise, mis, vehicle], variant, sc, 0.0, noise, j, plan.fault_free_seeds))
     return out
 

@@ -77,6 +77,11 @@ class Scenario:
     def magnitude_value(self) -> float:
         return DEFAULT_MAGNITUDE[self.fault] if self.magnitude is None else self.magnitude
 
+    @property
+    def vehicle(self) -> int:
+        """The seed the truth's parameters are drawn from."""
+        return self.seed if self.vehicle_seed is None else self.vehicle_seed
+
 
 @dataclass(frozen=True)
 class Measurements:

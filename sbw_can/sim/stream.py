@@ -62,8 +62,7 @@ class PlantStream:
         self.onset_s = sc.onset_s if sc.fault != "none" else math.inf
         self.fault = sc.fault
         self.fault_si = plant.fault_si(sc.fault, sc.magnitude_value)
-        vehicle = sc.seed if sc.vehicle_seed is None else sc.vehicle_seed
-        truth = plant.mismatched(self.nominal, np.random.default_rng(vehicle), sc.mismatch)
+        truth = plant.mismatched(self.nominal, np.random.default_rng(sc.vehicle), sc.mismatch)
         self.params = plant.plant_params(
             truth, self.nominal, sc.speed_m_s, sc.fault, sc.magnitude_value, self.onset_s, self.extras
         )
