@@ -1,5 +1,7 @@
 """E2E Profile 1 codec: protection on send, statuses on receive."""
 
+import textwrap
+
 import pytest
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
 
@@ -77,3 +79,36 @@ def test_foreign_frames_are_counted_never_raised(layout, ids):
     assert rx.check(0.0, 0, b"", is_error=True).status is None
     assert rx.counts["unknown_id"] == 2 and rx.counts["other_contract_id"] == 1
     assert rx.fresh("SBW_Actuator", 0.0) is E2EStatus.NO_NEW_DATA
+
+
+def test_constructors_compile_so_the_first_frame_waits_on_no_compiler(tmp_path, layout):
+    """On an empty numba cache (a first start), a Receiver and a Transmitter compile their
+    kernels when built: the first check, fresh and encode start no compilation. Before, the
+    supervisor's first DIAG_FaultStatus frame compiled them for seconds inside its start-up
+    window. Building them counts nothing."""
+    import os
+    import subprocess
+    import sys
+
+    code = textwrap.dedent("""
+        from numba.core import event
+        from sbw_can.bus.codec import Receiver, Transmitter
+        from sbw_can.bus.contract import load_contract
+        layout = load_contract().layout
+        rx, tx = Receiver(layout, ("DIAG_FaultStatus",)), Transmitter(layout)
+        compiled = []
+        class Count(event.Listener):
+            def on_start(self, ev): compiled.append(ev.data["dispatcher"].py_func.__name__)
+            def on_end(self, ev): pass
+        event.register("numba:compile", Count())
+        arb, data = tx.encode("DIAG_FaultStatus", {s: 0 for s in layout.signal_names[layout.index("DIAG_FaultStatus")]})
+        rx.check(0.0, arb, data)
+        rx.fresh("DIAG_FaultStatus", 0.001)
+        print(len(compiled), sorted(set(compiled)))
+    """)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.split()[0] == "0", out.stdout
+    rx = Receiver(layout, ("DIAG_FaultStatus",))
+    Transmitter(layout)
+    assert not rx.counts

@@ -121,6 +121,10 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
     from sbw_can.diag.supervisor import Supervisor
     from sbw_can.sim.emulator import frames_from, send_live
 
+    # The drive is simulated first: on a cold numba cache its compilation takes longer than
+    # the supervisor's start-up window, which would run from the Supervisor's construction.
+    sc = Scenario(fault="yaw-rate-bias", onset_s=ONSET_S, duration_s=4.0)
+    frames = list(frames_from(measurements(sc, cal.T_s_s), layout, cal.T_s_s))
     channel = f"cov-{uuid.uuid4().hex[:6]}"
     emu, mon, sup_bus, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(4))
     engine, supervisor, stop = MonitorEngine(cal, layout), Supervisor(layout), threading.Event()
@@ -133,8 +137,6 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
     ]
     for th in threads:
         th.start()
-    sc = Scenario(fault="yaw-rate-bias", onset_s=ONSET_S, duration_s=4.0)
-    frames = list(frames_from(measurements(sc, cal.T_s_s), layout, cal.T_s_s))
     due = [round(1.2 + 0.9 * k, 3) for k in range(4)]
 
     def rogue_yaw(frame, sent_at):

@@ -50,8 +50,12 @@ class Transmitter:
     """Encodes messages of the contract with counter and CRC; one counter per message."""
 
     def __init__(self, layout: Layout) -> None:
-        self.layout = layout
+        self.layout = lay = layout
         self._counter: dict[str, int] = {}
+        # Compile (or load) the encoder now: a sender's first cycle must not wait on numba.
+        scratch = np.zeros(8, dtype=np.uint8)
+        first, count = (int(v) for v in lay.msg_i[0, wire.M_FIRST : wire.M_PROT])
+        wire.encode_into(lay.sig_i, lay.sig_f, first, count, 0, np.zeros(count), 0, scratch)
 
     def encode(self, name: str, signals: dict[str, float | int]) -> tuple[int, bytes]:
         """(arbitration id, 8 protected bytes) for physical signal values (DBC units).
@@ -89,6 +93,18 @@ class Receiver:
             self.rx_i[lay.index(n), wire.RX_WANTED] = 1
         self.other = np.zeros(wire.N_OTHER, dtype=np.int64)
         self._one = Frames.empty(1)
+        self._warm()
+
+    def _warm(self) -> None:
+        """Compile (or load) the checks now, on copies of the state: a daemon reports READY
+        after its constructors, and its start-up window must not be spent in numba."""
+        lay, one = self.layout, self._one
+        rx_i, rx_f = self.rx_i.copy(), self.rx_f.copy()
+        wire.rx_check(
+            lay.msg_i, lay.sig_i, lay.sig_f, lay.id_map, rx_i, rx_f, self.other.copy(),
+            one.ts[0], one.ids[0], one.flags[0], one.dlen[0], one.data[0],
+        )  # fmt: skip
+        wire.rx_fresh(lay.msg_f, rx_i, rx_f, 0, 0.0, math.inf)
 
     def check(
         self,
