@@ -101,7 +101,8 @@ def test_constructors_compile_so_the_first_frame_waits_on_no_compiler(tmp_path, 
             def on_start(self, ev): compiled.append(ev.data["dispatcher"].py_func.__name__)
             def on_end(self, ev): pass
         event.register("numba:compile", Count())
-        arb, data = tx.encode("DIAG_FaultStatus", {s: 0 for s in layout.signal_names[layout.index("DIAG_FaultStatus")]})
+        names = layout.signal_names[layout.index("DIAG_FaultStatus")]
+        arb, data = tx.encode("DIAG_FaultStatus", dict.fromkeys(names, 0))
         rx.check(0.0, arb, data)
         rx.fresh("DIAG_FaultStatus", 0.001)
         print(len(compiled), sorted(set(compiled)))
