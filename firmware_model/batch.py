@@ -15,6 +15,7 @@ from firmware_model.core import State, step_kernel
 from firmware_model.drift import slow_level
 from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import (
+    ALLOW_B,
     COL1,
     COL2,
     EXC,
@@ -23,6 +24,7 @@ from firmware_model.layout import (
     RAW1,
     RAW2,
     S_SLOW,
+    SC_ALLOWB,
     SC_RHO3,
     SC_RHOB,
     SC_THR3,
@@ -35,6 +37,8 @@ from firmware_model.layout import (
     THR3,
     THRB,
 )
+
+ABS_B = 3  # rho_b's column of Trace.structured_abs
 
 
 @njit(cache=True, nogil=True)
@@ -51,6 +55,7 @@ def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_s
         out_struct[n, SC_RHOB] = s[FILTB]
         out_struct[n, SC_THR3] = s[THR3]
         out_struct[n, SC_THRB] = s[THRB]
+        out_struct[n, SC_ALLOWB] = s[ALLOW_B]
         out_exc[n] = s[EXC]
         for q in range(SLC_CMD):
             out_slow[n, q] = s[SL_B + q]
@@ -70,8 +75,9 @@ class Trace:
     excitation_rad: np.ndarray  # (n,) steering activity E that scaled them
     diagnosis: np.ndarray  # (n,) int64, Diagnosis values
     status: np.ndarray  # (n,) int64, Status values
-    # (n, 4) the structured residuals, filtered, and their thresholds (columns SC_*):
-    # rho3' (rad), the bicycle's rho_b' (rad/s), thr3 (rad), thr_b (rad/s)
+    # (n, 5) the structured residuals, filtered, and their thresholds (columns SC_*):
+    # rho3' (rad), the bicycle's rho_b' (rad/s), thr3 (rad), thr_b (rad/s) and thr_b's
+    # model-error allowance (rad/s, firmware_model.blocks.model_activity)
     structured: np.ndarray
     # (n, 5) the slow channel (columns SLC_*, firmware_model.drift): the offsets' estimates
     # of rho_b (rad/s), rho3, rho1 (rad), the command's slow level its thresholds used
@@ -83,6 +89,14 @@ class Trace:
         threshold is set on, in the order of the threshold tables."""
         f = self.structured
         return np.abs(np.column_stack([self.rho_f_rad, f[:, SC_RHO3], f[:, SC_RHOB]]))
+
+    def uncovered_abs(self) -> np.ndarray:
+        """`structured_abs` less what the thresholds cover apart from their scheduled line
+        thr0 + g E (rho_b's model-error allowance), floored at 0: the samples that line is
+        fitted above."""
+        out = self.structured_abs()
+        out[:, ABS_B] = np.maximum(out[:, ABS_B] - self.structured[:, SC_ALLOWB], 0.0)
+        return out
 
 
 def run(
@@ -111,7 +125,7 @@ def run(
         np.zeros(n),
         np.empty(n, np.int64),
         np.empty(n, np.int64),
-        np.zeros((n, 4)),
+        np.zeros((n, 5)),
         np.zeros((n, 5)),
     )
     _run(

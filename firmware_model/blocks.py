@@ -1,5 +1,6 @@
 """The core's building blocks: observer rows, the residual filter, the speed grid, the
-driver's steering activity E and the thresholds it scales.
+driver's steering activity E and the thresholds it scales, and the bicycle model's own
+activity P that sizes its residual's model-error allowance.
 
 Compiled helpers of `firmware_model.core` over the flat calibration buffer c and state
 buffer s (layouts in `firmware_model.layout`); no allocation.
@@ -25,6 +26,7 @@ from firmware_model.layout import (  # fmt: skip
     C_INVDLOG,
     C_LOGV0,
     C_NGRID,
+    C_SHARE_B,
     EXC,
     G_I,
     G_R,
@@ -32,8 +34,10 @@ from firmware_model.layout import (  # fmt: skip
     N_BROW,
     N_ROW,
     N_STATE,
+    PRED_B,
     S_EXC_STANDIN,
     W3,
+    W6,
 )
 
 
@@ -102,12 +106,17 @@ def grid(c, v):
 
 
 @njit(cache=True, nogil=True)
+def biquad_start(c, s, w, u0):
+    """H(z)'s states in the steady state for a held input u0: output 0 (H has no DC gain)."""
+    s[w] = -c[C_B0] * u0
+    s[w + 1] = c[C_B2] * u0
+
+
+@njit(cache=True, nogil=True)
 def command_start(c, s, hw):
     """The command filter in its steady state for command hw (output 0), E = 0: a command
     held at start-up does not read as a burst of steering activity."""
-    u0 = hw * c[C_INV_RS]
-    s[W3] = -c[C_B0] * u0
-    s[W3 + 1] = c[C_B2] * u0
+    biquad_start(c, s, W3, hw * c[C_INV_RS])
     s[EXC] = 0.0
     s[S_EXC_STANDIN] = 0.0
 
@@ -128,6 +137,21 @@ def excitation(c, s, hw):
         e = c[C_CAP]
     s[EXC] = e
     return e
+
+
+@njit(cache=True, nogil=True)
+def model_activity(c, s, r_hat_b):
+    """The model-error allowance of thr_b (rad/s): share x P, P the decaying peak (E's
+    decay) of |H(s) r_hat_b|, the bicycle model's predicted yaw rate filtered as its
+    residual is. The model's error is a share of what it predicts, and it predicts from
+    the measured angle: an actuator fault that moves the wheel against the command moves
+    P; a yaw-rate sensor fault cannot; a steer-angle sensor fault barely does, since the
+    steering controller holds the measured angle on the command while the wheel and the
+    yaw rate move (docs/method.md, section 3)."""
+    p = c[C_DECAY] * s[PRED_B]
+    u = abs(biquad(c, s, W6, r_hat_b))
+    s[PRED_B] = u if u > p else p
+    return c[C_SHARE_B] * s[PRED_B]
 
 
 @njit(cache=True, nogil=True)

@@ -27,6 +27,7 @@ from firmware_model.layout import (
     C_RIDE,
     C_RULE,
     C_SETTLE,
+    C_SHARE_B,
     C_SIGWIN,
     C_SL_ALPHA,
     C_SL_CAP,
@@ -145,6 +146,9 @@ class Calibration:
     slow_gain_b: tuple[float, ...] = ()
     slow_gain3: tuple[float, ...] = ()
     slow_gain1: tuple[float, ...] = ()
+    # The bicycle residual's model-error allowance: thr_b grows by this share of the yaw
+    # activity the bicycle model predicts (firmware_model.blocks.model_activity); 0: none.
+    model_share_b: float = 0.0
 
     def __post_init__(self) -> None:
         n = self.n_grid
@@ -193,6 +197,8 @@ class Calibration:
                 problems.append(f"slow threshold tables must hold {n} values each (or be empty)")
             elif any(tables) and not all(x > 0 for t in tables[:3] for x in t if not math.isnan(x)):
                 problems.append("slow thresholds must be positive")
+        if not (math.isfinite(self.model_share_b) and 0.0 <= self.model_share_b < 1.0):
+            problems.append("model_share_b must be in [0, 1): a share of the bicycle's prediction")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
         steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
@@ -259,6 +265,7 @@ class Calibration:
         head[C_SLOW], head[C_SL_ALPHA] = (1.0 if self.slow_alpha else 0.0), self.slow_alpha
         head[C_SL_WIN], head[C_SL_CAP] = self.slow_window_steps, self.slow_cap_rad
         head[C_SL_THR] = head[C_BIKE] + bike.size
+        head[C_SHARE_B] = self.model_share_b
         buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel(), slow.ravel()])
         buf.flags.writeable = False
         return buf

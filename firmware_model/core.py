@@ -22,12 +22,15 @@ and speed V:
    |H(s) delta_cmd|, the driver's road-wheel command (handwheel / r_s) through the
    same filter. Model error (tyre saturation, friction) is driven by that command,
    while the command does not react to a fault in the sensors or the motor; with
-   g_j = 0 this is the paper's fixed threshold. Decisions (`firmware_model.isolation`):
-   the paper's rule on rho1, rho2, or the signature rule on rho_b, rho3, rho1, which
-   names a component only when its signature fits by a margin (else FAULT_UNISOLATED),
-   on |rho'| / thr or the larger of it and a CUSUM (`firmware_model.cusum`). The first
-   crossing opens an isolation window; the decision is latched until `reset`, because
-   the high-pass filter returns the residuals to zero while the fault persists.
+   g_j = 0 this is the paper's fixed threshold. The bicycle residual's threshold also
+   grows by a share of the yaw activity the bicycle itself predicts from the measured
+   angle (`blocks.model_activity`): its model error scales with what it predicts.
+   Decisions (`firmware_model.isolation`): the paper's rule on rho1, rho2, or the
+   signature rule on rho_b, rho3, rho1, which names a component only when its signature
+   fits by a margin (else FAULT_UNISOLATED), on |rho'| / thr or the larger of it and a
+   CUSUM (`firmware_model.cusum`). The first crossing opens an isolation window; the
+   decision is latched until `reset`, because the high-pass filter returns the residuals
+   to zero while the fault persists.
 6. beside them, where the calibration has one, the slow channel (`firmware_model.drift`):
    forgetting estimates of the raw structured residuals' offsets, for drifts the
    high-pass filter hides, in the same signature test with a window of seconds.
@@ -47,7 +50,17 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from firmware_model.blocks import bicycle, biquad, command_start, excitation, grid, observer, threshold
+from firmware_model.blocks import (
+    bicycle,
+    biquad,
+    biquad_start,
+    command_start,
+    excitation,
+    grid,
+    model_activity,
+    observer,
+    threshold,
+)
 from firmware_model.calibration import Calibration
 from firmware_model.cusum import cusum, cusum_clear
 from firmware_model.drift import slow_clear, slow_rule, slow_track
@@ -55,6 +68,7 @@ from firmware_model.enums import Diagnosis, Status
 from firmware_model.isolation import paper_rule, signature_rule
 from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import (
+    ALLOW_B,
     BETA,
     C_BIKE,
     C_CAP,
@@ -83,6 +97,7 @@ from firmware_model.layout import (
     N_BROW,
     N_ROW,
     N_S,
+    PRED_B,
     RAW1,
     RAW2,
     RAW3,
@@ -119,6 +134,7 @@ from firmware_model.layout import (
     W3,
     W4,
     W5,
+    W6,
     X1,
     X2,
     X3,
@@ -253,6 +269,8 @@ def step_kernel(
             s[q] = 0.0
         for q in range(W4, W5 + 2):
             s[q] = 0.0
+        biquad_start(c, s, W6, r)  # the bicycle starts on r: no burst of predicted activity
+        s[PRED_B] = 0.0
         if math.isfinite(hw):
             command_start(c, s, hw)
         else:
@@ -277,6 +295,7 @@ def step_kernel(
     d1 = rho1 - s[RAW1]
     jump = abs(d1 - s[S_D1]) >= c[C_JUMP] and s[S_STATUS] != Status.INPUT_INVALID.value
     s[S_D1] = d1
+    allow_b = model_activity(c, s, s[XB + 1])  # on the prediction rho_b is formed from
     _advance(c, s, n, k0, w, i, r, d)
     y1 = biquad(c, s, W1, rho1)
     y2 = biquad(c, s, W2, rho2)
@@ -289,7 +308,8 @@ def step_kernel(
     s[THR1] = t1
     s[THR2] = t2
     s[THR3] = threshold(c, t, n, T_THR3, T_GAIN3, e)
-    s[THRB] = threshold(c, t, n, T_THRB, T_GAINB, e)
+    s[THRB] = threshold(c, t, n, T_THRB, T_GAINB, e) + allow_b
+    s[ALLOW_B] = allow_b
     s[RAW1] = rho1
     s[RAW2] = rho2
     s[RAW3] = rho3

@@ -43,7 +43,10 @@ C_SLOW = C_CU_AR + N_CU * N_CU_C
 C_SL_ALPHA, C_SL_WIN, C_SL_CAP, C_SL_THR = range(C_SLOW + 1, C_SLOW + 5)
 SL_THR_B, SL_THR_3, SL_THR_1, SL_GAIN_B, SL_GAIN_3, SL_GAIN_1 = range(6)
 N_SL_ROWS = 6
-C_OBS = C_SL_THR + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
+# The bicycle residual's model-error allowance: thr_b grows by this share of P, the decaying
+# peak of the filtered yaw rate the bicycle model predicts (firmware_model.blocks.model_activity).
+C_SHARE_B = C_SL_THR + 1
+C_OBS = C_SHARE_B + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
 N_OBS = 3
 # Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order:
 # rho1, rho2 (the paper's), rho3 = delta_hat1 - delta_hat3 and the bicycle's yaw residual.
@@ -88,12 +91,17 @@ S_SCRATCH = S_GAP_RUN + 1  # a correction propagated: N_STATE values (the bicycl
 S_SL = S_SCRATCH + N_STATE
 SL_B, SL_3, SL_1, SL_CMD = range(S_SL, S_SL + 4)
 S_SL_PENDING, S_SL_WAITED, SPK_B, SPK_3, SPK_1, S_SLOW = range(S_SL + 4, S_SL + 10)
-N_S = S_SL + 10
+# The allowance's filter state (the bicycle's predicted yaw rate through H), its peak hold
+# P (rad/s) and the allowance share x P added to thr_b at the last step (rad/s).
+W6 = S_SL + 10
+PRED_B, ALLOW_B = W6 + 2, W6 + 3
+N_S = ALLOW_B + 1
 
 # Columns of the (n, 2) outputs of `run` (residuals, thresholds): observer 1, observer 2.
 COL1, COL2 = 0, 1
-# Columns of its (n, 4) structured output: rho3', rho_b', thr3, thr_b.
-SC_RHO3, SC_RHOB, SC_THR3, SC_THRB = range(4)
+# Columns of its (n, 5) structured output: rho3', rho_b', thr3, thr_b and thr_b's
+# model-error allowance (its share of the bicycle's predicted yaw activity).
+SC_RHO3, SC_RHOB, SC_THR3, SC_THRB, SC_ALLOWB = range(5)
 # Columns of its (n, 5) slow output: the estimates of rho_b (rad/s), rho3, rho1 (rad),
 # the command's slow level (rad, firmware_model.drift.slow_level), and the slow flag
 # (1: the diagnosis is the slow channel's).

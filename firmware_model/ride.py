@@ -25,7 +25,7 @@ from pathlib import Path
 
 from numba import njit
 
-from firmware_model.blocks import bicycle, biquad, excitation, grid, observer
+from firmware_model.blocks import bicycle, biquad, excitation, grid, model_activity, observer
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
 from firmware_model.layout import (  # fmt: skip
@@ -80,6 +80,7 @@ def ride_through(c, s, hw):
         if m < RIDE_MAX:  # the stand-in for the yaw rate, kept for restore_missed
             s[S_R_USED + m * N_OBS + j] = s[o + R]
         observer(c, obs + j * n * N_ROW, w, s, o, i_hold, s[o + R])
+    model_activity(c, s, s[XB + 1])
     bicycle(c, int(c[C_BIKE]) + k0 * N_BROW, w, s, XB, s[S_D_HOLD])
     biquad(c, s, W1, s[RAW1])
     biquad(c, s, W2, s[RAW2])

@@ -22,7 +22,7 @@ from firmware_model.core import reset_kernel, step_kernel
 from firmware_model.drift import slow_level
 from firmware_model.enums import Status
 from firmware_model.kernel_cache import flush_stale
-from firmware_model.layout import EXC, FILT3, FILTB, S_SLOW, SL_1, SL_3, SL_B, THR1, THR2, THR3, THRB
+from firmware_model.layout import ALLOW_B, EXC, FILT3, FILTB, S_SLOW, SL_1, SL_3, SL_B, THR1, THR2, THR3, THRB
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.inputs import (
@@ -75,9 +75,9 @@ EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
 # Out.f columns
 # the structured residuals after: rho3' (deg), rho_b' (deg/s) and their thresholds; then
 # the slow channel's offset estimates of rho_b (deg/s), rho3, rho1 and the command's level
-# (deg), and its flag (firmware_model.drift; zeros without one)
+# (deg), and its flag (firmware_model.drift; zeros without one); thr_b's model-error allowance
 O_T, O_RHO1, O_RHO2, O_THR1, O_THR2, O_EXC, O_V, O_RHO3, O_RHOB, O_THR3, O_THRB = range(11)
-O_SLB, O_SL3, O_SL1, O_SLC, O_SLOW, N_OF = range(11, 17)
+O_SLB, O_SL3, O_SL1, O_SLC, O_SLOW, O_ALLOWB, N_OF = range(11, 18)
 # Out.i columns
 O_STEP, O_DIAG, O_STATUS = range(3)
 
@@ -267,6 +267,7 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     o_f[n, O_SL1] = math.degrees(core.s[SL_1])
     o_f[n, O_SLC] = math.degrees(slow_level(core.c, core.s, hw))
     o_f[n, O_SLOW] = core.s[S_SLOW]
+    o_f[n, O_ALLOWB] = math.degrees(core.s[ALLOW_B])
     o_i[n, O_STEP] = step
     o_i[n, O_DIAG] = dg
     o_i[n, O_STATUS] = status

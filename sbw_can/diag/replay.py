@@ -26,6 +26,7 @@ from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.feed import (
     N_OF,
+    O_ALLOWB,
     O_EXC,
     O_RHO1,
     O_RHO2,
@@ -71,6 +72,9 @@ class _Progress:
             self.bar.close()
 
 
+O_B = 3  # rho_b's column of StatusTrace.rho_deg
+
+
 @dataclass
 class StatusTrace:
     """What a plot needs of the status frames of a replay, as arrays."""
@@ -85,6 +89,14 @@ class StatusTrace:
     # (n, 4) the slow channel's offset estimates of rho_b (deg/s), rho3, rho1 (deg) and the
     # command's level its thresholds used (deg); zeros without one (firmware_model.drift)
     slow_deg: np.ndarray
+    allowance_b_deg_s: np.ndarray  # the part of thr_b that is rho_b's model-error allowance
+
+    def uncovered_rho_deg(self) -> np.ndarray:
+        """|rho_deg| less rho_b's model-error allowance, floored at 0: the samples the
+        scheduled line thr0 + g E is fitted above (as firmware_model's Trace.uncovered_abs)."""
+        out = np.abs(self.rho_deg)
+        out[:, O_B] = np.maximum(out[:, O_B] - self.allowance_b_deg_s, 0.0)
+        return out
 
 
 class _Sink:
@@ -114,7 +126,8 @@ class _Sink:
         i = np.concatenate([c[1] for c in self.chunks]) if self.chunks else np.zeros((0, 3), dtype=np.int64)
         rho, thr = f[:, [O_RHO1, O_RHO2, O_RHO3, O_RHOB]], f[:, [O_THR1, O_THR2, O_THR3, O_THRB]]
         slow = f[:, [O_SLB, O_SL3, O_SL1, O_SLC]]
-        return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V], slow)
+        allow = f[:, O_ALLOWB]
+        return StatusTrace(f[:, O_T], rho, thr, i[:, 1], i[:, 2], f[:, O_EXC], f[:, O_V], slow, allow)
 
     def close(self) -> None:
         if self.file is not None:

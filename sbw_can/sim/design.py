@@ -145,6 +145,8 @@ class DesignChoice:
     slow_gain_b: tuple[float, ...] = ()
     slow_gain3: tuple[float, ...] = ()
     slow_gain1: tuple[float, ...] = ()
+    # thr_b's model-error allowance: this share of the yaw activity the bicycle predicts
+    model_share_b: float = 0.0
 
 
 # The slow schedule's fields and their [slow.<variant>] keys (angles in degrees there):
@@ -255,6 +257,7 @@ def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: 
             threshold_gain_b=row("gainb", float, 0.0),
             excitation_tau_s=float(core["excitation_tau_s"]),
             excitation_cap_deg=float(core["excitation_cap_deg"]),
+            model_share_b=float(var.get("model_share_b", 0.0)),
             **_cusum_fields(settings, variant, var, cusum_fit),
             **_slow_fields(settings, variant, var, cusum_fit),
         )
@@ -328,6 +331,7 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         cusum_k=choice.cusum_k,
         cusum_ar=choice.cusum_ar,
         cusum_h=choice.cusum_h,
+        model_share_b=choice.model_share_b,
         **_slow_calibration(grid, choice),
     )
 

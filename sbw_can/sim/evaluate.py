@@ -215,13 +215,18 @@ def choice_for(variant: str, noise: float, seeds: int) -> DesignChoice:
 
 
 def vehicle_choices(
-    variant: str, noise: float, mismatch: float, vehicles: Sequence[int], seeds: int
+    variant: str,
+    noise: float,
+    mismatch: float,
+    vehicles: Sequence[int],
+    seeds: int,
+    base: DesignChoice | None = None,
 ) -> dict[int, DesignChoice]:
-    """Each vehicle's design (calibration "vehicle"): the variant's observers at that noise,
-    thresholds and slow schedule refit on `seeds` fault-free runs of that vehicle alone per
-    breakpoint and manoeuvre, as `sbw-can calibrate` fits them from a vehicle's own logs.
-    All vehicles' runs go to the pool at once."""
-    base = _at_noise(shipped_choice(variant), noise)
+    """Each vehicle's design (calibration "vehicle"): the variant's observers at that noise
+    (or `base`'s, as it is), thresholds and slow schedule refit on `seeds` fault-free runs
+    of that vehicle alone per breakpoint and manoeuvre, as `sbw-can calibrate` fits them
+    from a vehicle's own logs. All vehicles' runs go to the pool at once."""
+    base = base or _at_noise(shipped_choice(variant), noise)
     cal = range(VEHICLE_CAL_SEED, VEHICLE_CAL_SEED + seeds)
     speeds, maneuvers = THRESHOLD_SPEEDS_M_S, NO_FAULT_SET
     runs = [fault_free_runs(speeds, maneuvers, cal, 60.0, noise, mismatch, v) for v in vehicles]
