@@ -38,7 +38,15 @@ from firmware_model.layout import (
     THRB,
 )
 
-ABS_B = 3  # rho_b's column of Trace.structured_abs
+ABS_B = 3  # rho_b's column of Trace.structured_abs (and of a replay's residuals)
+
+
+def less_allowance(rho_abs: np.ndarray, allowance_b: np.ndarray) -> np.ndarray:
+    """|residuals| (columns rho1, rho2, rho3, rho_b) less rho_b's model-error allowance,
+    floored at 0: the samples the scheduled line thr0 + g E is fitted above."""
+    out = rho_abs.copy()
+    out[:, ABS_B] = np.maximum(out[:, ABS_B] - allowance_b, 0.0)
+    return out
 
 
 @njit(cache=True, nogil=True)
@@ -94,9 +102,7 @@ class Trace:
         """`structured_abs` less what the thresholds cover apart from their scheduled line
         thr0 + g E (rho_b's model-error allowance), floored at 0: the samples that line is
         fitted above."""
-        out = self.structured_abs()
-        out[:, ABS_B] = np.maximum(out[:, ABS_B] - self.structured[:, SC_ALLOWB], 0.0)
-        return out
+        return less_allowance(self.structured_abs(), self.structured[:, SC_ALLOWB])
 
 
 def run(

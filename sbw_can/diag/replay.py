@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 import firmware_model as fm
+from firmware_model.batch import less_allowance
 from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
 from sbw_can.bus.wire import Layout
@@ -72,9 +73,6 @@ class _Progress:
             self.bar.close()
 
 
-O_B = 3  # rho_b's column of StatusTrace.rho_deg
-
-
 @dataclass
 class StatusTrace:
     """What a plot needs of the status frames of a replay, as arrays."""
@@ -94,9 +92,7 @@ class StatusTrace:
     def uncovered_rho_deg(self) -> np.ndarray:
         """|rho_deg| less rho_b's model-error allowance, floored at 0: the samples the
         scheduled line thr0 + g E is fitted above (as firmware_model's Trace.uncovered_abs)."""
-        out = np.abs(self.rho_deg)
-        out[:, O_B] = np.maximum(out[:, O_B] - self.allowance_b_deg_s, 0.0)
-        return out
+        return less_allowance(np.abs(self.rho_deg), self.allowance_b_deg_s)
 
 
 class _Sink:
