@@ -1,6 +1,7 @@
 """Supervisor state machine and its cycle on a virtual bus."""
 
 import itertools
+import logging
 import threading
 import time
 import uuid
@@ -10,6 +11,8 @@ import pytest
 
 import firmware_model as fm
 from sbw_can.bus.codec import Transmitter
+from sbw_can.bus.frames import BusFrames, Frames
+from sbw_can.diag.episodes import Episodes
 from sbw_can.diag.supervisor import Mode, Supervisor, SupervisorLogic
 
 D, S = fm.Diagnosis, fm.Status
@@ -213,3 +216,39 @@ def test_a_stepped_frame_clock_is_no_silence(layout, step_s):
         sup.logic.tick(0.005 * k + 0.001)
     assert sup.logic.armed and sup.rx.counts["OK"] == 600
     assert sup.logic.mode is Mode.NORMAL and sup.logic.changes == []
+
+
+def test_queued_frames_count_at_their_arrival_not_at_the_cycle_that_takes_them(layout):
+    """The supervisor wakes once a cycle and takes what is queued: a status frame that
+    waited 60 ms in the queue counts from when it came (its receive stamp on the
+    monotonic clock), and a frame stamped by a wall clock that stepped lands inside the
+    cycle, never before the last one or after now."""
+    channel = f"sup-{uuid.uuid4().hex[:6]}"
+    rx_bus = can.Bus(interface="virtual", channel=channel, receive_own_messages=False)
+    monitor = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+    sup, tx = Supervisor(layout), Transmitter(layout)
+    io, fr, episodes = BusFrames(rx_bus), Frames.empty(8), Episodes(logging.getLogger("test"), "receive")
+    ok = {"Residual1": 0, "Residual2": 0, "Diagnosis": 0, "MonitorState": 1, "SlowFault": 0}
+
+    def send(stamp: float) -> None:
+        arb, data = tx.encode("DIAG_FaultStatus", ok)
+        monitor.send(can.Message(timestamp=stamp, arbitration_id=arb, data=data, is_extended_id=False))
+
+    try:
+        since = time.monotonic()
+        sent_mono = time.monotonic()
+        send(time.time())
+        time.sleep(0.060)
+        now = sup.take_queued(io, fr, since, episodes)
+        assert sup.rx.counts["OK"] == 1
+        assert sup.logic.last_ok_s == pytest.approx(sent_mono, abs=0.015)
+        assert now - sup.logic.last_ok_s > 0.045
+        for step_s in (100.0, -100.0):  # stamps of a wall clock stepped away and back
+            since = now
+            send(time.time() + step_s)
+            time.sleep(0.010)
+            now = sup.take_queued(io, fr, since, episodes)
+            assert since <= sup.logic.last_ok_s <= now
+    finally:
+        rx_bus.shutdown()
+        monitor.shutdown()

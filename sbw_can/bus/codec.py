@@ -125,11 +125,14 @@ class Receiver:
         return self._check_one()
 
     def _check_one(self) -> Received:
+        return self.check_row(self._one, 0)
+
+    def check_row(self, fr: Frames, k: int) -> Received:
+        """`check` of row k of a block of frames (a FrameIO's batch)."""
         lay = self.layout
-        one = self._one
         m, status = wire.rx_check(
             lay.msg_i, lay.sig_i, lay.sig_f, lay.id_map, self.rx_i, self.rx_f, self.other,
-            one.ts[0], one.ids[0], one.flags[0], one.dlen[0], one.data[0],
+            fr.ts[k], fr.ids[k], fr.flags[k], fr.dlen[k], fr.data[k],
         )  # fmt: skip
         if m < 0:
             return Received(None, None)

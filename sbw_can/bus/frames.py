@@ -111,7 +111,8 @@ class RawSocket:
         self._header = CAN_FRAME_HEADER_STRUCT  # struct can_frame / canfd_frame: id, len, flags, len8_dlc
 
     def read(self, fr: Frames, timeout: float) -> int:
-        if not select.select([self.sock], [], [], timeout)[0]:
+        # a zero timeout polls: the non-blocking recvmsg below answers without a select()
+        if timeout > 0 and not select.select([self.sock], [], [], timeout)[0]:
             return 0
         k = self._k
         n = 0

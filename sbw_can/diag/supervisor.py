@@ -30,6 +30,7 @@ monotonic clock, never the frames' wall-clock timestamps, which step with NTP.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -39,7 +40,8 @@ from enum import IntEnum
 import can
 
 import firmware_model as fm
-from sbw_can.bus.codec import E2EStatus, Receiver, Transmitter
+from sbw_can.bus.codec import E2EStatus, Received, Receiver, Transmitter
+from sbw_can.bus.frames import FrameIO, Frames, frame_io
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.episodes import Episodes
 
@@ -74,6 +76,8 @@ BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 
 # SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
 MOVING_M_S = 3.0
 BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
+BATCH = 64  # frames read at a time
+DRAIN_MAX = 1024  # frames taken before a cycle's SUP_State at most: a flood must not hold it back
 # The vehicle speed it reads: message, signal, factor to m/s (a vehicle profile's speed)
 SPEED_SIGNAL = ("ESC_Speed", "VehicleSpeed", 1.0)
 
@@ -243,60 +247,75 @@ class Supervisor:
 
     def on_message(self, msg: can.Message, now: float | None = None) -> None:
         """A frame, at `now` on the supervisor's clock (default: the frame's timestamp)."""
-        t = msg.timestamp if now is None else now
-        got = self.rx.check_message(msg)
+        self._take(self.rx.check_message(msg), msg.timestamp if now is None else now, msg.timestamp)
+
+    def on_frame(self, fr: Frames, k: int, now: float) -> None:
+        """Row k of a block of received frames, at `now` on the supervisor's clock."""
+        self._take(self.rx.check_row(fr, k), now, float(fr.ts[k]))
+
+    def _take(self, got: Received, t: float, stamp: float) -> None:
+        """A checked frame seen at `t`; `stamp`, its receive time, dates its freshness."""
         if got.name == "DIAG_FaultStatus" and got.status is E2EStatus.OK and got.signals is not None:
             message, signal, to_m_s = self.speed
-            fresh = self.rx.fresh(message, msg.timestamp)
+            fresh = self.rx.fresh(message, stamp)
             moving = fresh is not E2EStatus.OK or self.rx.value(message, signal) * to_m_s >= MOVING_M_S
             self.logic.on_status(t, int(got.signals["Diagnosis"]), int(got.signals["MonitorState"]), moving)
         else:
             self.logic.tick(t)  # any frame moves time on: silence counts from here too
 
+    def state(self) -> tuple[int, bytes]:
+        """This cycle's SUP_State: (arbitration id, protected bytes); its counter moves on."""
+        return self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
+
     def state_frame(self) -> can.Message:
-        arb, data = self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
+        arb, data = self.state()
         return can.Message(arbitration_id=arb, data=data, is_extended_id=False)
 
-    def _receive(self, bus: can.BusABC, timeout: float, rx: Episodes) -> can.Message | None:
-        try:
-            msg = bus.recv(timeout=timeout)
-        except (can.CanError, OSError) as exc:  # e.g. the interface went down: silence, not death
-            rx.failed(exc, time.monotonic())
-            time.sleep(min(timeout, 0.01))
-            return None
-        rx.ok(time.monotonic())
-        return msg
+    def take_queued(self, io: FrameIO, fr: Frames, since: float, rx: Episodes) -> float:
+        """Every frame queued, up to DRAIN_MAX, each at its kernel receive time on the
+        monotonic clock (not before `since`, the last cycle's); a failing bus reads as
+        silence. Returns now."""
+        for _ in range(DRAIN_MAX // BATCH):
+            try:
+                n = io.read(fr, 0.0)
+            except (can.CanError, OSError) as exc:  # e.g. the interface went down: silence, not death
+                now = time.monotonic()
+                rx.failed(exc, now)
+                return now
+            now = time.monotonic()
+            rx.ok(now)
+            # Frames carry the kernel's wall-clock stamps. Clamped into this cycle, a step of
+            # the wall clock moves a frame by one cycle at most, never into a silence.
+            to_mono = now - time.time()
+            for k in range(n):
+                t = float(fr.ts[k]) + to_mono
+                self.on_frame(fr, k, min(max(t, since), now) if math.isfinite(t) else now)
+            if n < BATCH:
+                return now
+        return time.monotonic()
 
     def run(self, bus: can.BusABC, stop: threading.Event) -> None:
-        """Receive until `stop`; SUP_State on monotonic deadlines of the DBC cycle."""
+        """Until `stop`, a cyclic task on monotonic deadlines of the DBC's SUP_State cycle:
+        take the queued frames, judge, send SUP_State. One wake a cycle, not one a frame:
+        on the emulated CI guest a wake per frame of 150 frames/s took half a CPU."""
         cycle = self.layout.cycle_s("SUP_State")
+        io, fr = frame_io(bus), Frames.empty(BATCH)
         rx, tx = Episodes(log, "receive"), Episodes(log, "SUP_State send")
-        start = time.monotonic()
+        start = last = time.monotonic()
         n = 0
         while not stop.is_set():
             if self.reset_requested.is_set():
                 self.reset_requested.clear()
-                self.logic.reset(time.monotonic())
-            deadline = start + n * cycle
-            timeout = deadline - time.monotonic()
-            if timeout > 0:
-                msg = self._receive(bus, min(timeout, cycle), rx)
-                if msg is not None:
-                    self.on_message(msg, time.monotonic())
-                    continue
-                if time.monotonic() < deadline:
-                    continue
-            # Judge silence only on what is on the bus: take every queued frame first, so
-            # that a supervisor behind on its queue does not read its own lag as silence.
-            for _ in range(1000):  # bounded: a flood must not hold SUP_State back
-                msg = self._receive(bus, 0.0, rx)
-                if msg is None:
-                    break
-                self.on_message(msg, time.monotonic())
-            now = time.monotonic()
+                last = time.monotonic()  # frames queued before the reset count from it
+                self.logic.reset(last)
+            if stop.wait(max(start + n * cycle - time.monotonic(), 0.0)):
+                break
+            # Judge silence only on what is on the bus: every queued frame first, so that
+            # a supervisor late on its cycle does not read its own lag as silence.
+            now = last = self.take_queued(io, fr, last, rx)
             self.logic.tick(now)
             try:
-                bus.send(self.state_frame())
+                io.send(*self.state())
                 self.sent += 1
                 tx.ok(now)
             except (can.CanError, OSError) as exc:
