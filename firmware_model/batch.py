@@ -41,11 +41,15 @@ from firmware_model.layout import (
 ABS_B = 3  # rho_b's column of Trace.structured_abs (and of a replay's residuals)
 
 
-def less_allowance(rho_abs: np.ndarray, allowance_b: np.ndarray) -> np.ndarray:
-    """|residuals| (columns rho1, rho2, rho3, rho_b) less rho_b's model-error allowance,
-    floored at 0: the samples the scheduled line thr0 + g E is fitted above."""
+def less_allowance(rho_abs: np.ndarray, allowance_b: np.ndarray, margin: float) -> np.ndarray:
+    """|residuals| (columns rho1, rho2, rho3, rho_b) less rho_b's model-error allowance over
+    `margin`, floored at 0: the samples the scheduled line thr0 + g E is fitted above. The
+    fit multiplies that line by the margin, so the whole threshold, margin (thr0 + g E) +
+    allowance, stands the margin above every sample, as it does without an allowance."""
+    if margin < 1.0:
+        raise ValueError(f"margin {margin} below 1: the thresholds would sit under the samples")
     out = rho_abs.copy()
-    out[:, ABS_B] = np.maximum(out[:, ABS_B] - allowance_b, 0.0)
+    out[:, ABS_B] = np.maximum(out[:, ABS_B] - allowance_b / margin, 0.0)
     return out
 
 
@@ -98,11 +102,11 @@ class Trace:
         f = self.structured
         return np.abs(np.column_stack([self.rho_f_rad, f[:, SC_RHO3], f[:, SC_RHOB]]))
 
-    def uncovered_abs(self) -> np.ndarray:
+    def uncovered_abs(self, margin: float) -> np.ndarray:
         """`structured_abs` less what the thresholds cover apart from their scheduled line
-        thr0 + g E (rho_b's model-error allowance), floored at 0: the samples that line is
-        fitted above."""
-        return less_allowance(self.structured_abs(), self.structured[:, SC_ALLOWB])
+        thr0 + g E (rho_b's model-error allowance, over the fit's `margin`), floored at 0:
+        the samples that line is fitted above."""
+        return less_allowance(self.structured_abs(), self.structured[:, SC_ALLOWB], margin)
 
 
 def run(

@@ -104,3 +104,24 @@ def test_a_90pct_motor_drop_is_not_read_as_the_steer_angle_sensor():
             out.append(run_scenario(sc, calibration_for(choice)).summary()["diagnosis"])
     assert set(with_share) <= {"MOTOR_OR_CURRENT_SENSOR", "FAULT_UNISOLATED", "NONE"}, with_share
     assert without == ["STEER_ANGLE_SENSOR", "STEER_ANGLE_SENSOR"], without
+
+
+@pytest.mark.slow
+def test_the_fault_free_alarm_of_the_full_evaluate_is_gone():
+    """The one fault-free alarm of the full `sbw-can evaluate` of 2026-12-21 (vehicle 1004,
+    run 2004, 2x sensor noise, +-10 %, 3.5 m/s lane change, the vehicle calibrated on its
+    own runs): FAULT_UNISOLATED when the margin multiplied the fitted line alone, rho_b
+    at 1.03 x its threshold. With the margin over the whole threshold, allowance included
+    (firmware_model.batch.less_allowance), the drive passes with NONE."""
+    from sbw_can.sim import evaluate as ev
+    from sbw_can.sim.campaign import calibration_for
+
+    vehicle, noise, mismatch, plan = 1004, 2.0, 0.1, ev.PLANS["full"]
+    choice = ev.vehicle_choices("shipped", noise, mismatch, [vehicle], plan.vehicle_seeds)[vehicle]
+    sc = replace(ev._scenario("none", 0.0, 3.5, "lane-change", ev.FAULT_FREE_SEED + 4, mismatch, noise),
+                 duration_s=plan.fault_free_s, vehicle_seed=vehicle)  # fmt: skip
+    tr = run_scenario(sc, calibration_for(choice)).trace
+    act = tr.status == fm.Status.ACTIVE
+    assert act.mean() > 0.9
+    assert np.all(tr.diagnosis == fm.Diagnosis.NONE)
+    assert np.all(np.abs(tr.structured[act, SC_RHOB]) < tr.structured[act, SC_THRB])

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 import firmware_model as fm
+from firmware_model.layout import SC_RHO3, SC_RHOB, SC_THR3, SC_THRB
 from sbw_can.sim.campaign import N_RES, fit_thresholds, no_fault_stats, shipped_choice, with_thresholds
 from sbw_can.sim.design import choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
@@ -43,6 +44,11 @@ def test_adaptive_line_covers_every_fault_free_sample(small_campaign):
             act = tr.status == fm.Status.ACTIVE
             # thresholds in force are >= 1.25 x every residual sample (up to the grid-row rounding)
             assert np.all(1.25 * np.abs(tr.rho_f_rad[act]) <= tr.threshold_rad[act] * 1.02 + 1e-6)
+            # and the structured ones: rho_b's whole threshold, its model-error allowance
+            # included, stands the margin above its samples, not the fitted line alone
+            st = tr.structured[act]
+            for rho, thr in ((SC_RHO3, SC_THR3), (SC_RHOB, SC_THRB)):
+                assert np.all(1.25 * np.abs(st[:, rho]) <= st[:, thr] * 1.02 + 1e-6)
             assert tr.diagnosis[-1] == fm.Diagnosis.NONE
 
 

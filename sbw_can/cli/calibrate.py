@@ -175,7 +175,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
                 f"{MIN_LOG_ACTIVE_S:g} s: too short to calibrate on ({rep.frames} frames read)"
             )
         rows = row_speeds(probe.speed_grid_m_s(), trace.speed_m_s[act])
-        rho = np.radians(trace.uncovered_rho_deg()[act])
+        rho = np.radians(trace.uncovered_rho_deg(margin)[act])
         slow = np.radians(np.abs(trace.slow_deg[act])) if with_slow_channel else None
         samples.append(LogSamples(
             str(log), rows, rho, np.radians(trace.excitation_deg[act]),

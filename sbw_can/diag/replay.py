@@ -89,10 +89,10 @@ class StatusTrace:
     slow_deg: np.ndarray
     allowance_b_deg_s: np.ndarray  # the part of thr_b that is rho_b's model-error allowance
 
-    def uncovered_rho_deg(self) -> np.ndarray:
-        """|rho_deg| less rho_b's model-error allowance, floored at 0: the samples the
-        scheduled line thr0 + g E is fitted above (as firmware_model's Trace.uncovered_abs)."""
-        return less_allowance(np.abs(self.rho_deg), self.allowance_b_deg_s)
+    def uncovered_rho_deg(self, margin: float) -> np.ndarray:
+        """|rho_deg| less rho_b's model-error allowance over the fit's `margin`, floored at 0:
+        the samples the scheduled line thr0 + g E is fitted above (as Trace.uncovered_abs)."""
+        return less_allowance(np.abs(self.rho_deg), self.allowance_b_deg_s, margin)
 
 
 class _Sink:

@@ -113,7 +113,7 @@ def stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:
     act = tr.status == fm.Status.ACTIVE
     if not act.any():
         raise ValueError(f"no active step in {sc}: speed outside the calibrated range?")
-    f = tr.uncovered_abs()[act]
+    f = tr.uncovered_abs(MARGIN)[act]  # fit_thresholds' margin
     e = tr.excitation_rad[act]
     peak = np.concatenate([f.max(axis=0), np.abs(tr.rho_raw_rad[act]).max(axis=0)])
     slow = np.abs(tr.slow[act])
