@@ -24,7 +24,8 @@ are high-pass filtered, so a sudden fault shows at its onset only, and one that 
 while the monitor was blind stays unseen after it recovers. Before the monitor is first
 ACTIVE (start-up: the monitor loading, the vehicle's ECUs starting, the 1 s warm-up)
 nothing is counted, for at most the start-up window. Time is the supervisor's
-monotonic clock, never the frames' wall-clock timestamps, which step with NTP.
+monotonic clock: a frame's wall-clock receive stamp, which steps with NTP, only places it
+within the cycle that takes it.
 """
 
 from __future__ import annotations
@@ -297,7 +298,7 @@ class Supervisor:
     def run(self, bus: can.BusABC, stop: threading.Event) -> None:
         """Until `stop`, a cyclic task on monotonic deadlines of the DBC's SUP_State cycle:
         take the queued frames, judge, send SUP_State. One wake a cycle, not one a frame:
-        on the emulated CI guest a wake per frame of 150 frames/s took half a CPU."""
+        in the emulated CI guest a wake for each of 250 frames/s took half a core."""
         cycle = self.layout.cycle_s("SUP_State")
         io, fr = frame_io(bus), Frames.empty(BATCH)
         rx, tx = Episodes(log, "receive"), Episodes(log, "SUP_State send")
