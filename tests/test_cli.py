@@ -72,6 +72,13 @@ def test_bad_arguments_exit_2_with_message(bad):
     assert "error" in out.stderr
 
 
+def test_a_calibration_margin_below_1_is_refused(tmp_path):
+    """A margin under 1 would set every threshold below the logs' own worst sample."""
+    out = sbw("calibrate", "--output", str(tmp_path / "c.toml"), "--margin", "0.9", "x.log")
+    assert out.returncode == 2
+    assert "margin 0.9 below 1" in out.stderr
+
+
 def test_design_prints_stable_eigenvalues():
     out = sbw("design", "--speed", "6.5")
     assert out.returncode == 0, out.stderr

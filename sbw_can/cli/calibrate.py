@@ -11,6 +11,14 @@ from sbw_can.cli.vehicle import add_profile
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
 
 
+def _margin(text: str) -> float:
+    """An argparse type: a margin of at least 1; below, thresholds sit under the samples."""
+    value = positive(float)(text)
+    if value < 1.0:
+        raise argparse.ArgumentTypeError(f"margin {text} below 1: the thresholds would sit under the samples")
+    return value
+
+
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -33,7 +41,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     )
     p.add_argument(
         "--margin",
-        type=positive(float),
+        type=_margin,
         default=None,
         help="thresholds over the worst sample (default 1.25; a slow channel's schedule keeps its 2)",
     )
