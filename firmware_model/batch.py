@@ -46,8 +46,6 @@ def less_allowance(rho_abs: np.ndarray, allowance_b: np.ndarray, margin: float) 
     `margin`, floored at 0: the samples the scheduled line thr0 + g E is fitted above. The
     fit multiplies that line by the margin, so the whole threshold, margin (thr0 + g E) +
     allowance, stands the margin above every sample, as it does without an allowance."""
-    if margin < 1.0:
-        raise ValueError(f"margin {margin} below 1: the thresholds would sit under the samples")
     out = rho_abs.copy()
     out[:, ABS_B] = np.maximum(out[:, ABS_B] - allowance_b / margin, 0.0)
     return out

@@ -117,14 +117,11 @@ class Receiver:
         is_fd: bool = False,
     ) -> Received:
         self._one.put(0, ts, arbitration_id, frame_flags(is_extended, is_remote, is_error, is_fd), data)
-        return self._check_one()
+        return self.check_row(self._one, 0)
 
     def check_message(self, msg: can.Message) -> Received:
         """`check` of a python-can message."""
         self._one.put_message(0, msg)
-        return self._check_one()
-
-    def _check_one(self) -> Received:
         return self.check_row(self._one, 0)
 
     def check_row(self, fr: Frames, k: int) -> Received:

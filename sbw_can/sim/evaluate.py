@@ -226,7 +226,8 @@ def vehicle_choices(
     (or `base`'s, as it is), thresholds and slow schedule refit on `seeds` fault-free runs
     of that vehicle alone per breakpoint and manoeuvre, as `sbw-can calibrate` fits them
     from a vehicle's own logs. All vehicles' runs go to the pool at once."""
-    base = base or _at_noise(shipped_choice(variant), noise)
+    if base is None:
+        base = _at_noise(shipped_choice(variant), noise)
     cal = range(VEHICLE_CAL_SEED, VEHICLE_CAL_SEED + seeds)
     speeds, maneuvers = THRESHOLD_SPEEDS_M_S, NO_FAULT_SET
     runs = [fault_free_runs(speeds, maneuvers, cal, 60.0, noise, mismatch, v) for v in vehicles]
