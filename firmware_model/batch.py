@@ -52,9 +52,11 @@ def less_allowance(rho_abs: np.ndarray, allowance_b: np.ndarray, margin: float) 
 
 
 @njit(cache=True, nogil=True)
-def _run(c, s, i, r, d, v, hw, out_f, out_raw, out_thr, out_exc, out_diag, out_status, out_struct, out_slow):
+def _run(
+    c, s, i, r, d, v, hw, tq, out_f, out_raw, out_thr, out_exc, out_diag, out_status, out_struct, out_slow
+):
     for n in range(i.shape[0]):
-        y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n])
+        y1, y2, dg, st = step_kernel(c, s, i[n], r[n], d[n], v[n], hw[n], tq[n])
         out_f[n, COL1] = y1
         out_f[n, COL2] = y2
         out_raw[n, COL1] = s[RAW1]
@@ -115,15 +117,14 @@ def run(
     steer_angle_rad: np.ndarray,
     speed_m_s: np.ndarray,
     handwheel_angle_rad: np.ndarray | None = None,
+    driver_torque_N_m: np.ndarray | None = None,
 ) -> Trace:
-    """Run `step` over whole input sequences with the same kernel (batch form)."""
+    """Run `step` over whole input sequences with the same kernel (batch form); the
+    handwheel angle and the driver's torque, when not given, are unknown (NaN)."""
     n = np.shape(current_A)[0]
-    if handwheel_angle_rad is None:
-        handwheel_angle_rad = np.full(n, math.nan)
-    arrs = [
-        np.ascontiguousarray(a, dtype=np.float64)
-        for a in (current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad)
-    ]
+    unknown = np.full(n, math.nan)
+    given = (current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad, driver_torque_N_m)
+    arrs = [np.ascontiguousarray(unknown if a is None else a, dtype=np.float64) for a in given]
     if any(a.shape != (n,) for a in arrs):
         raise ValueError("inputs must be one-dimensional and of equal length")
     trace = Trace(

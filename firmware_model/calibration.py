@@ -17,6 +17,7 @@ from firmware_model.layout import (
     C_CU_K,
     C_CUSUM,
     C_DECAY,
+    C_DRIVER,
     C_INV_RS,
     C_INVDLOG,
     C_JUMP,
@@ -35,6 +36,7 @@ from firmware_model.layout import (
     C_SL_WIN,
     C_SLOW,
     C_THR,
+    C_TWIST,
     C_VMAX,
     C_VMIN,
     C_WARMUP,
@@ -149,6 +151,12 @@ class Calibration:
     # The bicycle residual's model-error allowance: thr_b grows by this share of the yaw
     # activity the bicycle model predicts (firmware_model.blocks.model_activity); 0: none.
     model_share_b: float = 0.0
+    # The driver's column torque as the second known input u = [effort, driver torque]
+    # (EPS): B's second column over its first, effort units per N m; 0: one input.
+    driver_effort_per_N_m: float = 0.0
+    # The torsion bar's twist in the measured angle (rad per N m of the driver's torque,
+    # 1 / (k_tb r_c)): subtracted where the angle sensor sits above the bar; 0: none.
+    twist_rad_per_N_m: float = 0.0
 
     def __post_init__(self) -> None:
         n = self.n_grid
@@ -199,6 +207,12 @@ class Calibration:
                 problems.append("slow thresholds must be positive")
         if not (math.isfinite(self.model_share_b) and 0.0 <= self.model_share_b < 1.0):
             problems.append("model_share_b must be in [0, 1): a share of the bicycle's prediction")
+        if not math.isfinite(self.driver_effort_per_N_m):
+            problems.append("driver_effort_per_N_m must be finite (0: no driver torque input)")
+        if not (math.isfinite(self.twist_rad_per_N_m) and self.twist_rad_per_N_m >= 0.0):
+            problems.append("twist_rad_per_N_m must be finite and >= 0")
+        if self.twist_rad_per_N_m and not self.driver_effort_per_N_m:
+            problems.append("a torsion bar's twist needs the driver's torque as an input")
         if len(self.filter_ba) != 5:
             problems.append("filter_ba must hold b0, b1, b2, a1, a2")
         steps = (self.isolation_window_steps, self.warmup_steps, self.ride_through_steps, self.settle_steps)
@@ -266,6 +280,8 @@ class Calibration:
         head[C_SL_WIN], head[C_SL_CAP] = self.slow_window_steps, self.slow_cap_rad
         head[C_SL_THR] = head[C_BIKE] + bike.size
         head[C_SHARE_B] = self.model_share_b
+        head[C_DRIVER] = self.driver_effort_per_N_m
+        head[C_TWIST] = self.twist_rad_per_N_m
         buf = np.concatenate([head, obs.ravel(), thr.ravel(), bike.ravel(), slow.ravel()])
         buf.flags.writeable = False
         return buf

@@ -73,6 +73,7 @@ from firmware_model.layout import (
     C_BIKE,
     C_CAP,
     C_CUSUM,
+    C_DRIVER,
     C_JUMP,
     C_OBS,
     C_RIDE,
@@ -80,6 +81,7 @@ from firmware_model.layout import (
     C_SETTLE,
     C_SLOW,
     C_THR,
+    C_TWIST,
     C_VMAX,
     C_VMIN,
     C_WARMUP,
@@ -217,18 +219,25 @@ def _advance(c, s, n, k0, w, i, r, d):
 
 @njit(cache=True, nogil=True)
 def step_kernel(
-    c: np.ndarray, s: np.ndarray, i: float, r: float, d: float, v: float, hw: float
+    c: np.ndarray, s: np.ndarray, i: float, r: float, d: float, v: float, hw: float, tq: float
 ) -> tuple[float, float, int, int]:
     """One fixed step of the core: the entry point for compiled callers (the monitor
     engine, `sbw_can.diag.engine`, calls it from its own kernel); Python calls `step`.
 
     c: `Calibration.buffer`; s: `State.s`, advanced in place. Inputs: current i (A),
     yaw rate r (rad/s), steer angle d (rad), speed v (m/s), handwheel angle hw (rad,
-    NaN when unknown). Returns (rho1', rho2', diagnosis, status): the filtered
+    NaN when unknown), the driver's column torque tq (N m; read only by a calibration with
+    a second input, there a required one). Returns (rho1', rho2', diagnosis, status): the filtered
     residuals in rad (float) and the Diagnosis and Status values (int). Raw residuals,
     thresholds and excitation of the step stay in s (RAW1, THR1, EXC, ...).
     """
     s[S_STEPS] += 1.0
+    if c[C_DRIVER] != 0.0:
+        # u = [i, tq] through B's two parallel columns: one effort, i + kappa tq (eq. (3));
+        # without a second input the current is taken as it is, bit for bit. An angle read
+        # above the torsion bar is the road wheels' plus the bar's twist, tq / (k_tb r_c).
+        i = i + c[C_DRIVER] * tq
+        d = d - c[C_TWIST] * tq
     # IntEnum members compile to int64 constants; .value keeps the returned types
     # (float, float, int, int) that compiled callers unpack (int() of a member does not compile).
     if not (math.isfinite(i) and math.isfinite(r) and math.isfinite(d) and math.isfinite(v)):
@@ -356,20 +365,23 @@ def step(
     steer_angle_rad: float,
     speed_m_s: float,
     handwheel_angle_rad: float = math.nan,
+    driver_torque_N_m: float = math.nan,
 ) -> tuple[float, float, Diagnosis, Status]:
     """Advance the core by one step T_s; returns (rho1', rho2' in rad, diagnosis, status).
 
     rho1', rho2' are the residuals of eq. (5)-(6) after the high-pass filter H(s).
     `handwheel_angle_rad` (the driver's command) scales adaptive thresholds; when it
     is unknown (NaN) the calibration's worst-case excitation is assumed.
-    A non-finite input flags `INPUT_INVALID`; a speed outside the calibration range, or
-    one its thresholds are NaN at (no calibration data there), flags `SUSPENDED`; in
+    `driver_torque_N_m`, the second known input of a calibration designed with one (EPS),
+    is ignored by one without. A non-finite input flags `INPUT_INVALID`; a speed outside
+    the calibration range, or one its thresholds are NaN at (no calibration data there), flags `SUSPENDED`; in
     both cases no diagnosis is drawn and the observers are re-initialised from the next
     valid sample.
     """
     y1, y2, dg, st = step_kernel(
-        cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad
-    )
+        cal.buffer, state.s, current_A, yaw_rate_rad_s, steer_angle_rad, speed_m_s, handwheel_angle_rad,
+        driver_torque_N_m,
+    )  # fmt: skip
     return y1, y2, _DIAGNOSES[dg], _STATUSES[st]
 
 

@@ -46,7 +46,14 @@ N_SL_ROWS = 6
 # The bicycle residual's model-error allowance: thr_b grows by this share of P, the decaying
 # peak of the filtered yaw rate the bicycle model predicts (firmware_model.blocks.model_activity).
 C_SHARE_B = C_SL_THR + 1
-C_OBS = C_SHARE_B + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
+# The driver's column torque, the model's second known input (EPS): B's second column over
+# its first, in effort units per N m (0: no second input, steer-by-wire). Both torques act on
+# the steering's inertia in eq. (3), so the columns are parallel and Gamma_t = this x Gamma_i.
+C_DRIVER = C_SHARE_B + 1
+# The column sensor reads the handwheel above the torsion bar: the road wheels' angle is
+# its reading less the bar's twist, this (rad per N m, 1 / (k_tb r_c)) x the driver's torque.
+C_TWIST = C_DRIVER + 1
+C_OBS = C_TWIST + 1  # first observer row: observer 1's n rows, then observer 2's, then 3's
 N_OBS = 3
 # Rows q of the threshold block (n values each, one per grid speed), in `buffer`'s order:
 # rho1, rho2 (the paper's), rho3 = delta_hat1 - delta_hat3 and the bicycle's yaw residual.

@@ -28,7 +28,7 @@ def joined(pieces: list[Measurements]) -> Measurements:
 def assert_same(a: Measurements, b: Measurements) -> None:
     for f in fields(Measurements):
         x, y = getattr(a, f.name), getattr(b, f.name)
-        assert x.shape == y.shape and np.array_equal(x, y), f.name
+        assert x.shape == y.shape and np.array_equal(x, y, equal_nan=True), f.name  # NaN: unknown
 
 
 @pytest.mark.parametrize("piece_steps", [4, 20, 200, 1000])

@@ -66,6 +66,7 @@ QUANTITIES = {
     "speed": QuantitySpec(("speed",), True, "vehicle speed"),
     "actuator": QuantitySpec(("current", "torque"), False, "actuator effort (motor current or torque)"),
     "handwheel": QuantitySpec(("angle",), False, "handwheel angle (driver command)"),
+    "driver_torque": QuantitySpec(("torque",), False, "driver's column torque (EPS)"),
     "lat_accel": QuantitySpec(("accel",), False, "lateral acceleration (not read: the emulator sends it)"),
 }
 TOP_KEYS = {"name", "dbc", "channel", "vehicle", "step_s", "messages", "output", *QUANTITIES}
@@ -140,8 +141,9 @@ class Profile:
 
     @property
     def missing(self) -> tuple[str, ...]:
-        """The optional quantities the vehicle does not have on its bus."""
-        return tuple(q for q in QUANTITIES if q not in self.quantities)
+        """The optional quantities the vehicle does not have on its bus (not the driver's
+        torque: a steer-by-wire car has no column; the vehicle file says which it is)."""
+        return tuple(q for q in QUANTITIES if q not in self.quantities and q != "driver_torque")
 
     def summary(self) -> dict[str, Any]:
         """The resolved profile, for `sbw-can profile` and --json outputs."""

@@ -13,6 +13,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p = sub.add_parser("simulate", help="offline simulation: truth plant + driver -> diagnostic core")
     add_scenario(p, onset=5.0, duration=10.0)
     add_variant(p)
+    p.add_argument(
+        "--vehicle", choices=("sbw", "eps"), default="sbw",
+        help="the truth plant and its parameter file: the paper's steer-by-wire Corvette (default) or a "
+        "sedan with electric power steering, the driver's torque the model's second input",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument(
         "--plot", type=Path, default=None, metavar="FILE.png", help="residuals and thresholds over time"
@@ -22,6 +27,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.params import bundled_vehicle_path, load_vehicle
     from sbw_can.sim.simulate import run_scenario
 
     sc = scenario_of(args)
@@ -29,7 +35,11 @@ def run(args: argparse.Namespace) -> int:
     check_variant(args.variant)
     with Outputs() as outs:
         plot = outs.add(args.plot, "--plot", plot=True)
-        res = run_scenario(sc, default_calibration(args.variant))
+        if args.vehicle == "sbw":  # the bundled file: the calibration's and the plant's defaults
+            res = run_scenario(sc, default_calibration(args.variant))
+        else:
+            path = bundled_vehicle_path(args.vehicle)
+            res = run_scenario(sc, default_calibration(args.variant, path), load_vehicle(path))
         summary = res.summary()
         if plot:
             from sbw_can.sim.plot import plot_result

@@ -25,7 +25,8 @@ def spec_of(profile):
     from sbw_can.diag.inputs import input_spec
     from sbw_can.sim.params import load_vehicle
 
-    return input_spec(profile, load_vehicle(profile.vehicle_path).torque_per_amp_N_m_A)
+    p = load_vehicle(profile.vehicle_path)
+    return input_spec(profile, p.torque_per_amp_N_m_A, p.r_c > 0)
 
 
 def not_diagnosed_reason(profile) -> str | None:

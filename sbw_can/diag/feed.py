@@ -26,11 +26,13 @@ from firmware_model.layout import ALLOW_B, EXC, FILT3, FILTB, S_SLOW, SL_1, SL_3
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus import wire
 from sbw_can.diag.inputs import (
+    CORE_QY,
     QM_QUAL,
     QM_STREAM,
     QM_V0,
     QM_V1,
     QY_ACT,
+    QY_DRV,
     QY_HW,
     QY_SPD,
     QY_STEER,
@@ -212,14 +214,16 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
             why |= c
         else:
             rows[q] = held(ring, q, need)
-    for k in (QY_STEER, QY_ACT, QY_YAW, QY_SPD):
+    for k in CORE_QY:
         q = grid.qmap[k, QM_STREAM]
-        if not (why >> (4 * q)) & 0xF and not _valid(grid, ring, k, q, rows[q]):
+        if q >= 0 and not (why >> (4 * q)) & 0xF and not _valid(grid, ring, k, q, rows[q]):
             rx.inv[smsg[q], wire.NOT_VALID] += 1
             why |= (wire.NOT_VALID + 1) << (4 * q)
     if why:
-        i = r = d = v = math.nan
+        i = r = d = v = tq = math.nan
     else:
+        qd = grid.qmap[QY_DRV, QM_STREAM]  # the driver's torque (N m) where the profile maps it (EPS)
+        tq = _value(grid, ring, QY_DRV, rows[qd]) if qd >= 0 else math.nan
         d = _value(grid, ring, QY_STEER, rows[grid.qmap[QY_STEER, QM_STREAM]])  # rad
         i = _value(grid, ring, QY_ACT, rows[grid.qmap[QY_ACT, QM_STREAM]])  # A
         r = _value(grid, ring, QY_YAW, rows[grid.qmap[QY_YAW, QM_STREAM]])  # rad/s
@@ -231,7 +235,7 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
         fresh = held_status(msg_f, ring, smsg[q], q, h, t, math.inf) == wire.OK
         if fresh and _valid(grid, ring, QY_HW, q, h):
             hw = _value(grid, ring, QY_HW, h)  # rad
-    y1, y2, dg, status = step_kernel(core.c, core.s, i, r, d, v, hw)
+    y1, y2, dg, status = step_kernel(core.c, core.s, i, r, d, v, hw, tq)
     rho1 = math.degrees(y1)
     rho2 = math.degrees(y2)
     dm = sel[DIAG]

@@ -2,7 +2,8 @@
 
 A *stream* is one input message: it has its own slot lattice at its own cycle
 (`sbw_can.diag.sampling`), its receiver state held by slot. A *quantity* is one of the
-method's inputs (steer angle, actuator effort, yaw rate, speed, handwheel angle): a
+method's inputs (steer angle, actuator effort, yaw rate, speed, handwheel angle, and on
+an EPS car the driver's column torque, the model's second known input): a
 signal, or two summed (coarse + fine), of one stream, an optional quality signal of the
 same message, and its factor to SI. One message may carry several quantities (our
 SBW_Actuator carries the steer angle and the motor current).
@@ -40,9 +41,12 @@ if TYPE_CHECKING:
     from sbw_can.bus.profile import Profile
 
 # The quantities, in the engine's order (qmap rows); the profile's names
-QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_HW = range(5)
-QUANTITY_NAMES = ("steer_angle", "actuator", "yaw_rate", "speed", "handwheel")
+QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_HW, QY_DRV = range(6)
+QUANTITY_NAMES = ("steer_angle", "actuator", "yaw_rate", "speed", "handwheel", "driver_torque")
 N_QY = len(QUANTITY_NAMES)
+# the core's inputs: a step without any of them mapped here is INPUT_INVALID (the
+# handwheel only scales thresholds; the driver's torque is one where the profile maps it)
+CORE_QY = (QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_DRV)
 # qmap columns: stream (-1: not on this bus), the ring value slots of the signal and of the
 # second signal summed with it (-1: none), of the quality signal (-1: none)
 QM_STREAM, QM_V0, QM_V1, QM_QUAL, N_QM = range(5)
@@ -112,11 +116,24 @@ def _clock(profile: Profile) -> str:
     )
 
 
-def input_spec(profile: Profile, torque_per_amp_N_m_A: float | None = None) -> InputSpec:
+def input_spec(
+    profile: Profile, torque_per_amp_N_m_A: float | None = None, driver_coupled: bool | None = None
+) -> InputSpec:
     """The engine's view of a profile; an actuator torque enters as the current that gives
     it, by the vehicle file's torque per ampere (required then). NotDiagnosableError when the
-    profile has no actuator effort (both observers are driven by it) or its step is no
-    input message's cycle."""
+    profile has no actuator effort (both observers are driven by it), its step is no input
+    message's cycle, or (`driver_coupled` given: the vehicle file's r_c > 0) the driver's
+    column torque is mapped on a vehicle without a column, or not mapped on one with it."""
+    mapped = "driver_torque" in profile.quantities
+    if driver_coupled is not None and mapped != driver_coupled:
+        raise NotDiagnosableError(
+            profile.name,
+            "the vehicle file couples the driver's column torque (r_c > 0) but the profile maps no "
+            "[driver_torque]: the model's second input is missing"
+            if driver_coupled
+            else "the profile maps [driver_torque] but the vehicle file has no steering column (r_c = 0, "
+            "steer-by-wire): give the column's ratio r_c in its [steering] table",
+        )
     if "actuator" not in profile.quantities:
         raise NotDiagnosableError(
             profile.name,
@@ -199,7 +216,7 @@ def engine_inputs(spec: InputSpec, layout: Layout) -> EngineInputs:
     cols = np.full((len(names), max(max(len(c) for c in ring_cols), 1)), -1, dtype=np.int64)
     for s, c in enumerate(ring_cols):
         cols[s, : len(c)] = c
-    core = tuple(any(qmap[k, QM_STREAM] == s for k in range(QY_HW)) for s in range(len(names)))
+    core = tuple(any(qmap[k, QM_STREAM] == s for k in CORE_QY) for s in range(len(names)))
     periods = np.array([layout.cycle_s(n) for n in names])
     stale = np.array([STALE_CYCLES * p if c else math.inf for p, c in zip(periods, core, strict=True)])
     return EngineInputs(

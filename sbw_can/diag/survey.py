@@ -19,7 +19,7 @@ import numpy as np
 
 from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, open_log, white_noise_rms
-from sbw_can.bus.profile import QUANTITIES, Profile
+from sbw_can.bus.profile import Profile
 
 
 @dataclass
@@ -74,7 +74,7 @@ class Survey:
                 }
                 for q, r in self.quantities.items()
             },
-            "missing": [q for q in QUANTITIES if q not in profile.quantities],
+            "missing": list(profile.missing),
         }
 
 

@@ -14,7 +14,7 @@ import scipy.linalg
 import scipy.signal
 
 from firmware_model import Calibration
-from sbw_can.sim.model import A_matrix, B_matrix, C
+from sbw_can.sim.model import A_matrix, B_matrix, C, driver_effort_per_N_m
 from sbw_can.sim.params import VehicleParams
 
 
@@ -22,14 +22,17 @@ def kalman_L(A: np.ndarray, B: np.ndarray, ratio: float) -> np.ndarray:
     """Observer gain L of eq. (5) from the steady-state continuous Kalman problem.
 
     Process noise w enters through the current input (x' = A x + B (i + w)), sensor
-    noise v on the measured yaw rate; `ratio` = E[w^2] / E[v^2] in A^2 / (rad/s)^2.
+    noise v on the measured yaw rate (with a second input, the driver's torque, through
+    the current's column, B[:, 0], alone: that input is known as the current is); `ratio`
+    = E[w^2] / E[v^2] in A^2 / (rad/s)^2.
     Returns L (4x1) with the paper's sign, x_hat' = A x_hat + B i + L (r_hat - r),
     i.e. L = -K with K = P C' / R the Kalman gain.
     """
     if not ratio > 0:
         raise ValueError("noise ratio must be positive")
     # Scale R = 1 and Q = ratio: only the ratio shapes the gain.
-    P = scipy.linalg.solve_continuous_are(A.T, C.T, ratio * (B @ B.T), np.eye(1))
+    Bi = B[:, :1]
+    P = scipy.linalg.solve_continuous_are(A.T, C.T, ratio * (Bi @ Bi.T), np.eye(1))
     K = P @ C.T
     return -K
 
@@ -47,7 +50,7 @@ def discretise_observer(A: np.ndarray, B: np.ndarray, L: np.ndarray, T_s: float)
     scipy.signal.cont2discrete(..., method="zoh"), kept here to name its blocks.
     """
     F = A + L @ C
-    G = np.hstack([B, -L])
+    G = np.hstack([B[:, :1], -L])  # a second input's column is Gamma_i's multiple (model.py)
     n = F.shape[0]
     M = np.zeros((n + 2, n + 2))
     M[:n, :n] = F
@@ -332,6 +335,9 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         cusum_ar=choice.cusum_ar,
         cusum_h=choice.cusum_h,
         model_share_b=choice.model_share_b,
+        driver_effort_per_N_m=driver_effort_per_N_m(B),
+        # the column sensor above the torsion bar (a bar's stiffness given): its twist
+        twist_rad_per_N_m=1.0 / (p.k_tb_N_m_rad * p.r_c) if p.r_c > 0 and p.k_tb_N_m_rad > 0 else 0.0,
         **_slow_calibration(grid, choice),
     )
 

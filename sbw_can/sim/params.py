@@ -31,6 +31,15 @@ class VehicleParams:
     k_m_N_m_A: float
     v_min_m_s: float
     v_max_m_s: float
+    # Road-wheel torque per N m of the driver's column torque: the column's ratio (r_s for
+    # a rigid column and rack) on a car with electric power steering, 0 on steer-by-wire
+    # (no mechanical link). Nonzero makes the driver's torque the model's second input.
+    r_c: float = 0.0
+    # The torsion bar's stiffness (the core takes its twist out of a column sensor's angle)
+    # and the EPS truth plant's boost curve (sbw_can.sim.eps); 0 on steer-by-wire.
+    k_tb_N_m_rad: float = 0.0
+    boost0: float = 0.0
+    boost_v_m_s: float = 0.0
 
     @property
     def wheelbase_m(self) -> float:
@@ -61,6 +70,10 @@ class VehicleParams:
         return VehicleParams(**values)
 
 
+# the EPS parameters: absent (0) on a steer-by-wire vehicle
+OPTIONAL = ("r_c", "k_tb_N_m_rad", "boost0", "boost_v_m_s")
+
+
 def _read_toml(path: Path | None, default: str) -> dict:
     if path is None:
         return tomllib.loads(resources.files("sbw_can").joinpath("data", default).read_text())
@@ -70,6 +83,18 @@ def _read_toml(path: Path | None, default: str) -> dict:
         raise ValueError(f"cannot read {path}: {exc}") from exc
 
 
+# The bundled parameter files by vehicle kind: the paper's steer-by-wire Corvette, and a
+# sedan with electric power steering (the EPS truth plant's, sbw_can.sim.eps)
+BUNDLED_VEHICLES = {"sbw": "corvette_c5.toml", "eps": "eps_sedan.toml"}
+
+
+def bundled_vehicle_path(kind: str) -> Path:
+    """The bundled parameter file of a vehicle kind (BUNDLED_VEHICLES)."""
+    if kind not in BUNDLED_VEHICLES:
+        raise ValueError(f"unknown vehicle kind {kind!r}; one of {', '.join(BUNDLED_VEHICLES)}")
+    return Path(str(resources.files("sbw_can").joinpath("data", BUNDLED_VEHICLES[kind])))
+
+
 def load_vehicle(path: Path | None = None) -> VehicleParams:
     """Load vehicle parameters; `path=None` reads the bundled Corvette C5 file."""
     raw = _read_toml(path, "corvette_c5.toml")
@@ -77,13 +102,18 @@ def load_vehicle(path: Path | None = None) -> VehicleParams:
     for section in ("vehicle", "steering", "limits"):
         flat.update(raw.get(section, {}))
     names = {f.name for f in fields(VehicleParams)}
-    missing = names - flat.keys()
+    missing = names - flat.keys() - set(OPTIONAL)
     unknown = flat.keys() - names
     if missing or unknown:
         raise ValueError(f"vehicle file: missing {sorted(missing)}, unknown {sorted(unknown)}")
-    bad = [k for k, v in flat.items() if not isinstance(v, int | float) or v <= 0]
+    bad = [
+        k for k, v in flat.items()
+        if not isinstance(v, int | float) or isinstance(v, bool) or not (v >= 0 if k in OPTIONAL else v > 0)
+    ]  # fmt: skip
     if bad:
-        raise ValueError(f"vehicle file: parameters must be positive numbers: {bad}")
+        raise ValueError(
+            f"vehicle file: parameters must be positive numbers ({', '.join(OPTIONAL)}: >= 0): {bad}"
+        )
     return VehicleParams(**{k: float(v) for k, v in flat.items()})
 
 

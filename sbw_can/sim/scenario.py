@@ -16,6 +16,7 @@ import numpy as np
 FAULTS = (
     "none", "steer-angle-bias", "yaw-rate-bias", "current-sensor-bias", "motor-constant-drop",
     "steer-angle-drift", "yaw-rate-drift", "current-sensor-drift", "motor-constant-fade",
+    "driver-torque-bias",  # the EPS plant's torque sensor (sbw_can.sim.eps)
 )  # fmt: skip
 FAULT_UNITS = {
     "none": "",
@@ -27,6 +28,7 @@ FAULT_UNITS = {
     "yaw-rate-drift": "deg/s per s",
     "current-sensor-drift": "A/s",
     "motor-constant-fade": "fraction of k_m lost per minute",
+    "driver-torque-bias": "N·m",
 }
 # The paper's sizes; the drifts issue 13's (0.1 deg/s, 0.1 deg/s per s, 10 %/min), the
 # current's reaching the paper's 5 A in 50 s
@@ -40,6 +42,7 @@ DEFAULT_MAGNITUDE = {
     "yaw-rate-drift": 0.1,
     "current-sensor-drift": 0.1,
     "motor-constant-fade": 0.1,
+    "driver-torque-bias": 1.0,  # 16 N m at the road wheels through the column, 1.7 A's worth
 }
 DRIFTS = {  # a slow fault and the sudden one it ramps
     "steer-angle-drift": "steer-angle-bias",
@@ -100,3 +103,12 @@ class Measurements:
     handwheel_rad: np.ndarray
     true_state: np.ndarray  # (n, 4) beta, r, delta, delta_dot
     true_current_A: np.ndarray
+    driver_torque_N_m: np.ndarray  # the column's torque sensor (EPS); NaN on steer-by-wire
+
+    def core_inputs(self) -> tuple[np.ndarray, ...]:
+        """The core's inputs in `firmware_model.run`'s order: current, yaw rate, steer
+        angle, speed, handwheel angle, driver torque."""
+        return (
+            self.current_A, self.yaw_rate_rad_s, self.steer_angle_rad, self.speed_m_s, self.handwheel_rad,
+            self.driver_torque_N_m,
+        )  # fmt: skip

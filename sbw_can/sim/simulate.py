@@ -96,15 +96,7 @@ def run_scenario(
     """Simulate the plant for `sc` and run the core over its measurements."""
     cal = cal or default_calibration()
     meas = measurements(sc, cal.T_s_s, nominal, extras, sensors)
-    trace = fm.run(
-        cal,
-        fm.State(),
-        meas.current_A,
-        meas.yaw_rate_rad_s,
-        meas.steer_angle_rad,
-        meas.speed_m_s,
-        meas.handwheel_rad,
-    )
+    trace = fm.run(cal, fm.State(), *meas.core_inputs())
     return Result(sc, meas, trace, cal)
 
 
@@ -141,6 +133,8 @@ def summarise(res: Result) -> dict:
         "seed": sc.seed,
         "mismatch": sc.mismatch,
         "variant": res.cal.variant,
+        # the model's inputs: one (steer-by-wire) or two, the driver's torque the second (EPS)
+        "vehicle": "eps" if res.cal.driver_effort_per_N_m else "sbw",
         "diagnosis": fm.Diagnosis(int(tr.diagnosis[-1])).name,
         # drawn by the slow channel (firmware_model.drift) rather than the thresholds
         "slow": bool(tr.slow[-1, SLC_FLAG]),

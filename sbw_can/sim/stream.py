@@ -15,11 +15,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from sbw_can.sim import plant
+from sbw_can.sim import eps, plant
 from sbw_can.sim.maneuvers import RoadWheelCommand
 from sbw_can.sim.params import VehicleParams, load_vehicle
 from sbw_can.sim.scenario import Measurements, Scenario
 
+# the driver's torque on the bus: opendbc's Ford SteeringColumnTorque's resolution
+TORQUE_LSB_N_M = 0.0625
 PIECE_S = 10.0  # the emulator's piece: small beside memory, large beside the per-piece cost
 
 
@@ -62,13 +64,28 @@ class PlantStream:
         self.onset_s = sc.onset_s if sc.fault != "none" else math.inf
         self.fault = sc.fault
         self.fault_si = plant.fault_si(sc.fault, sc.magnitude_value)
-        truth = plant.mismatched(self.nominal, np.random.default_rng(sc.vehicle), sc.mismatch)
-        self.params = plant.plant_params(
-            truth, self.nominal, sc.speed_m_s, sc.fault, sc.magnitude_value, self.onset_s, self.extras
-        )
+        # a parameter file with a steering column, torsion bar and boost curve: the EPS plant
+        self.eps = eps.is_eps(self.nominal)
+        if sc.fault == "driver-torque-bias" and not self.eps:
+            raise ValueError("driver-torque-bias is a fault of the EPS plant's torque sensor (--vehicle eps)")
+        rng = np.random.default_rng(sc.vehicle)
+        if self.eps:
+            truth = self.nominal.scaled(**{n: float(rng.uniform(1 - sc.mismatch, 1 + sc.mismatch))
+                                           for n in eps.MISMATCHED})  # fmt: skip
+            self.params, self.eps_params = eps.eps_params(
+                truth, self.nominal, sc.speed_m_s, sc.fault, self.fault_si, self.onset_s, eps.DEFAULT_EPS
+            )
+            self.k_t_truth = truth.torque_per_amp_N_m_A
+        else:
+            truth = plant.mismatched(self.nominal, rng, sc.mismatch)
+            self.params = plant.plant_params(
+                truth, self.nominal, sc.speed_m_s, sc.fault, sc.magnitude_value, self.onset_s, self.extras
+            )
         driver, self.steer_rng, self.yaw_rng, self.current_rng, self.speed_rng = (
             np.random.default_rng(s) for s in np.random.SeedSequence(sc.seed).spawn(5)
         )
+        # the torque sensor's own generator, spawned after the others: theirs stay as they were
+        self.torque_rng = np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[5])
         self.command = RoadWheelCommand(
             sc.maneuver, self.nominal, sc.speed_m_s, dt, driver, lat_accel_m_s2=sc.lat_accel_m_s2
         )
@@ -87,7 +104,7 @@ class PlantStream:
         # The run has round(duration / dt) + 1 controller samples, T_s steps of them whole.
         self.n_steps = (round(sc.duration_s / dt) + 1) // self.n_sub
         self.next_step = 0
-        self.carry = np.zeros(plant.N_CARRY)
+        self.carry = np.zeros(eps.N_CARRY if self.eps else plant.N_CARRY)
         self.cmd_tail = np.array([0.0, *self.command.take(1)])  # steps -1 (unused) and 0
 
     def pieces(self, piece_steps: int | None = None) -> Iterator[Measurements]:
@@ -108,19 +125,32 @@ class PlantStream:
         self.cmd_tail = cmd[-2:].copy()
         steer_noise = self.steer_rng.normal(0.0, math.radians(s.steer_noise_deg), m * sub)
         x_log = np.zeros((m, plant.N_X))
-        i_log, ay_log, steer_log = np.zeros(m), np.zeros(m), np.zeros(m)
-        plant._integrate(
-            self.params, cmd, k0 * sub, steer_noise, self.carry, sub, x_log, i_log, ay_log, steer_log
-        )
-        self.next_step += m
-
+        i_log, ay_log, steer_log, tq_log = np.zeros(m), np.zeros(m), np.zeros(m), np.full(m, math.nan)
         t = (k0 + np.arange(m)) * self.T_s
         after = t >= self.onset_s
+        since = t - self.onset_s  # a drift's ramp
+        if self.eps:
+            # the driver holds the handwheel on the command; the column sensor reads it
+            tq_noise = self.torque_rng.normal(0.0, eps.DEFAULT_EPS.torque_noise_N_m, m * sub)
+            eps._integrate(
+                self.params, self.eps_params, self.k_t_truth, cmd * self.nominal.r_s, k0 * sub, tq_noise,
+                self.carry, sub, x_log, i_log, tq_log, ay_log,
+            )  # fmt: skip
+            steer_log = cmd[1::sub][:m] + steer_noise[::sub]
+            if self.fault == "steer-angle-bias":
+                steer_log = steer_log + np.where(after, self.fault_si, 0.0)
+            elif self.fault == "steer-angle-drift":
+                steer_log = steer_log + np.where(after, self.fault_si * since, 0.0)
+        else:
+            plant._integrate(
+                self.params, cmd, k0 * sub, steer_noise, self.carry, sub, x_log, i_log, ay_log, steer_log
+            )
+        self.next_step += m
+
         # The angle the controller read is the one the Actuator frame reports.
         yaw = x_log[:, plant.R] + self.yaw_rng.normal(0.0, math.radians(s.yaw_noise_deg_s), m)
         cur = i_log + self.current_rng.normal(0.0, s.current_noise_A, m)
         spd = self.V_m_s + self.speed_rng.normal(0.0, s.speed_noise_m_s, m)
-        since = t - self.onset_s  # a drift's ramp
         if self.fault == "yaw-rate-bias":
             yaw = yaw + np.where(after, self.fault_si, 0.0)
         elif self.fault == "current-sensor-bias":
@@ -129,7 +159,8 @@ class PlantStream:
             yaw = yaw + np.where(after, self.fault_si * since, 0.0)
         elif self.fault == "current-sensor-drift":
             cur = cur + np.where(after, self.fault_si * since, 0.0)
-        handwheel_deg = np.degrees(cmd[1::sub][:m] * self.nominal.r_s)
+        # on the EPS car one sensor gives both: the handwheel is the steer angle's source
+        handwheel_deg = np.degrees((steer_log if self.eps else cmd[1::sub][:m]) * self.nominal.r_s)
         every = self.every
         return Measurements(
             t_s=t,
@@ -147,4 +178,5 @@ class PlantStream:
             ),
             true_state=x_log,
             true_current_A=i_log,
+            driver_torque_N_m=_sample_hold(_quantise(tq_log, TORQUE_LSB_N_M), every["driver"]),
         )
