@@ -8,7 +8,14 @@ random +-10 % mismatch, onset phase varied over a slalom period:
   50 % motor-constant drop     -> MOTOR_OR_CURRENT_SENSOR  <= 60 ms (current flowing at onset)
 and no fault over the manoeuvre set, 60 s each: never a diagnosis.
 
+With --identified the vehicle is reached as a user reaches a new one (issue 14,
+sbw_can.sim.vehicle_campaign): fault-free logs of the truth plant, `sbw-can identify` from a
+parameter file 30 % off, `sbw-can calibrate` on logs with its result; then the same table
+on that calibration, for the steer-by-wire plant or (--vehicle eps) the EPS plant, whose
+actuator effort is the assist motor's current (5 A of it: the Corvette's 5 A at the wheels).
+
 Usage: python scripts/targets.py [--variant shipped|paper] [--seeds 20] [--json]
+       python scripts/targets.py --identified [--vehicle sbw|eps] [--seeds 20] [--json]
 """
 
 from __future__ import annotations
@@ -41,7 +48,13 @@ def main() -> None:
     ap.add_argument("--variant", default=None)
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--identified", action="store_true", help="identify and calibrate from logs first")
+    ap.add_argument("--vehicle", choices=("sbw", "eps"), default="sbw", help="with --identified")
+    ap.add_argument("--margin", type=float, default=None, help="with --identified: calibrate's margin")
     args = ap.parse_args()
+    if args.identified:
+        identified(args)
+        return
     choice = shipped_choice(args.variant)
     seeds = tuple(VAL_SEEDS)[: args.seeds]
     t0 = time.perf_counter()
@@ -99,6 +112,64 @@ def main() -> None:
             f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}" for m in NO_FAULT_SET
         )
         print(f"  {v:5.1f} m/s: {cells}")
+    report["seconds"] = round(time.perf_counter() - t0, 1)
+    print(f"took {report['seconds']} s")
+    if args.json:
+        print(json.dumps(report))
+
+
+def identified(args) -> None:
+    """The table on vehicles each reached by identify and calibrate (vehicle_campaign)."""
+    from sbw_can.sim.vehicle_campaign import campaign
+
+    t0 = time.perf_counter()
+    speeds = SPEEDS if args.vehicle == "sbw" else (15.0, 30.0)
+    faults = dict(EXPECTED) if args.vehicle == "sbw" else {
+        f: EXPECTED[f] for f in ("steer-angle-bias", "yaw-rate-bias", "current-sensor-bias")}  # fmt: skip
+    seeds = tuple(VAL_SEEDS)[: args.seeds]
+    per_vehicle = campaign(args.vehicle, seeds, faults, speeds, args.margin, args.variant)
+    runs = [r for pv in per_vehicle for r in pv["runs"]]
+    clean = [r for pv in per_vehicle for r in pv["clean"]]
+    slowest = max(pv["identify_s"] for pv in per_vehicle)
+    print(f"{args.vehicle}: {len(seeds)} vehicles, each identified from a file 30 % off on its own 16 "
+          f"fault-free logs and calibrated on them (identify: {slowest:.1f} s at most)")  # fmt: skip
+    names = sorted({n for pv in per_vehicle for n in pv["estimates"]})
+    for n in names:
+        used = [pv["estimates"][n] for pv in per_vehicle if n in pv["estimates"] and pv["estimates"][n][2]]
+        vals = [u[0] for u in used]
+        span = f"{min(vals):.4g}-{max(vals):.4g}" if vals else "-"
+        print(f"  {n:>22s}: fit on {len(used)}/{len(per_vehicle)} vehicles, {span}")
+    report: dict = {"vehicle": args.vehicle, "per_vehicle": per_vehicle, "faults": {}, "no_fault": {}}
+    print(
+        f"{'fault':>22s} {'speed':>6s} {'correct':>9s} {'in time':>9s} {'worst delay':>12s}  other diagnoses"
+    )
+    for fault, expected in faults.items():
+        for v in speeds:
+            mine = [r for r in runs if r["fault"] == fault and r["speed_m_s"] == v]
+            good = [r for r in mine if r["diagnosis"] == expected and not r["false_alarm"]]
+            delays = [r["detection_delay_s"] for r in good if r["detection_delay_s"] is not None]
+            timely = [d for d in delays if d <= DEADLINE_S[fault] + 1e-9]
+            other: dict[str, int] = {}
+            for r in mine:
+                if r["diagnosis"] != expected:
+                    other[r["diagnosis"]] = other.get(r["diagnosis"], 0) + 1
+            worst = max(delays) if delays else None
+            report["faults"].setdefault(fault, {})[str(v)] = {
+                "correct": len(good), "in_time": len(timely), "runs": len(mine), "worst_delay_s": worst,
+                "other": other,
+            }  # fmt: skip
+            wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
+            print(f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
+                  f" {wd:>12s}  {other or ''}")  # fmt: skip
+    for v in speeds:
+        for m in NO_FAULT_SET:
+            mine = [r for r in clean if r["speed_m_s"] == v and r["maneuver"] == m]
+            n = sum(r["diagnosis"] != "NONE" for r in mine)  # no fault: any diagnosis is false
+            report["no_fault"].setdefault(str(v), {})[m] = {"false_alarms": n, "runs": len(mine)}
+        cells = "  ".join(
+            f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}" for m in NO_FAULT_SET
+        )
+        print(f"  no fault {v:5.1f} m/s: {cells}")
     report["seconds"] = round(time.perf_counter() - t0, 1)
     print(f"took {report['seconds']} s")
     if args.json:

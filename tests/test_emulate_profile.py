@@ -80,12 +80,14 @@ def test_toyota_checksums_hold(toyota):
 
 
 def test_ford_quality_flags_and_handwheel(tmp_path):
-    """The Ford's steer angle is its handwheel's over the ratio; its quality flags read OK (3)."""
+    """The Ford's steer angle is its handwheel's over the ratio; its quality flags read OK (3);
+    its vehicle file has a column, so the EPS plant runs and the column torque is its sensor's."""
     prof = load_profile(ROOT / "profiles" / "ford-fusion-2017.toml")
     out = tmp_path / "ford.log"
     args = ["emulate", "--profile", prof.path, "--speed", "15", "--duration", "2", "--output", out]
     subprocess.run([sys.executable, "-m", "sbw_can", *map(str, args)], check=True, capture_output=True)
-    meas = measurements(Scenario(speed_m_s=15.0, duration_s=2.0), T_S)
+    meas = measurements(Scenario(speed_m_s=15.0, duration_s=2.0), T_S, load_vehicle(prof.vehicle_path))
+    assert np.isfinite(meas.driver_torque_N_m).all()
     lines = out.read_text().splitlines()
     assert all(line.split()[1] == "can0" for line in lines)
     for line in lines:
@@ -101,6 +103,8 @@ def test_ford_quality_flags_and_handwheel(tmp_path):
             assert (
                 abs(d["SteWhlRelInit_An_Sns"] - 14.8 * math.degrees(meas.steer_angle_rad[k])) <= 0.05 + 1e-9
             )
+        elif ident == "082":  # EPAS_INFO: 0.0625 N m a count
+            assert abs(d["SteeringColumnTorque"] - meas.driver_torque_N_m[k]) <= 0.03125 + 1e-9
 
 
 def test_inject_into_the_emulated_toyota_log(toyota, tmp_path):

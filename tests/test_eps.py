@@ -160,10 +160,12 @@ def _ford_profile(tmp_path: Path, vehicle: Path, driver_torque: bool) -> Path:
     text = text.replace(
         'dbc = "../../shared/reallogs/dbc/ford_fusion_2017_veloz_subset.dbc"', f'dbc = "{dbc}"'
     )
-    text = text.replace('vehicle = "corvette_c5.toml"', f'vehicle = "{vehicle}"')
-    if driver_torque:
-        text += '\n[driver_torque]\nmessage = "EPAS_INFO"\nsignal = "SteeringColumnTorque"\nunit = "N·m"\n'
-        text += '\n[messages.EPAS_INFO]\nprotection = "none"\ncycle_ms = 20\n'
+    text = text.replace('vehicle = "ford-fusion-2017-vehicle.toml"', f'vehicle = "{vehicle}"')
+    if not driver_torque:  # the profile maps the column torque: take it and its message out
+        for table in ("[driver_torque]", "[messages.EPAS_INFO]"):
+            start = text.index(table)
+            end = text.find("\n\n", start)
+            text = text[:start] + (text[end + 2 :] if end >= 0 else "")
     path = tmp_path / "ford.toml"
     path.write_text(text)
     return path

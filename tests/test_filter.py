@@ -63,3 +63,16 @@ def test_time_domain_step_follows_the_filter():
     exact = (1 - 10 * t) * np.exp(-10 * t)
     assert y[0] == pytest.approx(ba[0])
     assert np.abs(y - exact).max() < 1e-3
+
+
+def test_the_filtered_noise_gain_is_what_white_noise_through_H_shows():
+    """sqrt(sum h^2) against white noise itself through H(z): 10^6 samples, within 1 %."""
+    import numpy as np
+    import scipy.signal
+
+    from sbw_can.sim.design import filtered_noise_gain, residual_filter
+
+    b0, b1, b2, a1, a2 = residual_filter(0.005)
+    x = np.random.default_rng(7).normal(size=1_000_000)
+    y = scipy.signal.lfilter([b0, b1, b2], [1.0, a1, a2], x)
+    assert np.std(y[1000:]) == pytest.approx(filtered_noise_gain(0.005), rel=0.01)

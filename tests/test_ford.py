@@ -60,3 +60,23 @@ def test_calibrating_on_the_ford_is_refused_with_the_reason(tmp_path):
     assert (
         out.returncode == 2 and "no actuator effort" in out.stderr and not (tmp_path / "ford.toml").exists()
     )
+
+
+def test_identify_on_the_clips_says_they_do_not_steer_enough(tmp_path):
+    """Four clips of 4-10 s at 45-73 km/h: 0.06 deg of road-wheel angle rms about each one's
+    own zero (the angle is relative to power-up, so lkast_activated's steady curve is an
+    unknown offset, not a cornering), nothing to fit the model on; identify says so and
+    writes the profile's vehicle file back unchanged."""
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.sim.params import load_vehicle
+
+    out = subprocess.run(
+        [sys.executable, "-m", "sbw_can", "identify", *sorted(CLIPS.glob("*.log")), "--profile", str(PROFILE),
+         "--output", str(tmp_path / "ford.toml"), "--holdout-every", "0", "--json"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["stretches_fit"] == 4 and report["estimates"] == []
+    assert any("hardly steer" in w for w in report["warnings"])
+    assert load_vehicle(tmp_path / "ford.toml") == load_vehicle(load_profile(PROFILE).vehicle_path)

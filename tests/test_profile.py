@@ -70,8 +70,11 @@ def test_the_ford_profile_maps_the_readme_signal_map():
     assert q["yaw_rate"].quality == ("VehYawWActl_D_Qf", (3,))
     assert (q["speed"].frame_id, q["speed"].to_si) == (0x415, pytest.approx(1 / 3.6))
     assert prof.missing == ("actuator", "lat_accel")
+    assert (q["driver_torque"].frame_id, q["driver_torque"].to_si, q["driver_torque"].lsb_si) == (
+        0x082, 1.0, pytest.approx(0.0625),
+    )  # fmt: skip
     assert {n: s.cycle_s for n, s in prof.messages.items()} == {
-        "Steering_Wheel_Data_CG1": 0.02, "Yaw_Data_FD1": 0.01, "BrakeSysFeatures": 0.02,
+        "Steering_Wheel_Data_CG1": 0.02, "Yaw_Data_FD1": 0.01, "BrakeSysFeatures": 0.02, "EPAS_INFO": 0.02,
     }  # fmt: skip
 
 

@@ -30,6 +30,7 @@ COMMANDS = (
     "emulate",
     "replay",
     "calibrate",
+    "identify",
     "inject",
     "profile",
     "monitor",

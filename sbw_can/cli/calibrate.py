@@ -9,6 +9,7 @@ from sbw_can.cli import add_variant, check_variant, positive
 from sbw_can.cli.vehicle import add_profile
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
+NOISE_SIGMAS = 5.0  # rho_b's threshold at least this many sigmas of its filtered noise
 
 
 def _margin(text: str) -> float:
@@ -97,7 +98,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )  # fmt: skip
     from sbw_can.sim.cusum import RESIDUAL_NAMES as CUSUM_RESIDUALS
     from sbw_can.sim.cusum import CusumFit, fit_on_series, render_section
-    from sbw_can.sim.design import DesignChoice, choice_from_settings, design
+    from sbw_can.sim.design import DesignChoice, choice_from_settings, design, filtered_noise_gain
     from sbw_can.sim.params import load_settings, load_vehicle
     from sbw_can.sim.thresholds import (
         MIN_BIN_S,
@@ -198,10 +199,16 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     if problems:
         raise ValueError("cannot calibrate:\n  " + "\n  ".join(problems))
 
+    # rho_b's least thr0: the yaw-rate noise through H(s), NOISE_SIGMAS of it. Where its
+    # model-error allowance covers every sample (an EPS car at speed), the fit leaves none,
+    # and a threshold of the allowance alone would be 0 whenever the driver holds still.
+    floor = np.zeros(len(RESIDUALS))
+    floor[RESIDUALS.index("rhob")] = NOISE_SIGMAS * yaw_noise * filtered_noise_gain(T_s)
+
     def fit(chosen: list[LogSamples]):
         stats, seconds = log_stats(chosen, speeds, edges, T_s)
         covered = seconds >= MIN_BIN_S
-        thr = staircase(fit_thresholds(stats, adaptive, margin), edges, covered)
+        thr = staircase(fit_thresholds(stats, adaptive, margin, floor), edges, covered)
         slow = slow_staircase(fit_slow(stats), edges, covered) if with_slow_channel else None
         return (thr, slow), covered, seconds, stats
 

@@ -64,6 +64,8 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
         profile = load_profile(args.profile)
         layout = profile.layout()
+    # the profile's vehicle file: one with a steering column runs the EPS truth plant
+    nominal = None if profile is None or profile.is_default else _vehicle(profile)
     with Outputs(inputs=(args.dbc,)) as outs:
         output = outs.add(args.output, "--output")
         contract = load_contract(args.dbc)
@@ -79,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
                 )
             try:
                 channel = getattr(args, "channel", None) or (profile and profile.channel) or "vcan0"
-                pieces = emulator.run_pieces(sc, T_s, cache=True)
+                pieces = emulator.run_pieces(sc, T_s, cache=True, nominal=nominal)
                 n = emulator.write_log(pieces, layout, T_s, output, channel=channel, profile=profile)
             except OSError as exc:
                 raise ValueError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
@@ -89,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
     setup_logging(args)
     stop = stop_on_signals()
     # Encoded ahead by a thread: while sending, each cycle costs a send and nothing else.
-    pieces = emulator.run_pieces(sc, T_s, cache=True)
+    pieces = emulator.run_pieces(sc, T_s, cache=True, nominal=nominal)
     frames = emulator.frames_ahead(pieces, layout, T_s, stop, profile=profile)
     first = next(frames, None)  # the first piece before the bus opens: its frames go out on time
     bus = open_bus(args, receive=())
@@ -104,3 +106,9 @@ def run(args: argparse.Namespace) -> int:
         bus.shutdown()
     print(f"sent {n} frames", file=sys.stderr)
     return 0
+
+
+def _vehicle(profile):
+    from sbw_can.sim.params import load_vehicle
+
+    return load_vehicle(profile.vehicle_path)

@@ -217,25 +217,30 @@ class Thresholds:
     margin: float
 
 
-def fit_thresholds(stats: NoFaultStats, adaptive: bool, margin: float = MARGIN) -> Thresholds:
+def fit_thresholds(
+    stats: NoFaultStats, adaptive: bool, margin: float = MARGIN, floor: np.ndarray | None = None
+) -> Thresholds:
     """The tightest line thr0 + g E above every fault-free sample, times the margin.
 
     g minimises the mean threshold over the runs, thr0(g) + g mean(E); `adaptive=False`
-    forces g = 0, the paper's fixed threshold (then thr0 = worst peak).
+    forces g = 0, the paper's fixed threshold (then thr0 = worst peak). `floor` (per
+    residual): the least thr0, where the samples leave none (sbw_can.cli.calibrate).
     """
     thr0, gain = _tightest(stats.bound, GAIN_GRID, stats.mean_excitation, adaptive)
+    thr0 = thr0 if floor is None else np.fmax(thr0, floor[None, :])
     return Thresholds(stats.speeds, margin * thr0, margin * gain, margin * stats.peak[:, N_RES:], margin)
 
 
 def _tightest(bound: np.ndarray, gains: np.ndarray, mean_e: np.ndarray, adaptive: bool) -> tuple:
     """Per speed and residual, the line of `bound` (speeds, residuals, candidates) with the
-    least mean threshold thr0 + g mean(e); not adaptive: g = 0. Returns (thr0, g)."""
+    least mean threshold thr0 + g mean(e) among those with thr0 > 0 (a line below zero at
+    E = 0 is no threshold where the driver holds still); not adaptive: g = 0. Returns (thr0, g)."""
     thr0 = np.zeros(bound.shape[:2])
     gain = np.zeros_like(thr0)
     for s in range(bound.shape[0]):
         for j in range(bound.shape[1]):
             b = bound[s, j]
-            q = int(np.argmin(b + gains[j] * mean_e[s])) if adaptive else 0
+            q = int(np.argmin(np.where(b > 0, b + gains[j] * mean_e[s], np.inf))) if adaptive else 0
             thr0[s, j], gain[s, j] = b[q], gains[j, q]
     return thr0, gain
 

@@ -88,6 +88,15 @@ def residual_filter(T_s: float) -> tuple[float, float, float, float, float]:
     return float(b[0]), float(b[1]), float(b[2]), float(a[1]), float(a[2])
 
 
+def filtered_noise_gain(T_s: float) -> float:
+    """The rms of H(z)'s output per rms of white noise in: sqrt(sum h[k]^2), eq. (6)."""
+    b0, b1, b2, a1, a2 = residual_filter(T_s)
+    impulse = np.zeros(round(2.0 / T_s))  # H's poles at -10 rad/s: gone within 2 s
+    impulse[0] = 1.0
+    h = scipy.signal.lfilter([b0, b1, b2], [1.0, a1, a2], impulse)
+    return float(np.sqrt(np.sum(h * h)))
+
+
 def speed_grid(v_min: float, v_max: float, n: int) -> np.ndarray:
     """Logarithmic speed grid of the calibration tables (same law as the core's lookup)."""
     return v_min * np.exp(np.arange(n) * (math.log(v_max / v_min) / (n - 1)))

@@ -30,7 +30,7 @@ from sbw_can.bus.inject import Field, split_sum
 from sbw_can.bus.logs import write_frames
 from sbw_can.bus.profile import Profile, load_profile
 from sbw_can.bus.wire import Layout
-from sbw_can.sim.params import load_vehicle
+from sbw_can.sim.params import VehicleParams, load_vehicle
 from sbw_can.sim.scenario import Measurements, Scenario
 from sbw_can.sim.simulate import measurements
 
@@ -68,6 +68,7 @@ def _quantities(meas: Measurements, kind: str) -> dict[str, np.ndarray]:
     return {
         "steer_angle": meas.steer_angle_rad, "yaw_rate": meas.yaw_rate_rad_s, "speed": meas.speed_m_s,
         "actuator": effort, "handwheel": meas.handwheel_rad, "lat_accel": meas.lat_accel_m_s2,
+        "driver_torque": meas.driver_torque_N_m,
     }  # fmt: skip
 
 
@@ -169,16 +170,19 @@ def frames_from(
         yield Frame(float(f.t[k]), int(f.ids[k]), f.data[k, : f.lens[k]].tobytes())
 
 
-def run_pieces(sc: Scenario, T_s: float, cache: bool = False) -> Iterator[Measurements]:
+def run_pieces(
+    sc: Scenario, T_s: float, cache: bool = False, nominal: VehicleParams | None = None
+) -> Iterator[Measurements]:
     """The scenario's measurements in pieces: a run of up to CACHED_S whole (kept on disk
     with `cache`, so that a second start needs neither numba nor scipy), a longer one
-    streamed (PlantStream.pieces), with the same values either way."""
+    streamed (PlantStream.pieces), with the same values either way. `nominal`: the vehicle
+    file of the plant (None: the bundled Corvette; one with a column: the EPS plant)."""
     if sc.duration_s <= CACHED_S:
-        yield measurements(sc, T_s, cache=cache)
+        yield measurements(sc, T_s, nominal, cache=cache)
         return
     from sbw_can.sim.stream import PlantStream
 
-    yield from PlantStream(sc, T_s).pieces()
+    yield from PlantStream(sc, T_s, nominal).pieces()
 
 
 def frames_ahead(

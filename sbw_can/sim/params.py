@@ -99,7 +99,7 @@ def load_vehicle(path: Path | None = None) -> VehicleParams:
     """Load vehicle parameters; `path=None` reads the bundled Corvette C5 file."""
     raw = _read_toml(path, "corvette_c5.toml")
     flat: dict[str, float] = {}
-    for section in ("vehicle", "steering", "limits"):
+    for section in SECTIONS:
         flat.update(raw.get(section, {}))
     names = {f.name for f in fields(VehicleParams)}
     missing = names - flat.keys() - set(OPTIONAL)
@@ -115,6 +115,29 @@ def load_vehicle(path: Path | None = None) -> VehicleParams:
             f"vehicle file: parameters must be positive numbers ({', '.join(OPTIONAL)}: >= 0): {bad}"
         )
     return VehicleParams(**{k: float(v) for k, v in flat.items()})
+
+
+# a vehicle file's sections and the parameters each holds (load_vehicle reads them flat)
+SECTIONS = {
+    "vehicle": ("m_kg", "a_m", "b_m", "Iz_kg_m2", "C_af_N_rad", "C_ar_N_rad", "t_p_m", "t_m_m"),
+    "steering": ("J_w_kg_m2", "b_w_N_m_s_rad", "r_s", "r_p", "r_g", "eta", "k_m_N_m_A", *OPTIONAL),
+    "limits": ("v_min_m_s", "v_max_m_s"),
+}
+
+
+def vehicle_toml(p: VehicleParams, comments: dict[str, str], header: str) -> str:
+    """A vehicle file of `p` that load_vehicle reads back to `p`: `header` (comment lines)
+    first, each parameter with its comment from `comments` beside it."""
+    lines = [f"# {line}".rstrip() for line in header.splitlines()]
+    for section, names in SECTIONS.items():
+        lines += ["", f"[{section}]"]
+        for name in names:
+            value = getattr(p, name)
+            if name in OPTIONAL and value == 0.0:
+                continue
+            note = f"  # {comments[name]}" if name in comments else ""
+            lines.append(f"{name} = {value!r}{note}")
+    return "\n".join(lines) + "\n"
 
 
 def load_settings(path: Path | None = None) -> dict:
