@@ -131,7 +131,7 @@ def identified(args) -> None:
     runs = [r for pv in per_vehicle for r in pv["runs"]]
     clean = [r for pv in per_vehicle for r in pv["clean"]]
     slowest = max(pv["identify_s"] for pv in per_vehicle)
-    print(f"{args.vehicle}: {len(seeds)} vehicles, each identified from a file 30 % off on its own 16 "
+    print(f"{args.vehicle}: {len(seeds)} vehicles, each identified from a file 30 % off on its own 20 "
           f"fault-free logs and calibrated on them (identify: {slowest:.1f} s at most)")  # fmt: skip
     names = sorted({n for pv in per_vehicle for n in pv["estimates"]})
     for n in names:

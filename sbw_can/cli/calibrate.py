@@ -135,21 +135,24 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     layout = profile.layout()
+
+    def noise_rms(quantity: str) -> tuple[float, float]:
+        """(white noise rms, quantisation rms q / sqrt(12)) of a quantity on these logs, SI."""
+        mapped = profile.quantities[quantity]
+        noise = []
+        for log in args.logs:  # signals summed (coarse + fine) come in the same frames
+            values = sum(signal_series(log, layout, mapped.message, s)[1] for s in mapped.signals)
+            noise.append((white_noise_rms(values * mapped.to_si), values.size))
+        n = sum(k for _, k in noise)
+        if n < 3:
+            raise ValueError(f"cannot calibrate: no {mapped.message} frames in the logs to measure noise on")
+        quantisation = abs(mapped.lsb_si) / math.sqrt(12.0)
+        return max(math.sqrt(sum(s * s * k for s, k in noise if k >= 3) / n), quantisation), quantisation
+
     # The yaw-rate sensor's noise on these logs sets the observers' noise ratios Q/R; its
     # quantisation (q^2 / 12, q the DBC's resolution) is the floor of what is measured.
-    yaw = profile.quantities["yaw_rate"]
-    noise = []
-    for log in args.logs:
-        _, values = signal_series(log, layout, yaw.message, yaw.signals[0])
-        noise.append((white_noise_rms(values * yaw.to_si), values.size))
-    n_yaw = sum(n for _, n in noise)
-    if n_yaw < 3:
-        raise ValueError(
-            f"cannot calibrate: no {yaw.message} frames in the logs to measure the yaw-rate noise on"
-        )
-    measured = math.sqrt(sum(s * s * n for s, n in noise if n >= 3) / n_yaw)
-    quantisation = yaw.lsb_si / math.sqrt(12.0)  # rad/s rms
-    yaw_noise = max(measured, quantisation)
+    yaw_noise, quantisation = noise_rms("yaw_rate")
+    steer_noise, _ = noise_rms("steer_angle")
     ref = math.radians(float(settings["core"].get("yaw_noise_deg_s", math.degrees(yaw_noise))))
     scale = (ref / yaw_noise) ** 2 if yaw_noise > 0 else 1.0
     choice = dataclasses.replace(
@@ -199,11 +202,15 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     if problems:
         raise ValueError("cannot calibrate:\n  " + "\n  ".join(problems))
 
-    # rho_b's least thr0: the yaw-rate noise through H(s), NOISE_SIGMAS of it. Where its
-    # model-error allowance covers every sample (an EPS car at speed), the fit leaves none,
-    # and a threshold of the allowance alone would be 0 whenever the driver holds still.
+    # Each residual's least thr0: NOISE_SIGMAS of its sensor's noise through H(s), the steer
+    # angle's in rho1 and rho2 (rho3 has no measurement in it), the yaw rate's in rho_b. The
+    # fit's line can leave less: on an EPS car the handwheel is the steer sensor, so E holds
+    # that sensor's noise and a line thr0 ~ 0 + g E set noise against noise (false alarms
+    # in a quarter of the runs); and where rho_b's allowance covers every sample the fit
+    # leaves thr0 = 0, a threshold of 0 whenever the driver holds still.
     floor = np.zeros(len(RESIDUALS))
-    floor[RESIDUALS.index("rhob")] = NOISE_SIGMAS * yaw_noise * filtered_noise_gain(T_s)
+    for name, sigma in (("rho1", steer_noise), ("rho2", steer_noise), ("rhob", yaw_noise)):
+        floor[RESIDUALS.index(name)] = NOISE_SIGMAS * sigma * filtered_noise_gain(T_s)
 
     def fit(chosen: list[LogSamples]):
         stats, seconds = log_stats(chosen, speeds, edges, T_s)

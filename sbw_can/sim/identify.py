@@ -158,10 +158,10 @@ def _jackknife(estimates: np.ndarray) -> np.ndarray:
     return np.sqrt((G - 1) / G * np.sum((estimates - estimates.mean(axis=0)) ** 2, axis=0))
 
 
-def _skip(log: Log) -> np.ndarray:
+def _fit_rows(log: Log) -> np.ndarray:
     """The samples fit: past the log's start, and where the linear model holds, the lateral
     acceleration V r within LINEAR_AY_M_S2 (beyond it the tyres saturate: fit there, the
-    stiffnesses would be the saturated tyres' secant, 20 % low at 4 m/s^2 on a slalom)."""
+    stiffnesses would be the saturated tyres' secant, 16 % low at 4 m/s^2)."""
     rows = np.abs(log.speed_m_s * log.yaw_rate_rad_s) <= LINEAR_AY_M_S2
     rows[: min(round(SKIP_S / log.T_s), log.delta_rad.size // 2)] = False
     return rows
@@ -187,7 +187,7 @@ def fit_lateral(p: VehicleParams, logs: list[Log], fit_ratio: bool, x0: np.ndarr
     def residuals(x):
         q = p.scaled(C_af_N_rad=math.exp(x[0]), C_ar_N_rad=math.exp(x[1]))
         g = math.exp(x[2]) if fit_ratio else 1.0
-        out = [(_simulate(q, log, d0, g)[0] - log.yaw_rate_rad_s)[_skip(log)]
+        out = [(_simulate(q, log, d0, g)[0] - log.yaw_rate_rad_s)[_fit_rows(log)]
                for log, d0 in zip(logs, x[n_core:], strict=True)]  # fmt: skip
         return np.concatenate(out)
 
@@ -242,7 +242,7 @@ def torque_balance(
         cols = [d_ddot, d_dot, _svf(alpha, log.T_s, hz)[0], -u_f, friction]
         cols += [np.full(d.shape, float(j == i)) for i in range(len(logs))]
         y = p.r_c * _svf(log.driver_torque_N_m, log.T_s, hz)[0] if with_driver else np.zeros_like(d)
-        sk = _skip(log)
+        sk = _fit_rows(log)
         rows.append(np.column_stack(cols)[sk])
         ys.append(y[sk])
         owner.append(np.full(ys[-1].size, j))
@@ -415,7 +415,7 @@ def _quality(p: VehicleParams, logs: list[Log], g: float) -> dict[str, float]:
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {"yaw_sim": [], "yaw_step": [], "steer_step": []}
     for log in logs:
         lg = replace(log, delta_rad=g * log.delta_rad)
-        sk = _skip(lg)
+        sk = _fit_rows(lg)
 
         def res(o, lg=lg, sk=sk):
             return (_simulate(p, lg, o[0])[0] - lg.yaw_rate_rad_s)[sk]

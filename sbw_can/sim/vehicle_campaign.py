@@ -35,9 +35,11 @@ OFF = {
     "t_m_m": 1.3,
 }
 LOG_SEED = 5000  # the user's logs: seeds LOG_SEED + 100 v + k, never a validation run's
-N_LOGS = 16
+N_LOGS = 20
 LOG_S = 60.0
-MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius")
+# a user's driving holds straight stretches too: without them the thresholds' low-excitation
+# part (thr0) is set on the few seconds between lane changes, and missed the noise's tail
+MANEUVERS = ("slalom", "slalom-1hz", "lane-change", "constant-radius", "straight")
 ID_SPEEDS_M_S = (9.0, 22.0)  # beside the target speeds: the boost's change with speed
 
 
