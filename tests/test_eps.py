@@ -192,3 +192,35 @@ def test_an_eps_run_in_pieces_is_the_run_whole(eps_vehicle):
     whole = measurements(sc, 0.005, eps_vehicle)
     assert_same(joined(list(PlantStream(sc, 0.005, eps_vehicle).pieces(200))), whole)
     assert np.isfinite(whole.driver_torque_N_m).all()
+
+
+def test_an_eps_log_replays_through_the_engine_with_the_drivers_torque(tmp_path, eps_vehicle):
+    """The bus path: the EPS plant's frames in profiles/eps.toml (the torque on
+    SBW_DriverCmd), replayed by the compiled engine, which reads the torque as the core's
+    second input: the steer-angle bias is named at its onset, and the log without the
+    torque's frames never runs (INPUT_INVALID: a mapped input is missing)."""
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.cli.vehicle import spec_of
+    from sbw_can.diag.replay import replay
+    from sbw_can.sim.calibration import default_calibration
+    from sbw_can.sim.emulator import write_log
+
+    profile = load_profile(REPO / "profiles" / "eps.toml")
+    sc = Scenario(
+        fault="steer-angle-bias", onset_s=3.0, duration_s=5.0, speed_m_s=15.0, maneuver="lane-change"
+    )
+    log = tmp_path / "eps.log"
+    write_log(
+        measurements(sc, profile.step_s, eps_vehicle), profile.layout(), profile.step_s, log, profile=profile
+    )
+    cal = default_calibration(None, profile.vehicle_path, profile.step_s)
+    assert cal.driver_effort_per_N_m > 0
+    _, _, trace = replay(log, cal, profile.layout(), keep=True, spec=spec_of(profile))
+    named = np.flatnonzero(trace.diagnosis != 0)
+    assert fm.Diagnosis(int(trace.diagnosis[-1])) == fm.Diagnosis.STEER_ANGLE_SENSOR
+    assert 3.0 <= trace.t_s[named[0]] <= 3.0 + 0.020
+    driver_id = f"{profile.messages['SBW_DriverCmd'].frame_id:03X}#"
+    without = tmp_path / "no-torque.log"
+    without.write_text("".join(line for line in log.read_text().splitlines(True) if driver_id not in line))
+    _, _, trace = replay(without, cal, profile.layout(), keep=True, spec=spec_of(profile))
+    assert set(trace.status.tolist()) == {fm.Status.INPUT_INVALID}

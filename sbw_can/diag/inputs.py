@@ -44,8 +44,8 @@ if TYPE_CHECKING:
 QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_HW, QY_DRV = range(6)
 QUANTITY_NAMES = ("steer_angle", "actuator", "yaw_rate", "speed", "handwheel", "driver_torque")
 N_QY = len(QUANTITY_NAMES)
-# the core's inputs: a step without any of them mapped here is INPUT_INVALID (the
-# handwheel only scales thresholds; the driver's torque is one where the profile maps it)
+# the core's inputs: a step that misses a mapped one (stale, not valid) is INPUT_INVALID
+# (the handwheel only scales thresholds; the driver's torque is one where it is mapped)
 CORE_QY = (QY_STEER, QY_ACT, QY_YAW, QY_SPD, QY_DRV)
 # qmap columns: stream (-1: not on this bus), the ring value slots of the signal and of the
 # second signal summed with it (-1: none), of the quality signal (-1: none)
