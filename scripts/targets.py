@@ -43,6 +43,36 @@ def _false_alarm_job(args):
     return s["false_alarm"]
 
 
+def _cell(
+    fault: str, v: float, expected: str, runs: list[tuple[str, bool, float | None]]
+) -> tuple[dict, str]:
+    """One row of the table from (diagnosis, false alarm, delay) per run: its record and line."""
+    good = [delay for diag, false_alarm, delay in runs if diag == expected and not false_alarm]
+    delays = [d for d in good if d is not None]
+    timely = [d for d in delays if d <= DEADLINE_S[fault] + 1e-9]
+    other: dict[str, int] = {}
+    for diag, _, _ in runs:
+        if diag != expected:
+            other[diag] = other.get(diag, 0) + 1
+    worst = max(delays) if delays else None
+    cell = {
+        "correct": len(good),
+        "in_time": len(timely),
+        "runs": len(runs),
+        "worst_delay_s": worst,
+        "other": other,
+    }
+    wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
+    n = len(runs)
+    line = f"{fault:>22s} {v:6.1f} {len(good):>4d}/{n:<4d} {len(timely):>4d}/{n:<4d} {wd:>12s}  {other or ''}"
+    return cell, line
+
+
+def _no_fault_line(report: dict, v: float) -> str:
+    cells = report["no_fault"][str(v)]
+    return "  ".join(f"{m} {cells[m]['false_alarms']}/{cells[m]['runs']}" for m in NO_FAULT_SET)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--variant", default=None)
@@ -70,29 +100,10 @@ def main() -> None:
         runs = fault_runs(choice, fault, SPEEDS, seeds)
         for v in SPEEDS:
             mine = [r for r in runs if r.speed_m_s == v]
-            good = [r for r in mine if r.diagnosis == expected and not r.false_alarm]
-            timely = [r for r in good if r.delay_s is not None and r.delay_s <= DEADLINE_S[fault] + 1e-9]
-            delays = [r.delay_s for r in good if r.delay_s is not None]
-            other: dict[str, int] = {}
-            for r in mine:
-                if r.diagnosis != expected:
-                    other[r.diagnosis] = other.get(r.diagnosis, 0) + 1
-            worst = max(delays) if delays else None
-            rho1_crossed = sum(r.rho1_crossed for r in mine)
-            report["faults"].setdefault(fault, {})[str(v)] = {
-                "correct": len(good),
-                "in_time": len(timely),
-                "runs": len(mine),
-                "worst_delay_s": worst,
-                "other": other,
-                "rho1_crossed": rho1_crossed,
-            }
-            wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
-            print(
-                f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
-                f" {wd:>12s}  {other or ''}"
-                + (f"  (rho1 crossed in {rho1_crossed})" if fault == "yaw-rate-bias" else "")
-            )
+            cell, line = _cell(fault, v, expected, [(r.diagnosis, r.false_alarm, r.delay_s) for r in mine])
+            cell["rho1_crossed"] = rho1_crossed = sum(r.rho1_crossed for r in mine)
+            report["faults"].setdefault(fault, {})[str(v)] = cell
+            print(line + (f"  (rho1 crossed in {rho1_crossed})" if fault == "yaw-rate-bias" else ""))
     jobs = [
         (choice, Scenario(fault="none", speed_m_s=v, maneuver=m, duration_s=60.0, seed=s))
         for v in SPEEDS
@@ -108,10 +119,7 @@ def main() -> None:
             report["no_fault"].setdefault(str(v), {})[m] = {"false_alarms": int(n), "runs": len(seeds)}
     print("no fault, 60 s each (false alarms / runs):")
     for v in SPEEDS:
-        cells = "  ".join(
-            f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}" for m in NO_FAULT_SET
-        )
-        print(f"  {v:5.1f} m/s: {cells}")
+        print(f"  {v:5.1f} m/s: {_no_fault_line(report, v)}")
     report["seconds"] = round(time.perf_counter() - t0, 1)
     print(f"took {report['seconds']} s")
     if args.json:
@@ -145,31 +153,17 @@ def identified(args) -> None:
     )
     for fault, expected in faults.items():
         for v in speeds:
-            mine = [r for r in runs if r["fault"] == fault and r["speed_m_s"] == v]
-            good = [r for r in mine if r["diagnosis"] == expected and not r["false_alarm"]]
-            delays = [r["detection_delay_s"] for r in good if r["detection_delay_s"] is not None]
-            timely = [d for d in delays if d <= DEADLINE_S[fault] + 1e-9]
-            other: dict[str, int] = {}
-            for r in mine:
-                if r["diagnosis"] != expected:
-                    other[r["diagnosis"]] = other.get(r["diagnosis"], 0) + 1
-            worst = max(delays) if delays else None
-            report["faults"].setdefault(fault, {})[str(v)] = {
-                "correct": len(good), "in_time": len(timely), "runs": len(mine), "worst_delay_s": worst,
-                "other": other,
-            }  # fmt: skip
-            wd = f"{1000 * worst:.0f} ms" if worst is not None else "-"
-            print(f"{fault:>22s} {v:6.1f} {len(good):>4d}/{len(mine):<4d} {len(timely):>4d}/{len(mine):<4d}"
-                  f" {wd:>12s}  {other or ''}")  # fmt: skip
+            mine = [(r["diagnosis"], r["false_alarm"], r["detection_delay_s"])
+                    for r in runs if r["fault"] == fault and r["speed_m_s"] == v]  # fmt: skip
+            cell, line = _cell(fault, v, expected, mine)
+            report["faults"].setdefault(fault, {})[str(v)] = cell
+            print(line)
     for v in speeds:
         for m in NO_FAULT_SET:
             mine = [r for r in clean if r["speed_m_s"] == v and r["maneuver"] == m]
             n = sum(r["diagnosis"] != "NONE" for r in mine)  # no fault: any diagnosis is false
             report["no_fault"].setdefault(str(v), {})[m] = {"false_alarms": n, "runs": len(mine)}
-        cells = "  ".join(
-            f"{m} {report['no_fault'][str(v)][m]['false_alarms']}/{len(seeds)}" for m in NO_FAULT_SET
-        )
-        print(f"  no fault {v:5.1f} m/s: {cells}")
+        print(f"  no fault {v:5.1f} m/s: {_no_fault_line(report, v)}")
     report["seconds"] = round(time.perf_counter() - t0, 1)
     print(f"took {report['seconds']} s")
     if args.json:

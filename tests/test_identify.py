@@ -22,17 +22,10 @@ from sbw_can.sim.emulator import write_log
 from sbw_can.sim.params import bundled_vehicle_path, load_vehicle, vehicle_toml
 from sbw_can.sim.scenario import Scenario
 from sbw_can.sim.stream import PlantStream
+from sbw_can.sim.vehicle_campaign import PROFILES, off_params, profile_with
 
 REPO = Path(__file__).resolve().parents[1]
 T_S = 0.005
-OFF = {
-    "C_af_N_rad": 1.3,
-    "C_ar_N_rad": 0.7,
-    "J_w_kg_m2": 1.3,
-    "b_w_N_m_s_rad": 0.7,
-    "t_p_m": 1.3,
-    "t_m_m": 1.3,
-}
 RUNS = [("slalom", 6.5), ("slalom-1hz", 12.0), ("lane-change", 20.0), ("constant-radius", 30.0),
         ("slalom", 9.0), ("lane-change", 15.0), ("slalom-1hz", 25.0)]  # fmt: skip
 
@@ -49,14 +42,8 @@ def _logs(tmp: Path, kind: str, runs, monkeypatch) -> tuple[list[Path], Path, ob
     """Fault-free logs of the truth (the bundled file, no spread) in the kind's profile, and
     that profile with a vehicle file OFF from the truth."""
     truth = load_vehicle(bundled_vehicle_path(kind))
-    base = REPO / "profiles" / ("sbw.toml" if kind == "sbw" else "eps.toml")
-    off = truth.scaled(**OFF, **({"k_m_N_m_A": 0.7} if kind == "eps" else {}))
-    (tmp / "off.toml").write_text(vehicle_toml(off, {}, "30 % off the truth"))
-    text = base.read_text().replace('dbc = "../dbc/sbw.dbc"', f'dbc = "{REPO / "dbc" / "sbw.dbc"}"')
-    text = text.replace('vehicle = "corvette_c5.toml"', 'vehicle = "off.toml"')
-    text = text.replace('vehicle = "../sbw_can/data/eps_sedan.toml"', 'vehicle = "off.toml"')
-    profile_path = tmp / "profile.toml"
-    profile_path.write_text(text)
+    (tmp / "off.toml").write_text(vehicle_toml(off_params(kind), {}, "30 % off the truth"))
+    profile_path = profile_with(PROFILES[kind], tmp / "off.toml", tmp / "profile.toml")
     from sbw_can.bus.profile import load_profile
 
     profile = load_profile(profile_path)

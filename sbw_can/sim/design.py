@@ -346,7 +346,7 @@ def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
         model_share_b=choice.model_share_b,
         driver_effort_per_N_m=driver_effort_per_N_m(B),
         # the column sensor above the torsion bar (a bar's stiffness given): its twist
-        twist_rad_per_N_m=1.0 / (p.k_tb_N_m_rad * p.r_c) if p.r_c > 0 and p.k_tb_N_m_rad > 0 else 0.0,
+        twist_rad_per_N_m=p.twist_rad_per_N_m,
         **_slow_calibration(grid, choice),
     )
 

@@ -382,7 +382,7 @@ def _without(b: Balance, j: int) -> Balance:
 def _untwisted(p: VehicleParams, log: Log) -> Log:
     """The road wheels' angle of a column sensor's: its reading less tau_d / (k_tb r_c)."""
     assert log.driver_torque_N_m is not None
-    return replace(log, delta_rad=log.delta_rad - log.driver_torque_N_m / (p.k_tb_N_m_rad * p.r_c))
+    return replace(log, delta_rad=log.delta_rad - p.twist_rad_per_N_m * log.driver_torque_N_m)
 
 
 def _hold_wide(est: list[Estimate]) -> None:

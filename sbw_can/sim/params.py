@@ -51,6 +51,12 @@ class VehicleParams:
         return self.r_s * self.r_p * self.r_g * self.eta * self.k_m_N_m_A
 
     @property
+    def twist_rad_per_N_m(self) -> float:
+        """The torsion bar's twist per N m of the driver's torque, at the road wheels,
+        1 / (k_tb r_c): what a column sensor above the bar reads beyond them (0: no bar)."""
+        return 1.0 / (self.k_tb_N_m_rad * self.r_c) if self.r_c > 0 and self.k_tb_N_m_rad > 0 else 0.0
+
+    @property
     def C3_N_m_rad(self) -> float:
         """C_3 = (t_p + t_m) C_af of eq. (4)."""
         return (self.t_p_m + self.t_m_m) * self.C_af_N_rad

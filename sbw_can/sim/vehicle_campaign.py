@@ -19,6 +19,7 @@ from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
+from sbw_can.bus.profile import load_profile
 from sbw_can.sim.campaign import onset_for
 from sbw_can.sim.params import bundled_vehicle_path, load_vehicle, vehicle_toml
 from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
@@ -55,7 +56,14 @@ def _sbw(*args: object) -> dict:
     return json.loads(out.stdout)
 
 
-def _profile(base: Path, vehicle: Path, to: Path) -> Path:
+def off_params(kind: str):
+    """The bundled file of a vehicle kind with every unknown OFF (and, where the driver's
+    torque gives the balance its scale, the effort's torque per ampere too)."""
+    more = {"k_m_N_m_A": 0.7} if kind == "eps" else {}
+    return load_vehicle(bundled_vehicle_path(kind)).scaled(**OFF, **more)
+
+
+def profile_with(base: Path, vehicle: Path, to: Path) -> Path:
     """The kind's profile with its DBC named absolutely and `vehicle` as its parameter file."""
     text = base.read_text().replace('dbc = "../dbc/sbw.dbc"', f'dbc = "{REPO / "dbc" / "sbw.dbc"}"')
     for line in text.splitlines():
@@ -67,11 +75,10 @@ def _profile(base: Path, vehicle: Path, to: Path) -> Path:
 
 def _user_logs(work: Path, kind: str, vehicle: int, speeds: tuple[float, ...]) -> list[Path]:
     """The vehicle's fault-free logs on its bus: every manoeuvre at each speed in turn."""
-    from sbw_can.bus.profile import load_profile
     from sbw_can.sim.emulator import write_log
     from sbw_can.sim.stream import PlantStream
 
-    profile = load_profile(_profile(PROFILES[kind], bundled_vehicle_path(kind), work / "bus.toml"))
+    profile = load_profile(profile_with(PROFILES[kind], bundled_vehicle_path(kind), work / "bus.toml"))
     nominal = load_vehicle(bundled_vehicle_path(kind))
     out = []
     for k in range(N_LOGS):
@@ -88,21 +95,17 @@ def _user_logs(work: Path, kind: str, vehicle: int, speeds: tuple[float, ...]) -
 def one_vehicle(args: tuple) -> dict:
     """The whole workflow on vehicle `vehicle`: logs, identify, calibrate, then its runs."""
     kind, vehicle, faults, speeds, margin, variant = args
-    from sbw_can.bus.profile import load_profile
     from sbw_can.sim.calibration import SETTINGS_ENV, default_calibration
     from sbw_can.sim.simulate import run_scenario
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
-        truth = load_vehicle(bundled_vehicle_path(kind))
         off = work / "off-params.toml"
-        off.write_text(
-            vehicle_toml(truth.scaled(**OFF, **({"k_m_N_m_A": 0.7} if kind == "eps" else {})), {}, "")
-        )
+        off.write_text(vehicle_toml(off_params(kind), {}, ""))
         logs = _user_logs(work, kind, vehicle, tuple(speeds) + ID_SPEEDS_M_S)
-        ident = _sbw("identify", *logs, "--profile", _profile(PROFILES[kind], off, work / "off.toml"),
+        ident = _sbw("identify", *logs, "--profile", profile_with(PROFILES[kind], off, work / "off.toml"),
                      "--output", work / "params.toml")  # fmt: skip
-        profile = _profile(PROFILES[kind], work / "params.toml", work / "identified.toml")
+        profile = profile_with(PROFILES[kind], work / "params.toml", work / "identified.toml")
         more = ("--margin", margin) if margin is not None else ()
         cal = _sbw("calibrate", *logs, "--profile", profile, "--output", work / "cal.toml", *more)
         os.environ[SETTINGS_ENV] = str(work / "cal.toml")
