@@ -12,6 +12,7 @@ import pytest
 import scipy.linalg
 
 import firmware_model as fm
+from firmware_model.layout import SC_RHO3
 from sbw_can.sim import eps
 from sbw_can.sim.design import choice_from_settings, design, kalman_L
 from sbw_can.sim.model import A_matrix, B_matrix, C
@@ -197,8 +198,11 @@ def test_an_eps_run_in_pieces_is_the_run_whole(eps_vehicle):
 def test_an_eps_log_replays_through_the_engine_with_the_drivers_torque(tmp_path, eps_vehicle):
     """The bus path: the EPS plant's frames in profiles/eps.toml (the torque on
     SBW_DriverCmd), replayed by the compiled engine, which reads the torque as the core's
-    second input: the steer-angle bias is named at its onset, and the log without the
-    torque's frames never runs (INPUT_INVALID: a mapped input is missing)."""
+    second input in N m: its residuals are the simulation's on the same measurements (to
+    1e-3 deg; the torque's 0.001 N m on the bus against 0.0625 N m of the sensor; leaving
+    the torque out moves rho1 by 0.17 deg), the steer-angle bias is named at its onset,
+    and the log without the torque's frames never runs (INPUT_INVALID: a mapped input is
+    missing)."""
     from sbw_can.bus.profile import load_profile
     from sbw_can.cli.vehicle import spec_of
     from sbw_can.diag.replay import replay
@@ -210,12 +214,14 @@ def test_an_eps_log_replays_through_the_engine_with_the_drivers_torque(tmp_path,
         fault="steer-angle-bias", onset_s=3.0, duration_s=5.0, speed_m_s=15.0, maneuver="lane-change"
     )
     log = tmp_path / "eps.log"
-    write_log(
-        measurements(sc, profile.step_s, eps_vehicle), profile.layout(), profile.step_s, log, profile=profile
-    )
     cal = default_calibration(None, profile.vehicle_path, profile.step_s)
     assert cal.driver_effort_per_N_m > 0
+    meas = measurements(sc, profile.step_s, eps_vehicle)
+    write_log(meas, profile.layout(), profile.step_s, log, profile=profile)
     _, _, trace = replay(log, cal, profile.layout(), keep=True, spec=spec_of(profile))
+    sim = fm.run(cal, fm.State(), *meas.core_inputs())
+    sim_deg = np.degrees(np.column_stack([sim.rho_f_rad, sim.structured[:, SC_RHO3]]))
+    np.testing.assert_allclose(trace.rho_deg[:, :3], sim_deg, rtol=0, atol=1e-3)
     named = np.flatnonzero(trace.diagnosis != 0)
     assert fm.Diagnosis(int(trace.diagnosis[-1])) == fm.Diagnosis.STEER_ANGLE_SENSOR
     assert 3.0 <= trace.t_s[named[0]] <= 3.0 + 0.020

@@ -152,7 +152,8 @@ def input_spec(
             sig = profile.db.get_message_by_name(m.message).get_signal_by_name(m.quality[0])
             # the decoder's own arithmetic, so that a valid raw value compares equal
             valid = tuple(v * float(sig.scale) + float(sig.offset) for v in m.quality[1][:MAX_VALID])
-        scale = m.to_si / (torque_per_amp_N_m_A if m.kind == "torque" else 1.0)
+        # only the actuator's torque enters as a current; the driver's stays in N m (C_DRIVER)
+        scale = m.to_si / (torque_per_amp_N_m_A if name == "actuator" and m.kind == "torque" else 1.0)
         out.append(QuantitySpec(name, m.message, m.signals, m.quality and m.quality[0], valid, scale))
     return InputSpec(profile.name, profile.step_s, _clock(profile), tuple(out))
 
