@@ -250,7 +250,10 @@ def test_canplayer_log_is_diagnosed_live_like_replay(contract, ids):
     decided = re.search(
         r"t=([\d.]+) step \d+ diagnosis NONE -> YAW_RATE_SENSOR", (d / "monitor.err").read_text()
     )
-    assert decided is not None and float(decided[1]) <= live_diag[0][0]
+    assert decided is not None
+    # the log prints the step's time rounded (0.1 ms); candump stamps the frame to the us
+    half_lsb = 0.5 * 10.0 ** -len(decided[1].partition(".")[2])
+    assert float(decided[1]) <= live_diag[0][0] + half_lsb
     n_live = sum(t < float(decided[1]) for t in played)
     n_replay = sum(t < rep["detection_time_s"] for t in logged)
     print(f"diagnosis after actuator frame {n_live} live, {n_replay} in replay")
