@@ -175,6 +175,35 @@ def test_notifier_abstract_socket_and_watchdog_pid():
     n.close()
 
 
+def test_a_manager_that_stops_reading_never_stalls_the_notifier(caplog):
+    """A unix datagram queue holds ~10 messages (net.unix.max_dgram_qlen): a manager that
+    stops reading must cost the loop dropped notifications, not a sendto() that blocks
+    (found in the CI guest: a watchdog kick a second froze the monitor after 11 s, and
+    SIGTERM could not end it). 1000 notifications to a reader that never reads return at
+    once, with one warning."""
+    import threading
+    import uuid
+
+    name = f"sbw-test-{uuid.uuid4().hex}"
+    reader = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    reader.bind("\0" + name)
+    n = SystemdNotifier(environ={"NOTIFY_SOCKET": "@" + name})
+    done = threading.Event()
+
+    def flood() -> None:
+        for _ in range(1000):
+            n.notify("WATCHDOG=1")
+        done.set()
+
+    with caplog.at_level("WARNING"):
+        threading.Thread(target=flood, daemon=True).start()
+        assert done.wait(10.0), "sd_notify blocked on a full queue"
+    assert sum("not reading NOTIFY_SOCKET" in r.message for r in caplog.records) == 1
+    assert reader.recv(64) == b"WATCHDOG=1"  # what fitted in the queue was sent
+    n.close()
+    reader.close()
+
+
 def test_python_can_environment_configures_the_bus(notify, start_monitor):
     """No -i/-c: python-can's own configuration (here CAN_INTERFACE/CAN_CHANNEL) is used."""
     env = {"CAN_INTERFACE": "virtual", "CAN_CHANNEL": "env-test", "NOTIFY_SOCKET": notify.getsockname()}

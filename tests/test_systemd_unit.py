@@ -52,6 +52,16 @@ def write_unit(tmp_path: Path, name: str, text: str) -> Path:
     return path
 
 
+EXPOSURE_GATE = 1.5  # issue 15: `systemd-analyze security --offline=yes --threshold=15`
+
+
+def gate(path: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [ANALYZE, "security", "--offline=yes", "--threshold=15", str(path)],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
 def exposure(path: Path) -> float:
     out = subprocess.run(
         [ANALYZE, "security", "--offline=true", str(path)], capture_output=True, text=True, timeout=120
@@ -178,8 +188,22 @@ def test_verify_fails_for_a_program_that_is_not_there(tmp_path):
     ],
     ids=["monitor", "monitor-user", "supervisor", "home"],
 )
-def test_hardening_keeps_the_shipped_units_exposure(tmp_path, args):
-    shipped = exposure(ROOT / "scripts" / "sbw-can-monitor.service")
-    assert shipped <= 5.6  # systemd 252: 5.6 MEDIUM (docs: the anchors review, systemd hardening)
-    made = exposure(write_unit(tmp_path, "sbw-can-unit.service", unit(*args)))
-    assert made <= shipped
+def test_every_unit_is_within_the_exposure_gate(tmp_path, args):
+    """Issue 15's gate, as .ci/run applies it: exposure <= 1.5 (`--threshold=15`, systemd's
+    0-100 scale) for the shipped units and every unit the command makes."""
+    for name in ("sbw-can-monitor.service", "sbw-can-supervisor.service"):
+        assert exposure(ROOT / "scripts" / name) <= EXPOSURE_GATE, name
+    made = write_unit(tmp_path, "sbw-can-unit.service", unit(*args))
+    assert exposure(made) <= EXPOSURE_GATE
+    assert gate(made).returncode == 0
+
+
+@needs_analyze
+def test_the_gate_stops_a_unit_that_loses_its_system_call_filter(tmp_path):
+    """Without its SystemCallFilter= lines the unit scores above 1.5 and the gate fails:
+    the check CI runs can stop a regression."""
+    text = unit("--interface", "can0")
+    weaker = "".join(line for line in text.splitlines(True) if not line.startswith("SystemCallFilter="))
+    path = write_unit(tmp_path, "sbw-can-monitor.service", weaker)
+    assert exposure(path) > EXPOSURE_GATE
+    assert gate(path).returncode != 0

@@ -11,9 +11,9 @@ another program: `sys.argv[0]` is `sbw_can/__main__.py` (not executable) under
 shell's PATH (root's under sudo), maybe another installation. `--exec PATH` names the
 program instead (an image's /usr/local/bin/sbw-can).
 
-The unit has the hardening of scripts/sbw-can-monitor.service (`systemd-analyze
-security` 5.6 MEDIUM; tests/test_systemd_unit.py holds both to it). An installation in a
-home directory, hidden by ProtectHome=, is made visible read-only: ProtectHome=tmpfs and
+The unit is sandboxed (HARDENING; `systemd-analyze security` 0.9 SAFE, gated at 1.5 in
+CI and tests/test_systemd_unit.py; docs/hardening.md). An installation in a home
+directory, hidden by ProtectHome=, is made visible read-only: ProtectHome=tmpfs and
 BindReadOnlyPaths= (the same score).
 """
 
@@ -36,20 +36,43 @@ HOME_DIRS = ("/home", "/root", "/run/user")  # what ProtectHome=yes hides
 MONITOR_UNIT = "sbw-can-monitor.service"
 SUPERVISOR_UNIT = "sbw-can-supervisor.service"
 
-# The hardening of the shipped unit (exposure 5.6 MEDIUM). RemoveIPC= and RestrictSUIDSGID=
-# are implied by DynamicUser=yes; written out so that a unit with --user keeps them.
+# The sandbox (systemd 252 `systemd-analyze security`: 0.9 SAFE; the anchors review, 2.6).
+# What stays exposed, and why: the CAN device lives in the host's network namespace (no
+# PrivateNetwork=); AF_CAN and AF_UNIX (sd_notify) are needed; numba's JIT maps code
+# executable, so MemoryDenyWriteExecute= would stop it. python-can's SocketCAN needs no
+# AF_NETLINK and no capability (a raw CAN socket is unprivileged). RemoveIPC= and
+# RestrictSUIDSGID= are implied by DynamicUser=yes; written out so that --user keeps them.
+# tests/unit_sandbox.py rebuilds this sandbox in the CI guest and runs the monitor in it.
 HARDENING = (
     "NoNewPrivileges=yes",
+    "CapabilityBoundingSet=",
+    "AmbientCapabilities=",
     "ProtectSystem=strict",
     "PrivateTmp=yes",
     "PrivateDevices=yes",
+    "DevicePolicy=closed",
+    "PrivateUsers=yes",
+    "PrivateMounts=yes",
+    "PrivateIPC=yes",
+    "ProtectClock=yes",
+    "ProtectHostname=yes",
     "ProtectKernelTunables=yes",
     "ProtectKernelModules=yes",
+    "ProtectKernelLogs=yes",
     "ProtectControlGroups=yes",
-    "RestrictAddressFamilies=AF_CAN AF_UNIX AF_NETLINK",
+    "ProtectProc=invisible",
+    "ProcSubset=pid",
+    "RestrictAddressFamilies=AF_CAN AF_UNIX",
     "RestrictNamespaces=yes",
+    "RestrictRealtime=yes",
     "LockPersonality=yes",
     "SystemCallArchitectures=native",
+    "SystemCallFilter=@system-service",
+    "SystemCallFilter=~@privileged @resources",
+    "SystemCallErrorNumber=EPERM",
+    "IPAddressDeny=any",
+    "KeyringMode=private",
+    "UMask=0077",
     "RemoveIPC=yes",
     "RestrictSUIDSGID=yes",
 )

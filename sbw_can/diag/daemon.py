@@ -37,7 +37,11 @@ class SystemdNotifier:
         self._addr = ("\0" + path[1:]) if path.startswith("@") else path
         self._sock = None
         if self._addr:
+            # Non-blocking: a manager that stops reading (its queue holds ~10 datagrams) must
+            # not stall the loop in sendto(); a notification it would not read is dropped.
             self._sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+            self._sock.setblocking(False)
+        self._dropping = False
         usec = env.get("WATCHDOG_USEC", "")
         pid = env.get("WATCHDOG_PID", "")
         ours = not pid or pid == str(os.getpid())
@@ -49,6 +53,11 @@ class SystemdNotifier:
             return
         try:
             self._sock.sendto(state.encode(), self._addr)
+            self._dropping = False
+        except BlockingIOError:
+            if not self._dropping:  # one line per episode, not one per kick
+                log.warning("sd_notify: the service manager is not reading NOTIFY_SOCKET; dropping %r", state)
+            self._dropping = True
         except OSError as exc:
             log.warning("sd_notify %r failed: %s", state, exc)
 

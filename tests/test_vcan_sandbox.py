@@ -1,0 +1,134 @@
+"""The daemons under their systemd units' restrictions on a real kernel's vcan0 (issue 15,
+part 4). The CI guest has no systemd as PID 1, so tests/unit_sandbox.py rebuilds each
+unit's sandbox from the unit `sbw-can systemd-unit` makes for this installation, directive
+by directive, and runs the unit's own ExecStart in it.
+
+Shown: numba (compiling and loading its cache) and python-can's SocketCAN work as the
+service's user with no capability, no IP or netlink socket, a read-only system and the
+system-call filter; and the sandbox refuses what the unit says it refuses.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shlex
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from tests.unit_sandbox import prepare_cache
+from tests.vcan_scenarios import SANDBOX, emulate_args
+from tests.vcan_support import (
+    BUS,
+    IFACE,
+    SBW,
+    Notify,
+    end_record,
+    good,
+    keep,
+    read_candump,
+    record,
+    start,
+    stop,
+    vcan_reason,
+    workdir,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+REASON = vcan_reason()
+if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
+    raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
+pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]  # as tests/test_vcan.py's
+NO_CAPABILITY = "0000000000000000"
+
+
+def made_unit(d: Path, *extra: str) -> tuple[Path, list[str]]:
+    """The unit this installation's `sbw-can systemd-unit` makes for the interface, and its
+    ExecStart's words."""
+    name = "sbw-can-supervisor.service" if "--supervisor" in extra else "sbw-can-monitor.service"
+    out = subprocess.run([*SBW, "systemd-unit", "--interface", IFACE, *extra],
+                         capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
+    path = d / name
+    path.write_text(out.stdout)
+    (line,) = [ln for ln in out.stdout.splitlines() if ln.startswith("ExecStart=")]
+    return path, shlex.split(line.removeprefix("ExecStart="))
+
+
+def sandboxed(unit: Path, cache: Path, program: list[str]) -> list[str]:
+    return [sys.executable, "-m", "tests.unit_sandbox", str(unit), str(cache), "--", *program]
+
+
+def test_the_sandbox_lets_the_monitor_work_and_refuses_the_rest():
+    d = workdir()
+    unit, _ = made_unit(d)
+    cache = d / "cache"
+    prepare_cache(cache)
+    probe = [sys.executable, str(ROOT / "tests" / "sandbox_probe.py"), IFACE, "/var/cache/sbw-can"]
+    out = subprocess.run(sandboxed(unit, cache, probe), capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr
+    r = json.loads(out.stdout)
+    print(json.dumps(r, indent=1))
+    # what the monitor needs
+    assert r["af_can_bind"] == r["af_unix"] == r["numba_jit"] == "ok", r
+    assert r["write_cache"] == r["write_tmp"] == "ok", r
+    # who it is: DynamicUser's stand-in, nothing privileged, filtered
+    assert r["uid"] == 65534 and r["cap_eff"] == r["cap_bnd"] == NO_CAPABILITY, r
+    assert r["no_new_privs"] == "1" and r["seccomp"] == "2" and r["umask"] == "0o77", r
+    # what the unit refuses
+    for family in ("af_inet", "af_inet6", "af_netlink", "af_packet"):
+        assert r[family] == "EAFNOSUPPORT", (family, r)
+    assert r["write_usr"] == r["write_etc"] == "EROFS", r
+    assert r["read_proc_cpuinfo"] == r["read_dev_kmsg"] == "ENOENT", r
+    for call in ("sethostname", "mount", "unshare_net", "sched_fifo", "setuid_bit", "personality"):
+        assert r[call] == "EPERM", (call, r)
+    visible = [p for p in unit.read_text().splitlines() if p.startswith("BindReadOnlyPaths=")]
+    paths = [p for ln in visible for p in ln.split("=", 1)[1].split() if p.startswith("/root/")]
+    expect = sorted({Path(p).relative_to("/root").parts[0] for p in paths})
+    assert r["home_root"] in (expect, "hidden"), r  # only the installation's own directory
+    keep(d)
+
+
+def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
+    """The units' own ExecStart in their sandboxes: READY=1 and the watchdog's kicks, the
+    emulator's yaw-rate fault diagnosed and the supervisor in REDUNDANT_YAW_RATE_SENSOR,
+    SIGTERM ends both with 0."""
+    d = workdir()
+    mon_unit, mon_exec = made_unit(d)
+    sup_unit, sup_exec = made_unit(d, "--supervisor")
+    caches = [d / "cache-monitor", d / "cache-supervisor"]
+    for c in caches:
+        prepare_cache(c)
+    rec = d / "candump.log"
+    dump = record(rec)
+    notify = Notify()
+    mon = start(sandboxed(mon_unit, caches[0], mon_exec), d / "monitor.err", {"NOTIFY_SOCKET": notify.path})
+    sup = start(sandboxed(sup_unit, caches[1], [*sup_exec, *GUEST_SUPERVISOR]), d / "supervisor.err")
+    try:
+        notify.wait(b"READY=1", timeout=300)
+        kicks = []  # read on as systemd does: the unit's WatchdogSec= has the monitor kick
+        notify.sock.settimeout(None)
+        threading.Thread(
+            target=lambda: kicks.extend(iter(lambda: notify.sock.recv(64), b"")), daemon=True
+        ).start()
+        emu = subprocess.run([*SBW, "emulate", *BUS, *emulate_args(SANDBOX)], capture_output=True,
+                             timeout=SANDBOX["duration"] + 300)  # fmt: skip
+        assert emu.returncode == 0, emu.stderr
+    finally:
+        mon_rc, _ = stop(mon)
+        sup_rc, _ = stop(sup)
+        end_record(dump)
+        keep(d)
+    logs = "\n".join(f"{n}:\n{(d / f'{n}.err').read_text()[-3000:]}" for n in ("monitor", "supervisor"))
+    frames = read_candump(rec)
+    diagnoses = {sig["Diagnosis"] for _, _, sig in good(frames, contract, "DIAG_FaultStatus")}
+    modes = [sig["Mode"] for _, _, sig in good(frames, contract, "SUP_State")]
+    seq = [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
+    assert mon_rc == 0 and sup_rc == 0, logs
+    assert 2 in diagnoses and diagnoses <= {0, 2}, (diagnoses, logs)  # YAW_RATE_SENSOR, nothing else
+    assert seq[:2] == [0, 2], (seq, logs)  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
+    assert kicks.count(b"WATCHDOG=1") >= SANDBOX["duration"] / 2, kicks  # 1 s apart over the run
