@@ -316,7 +316,7 @@ class _Builder:
         except (KeyError, TypeError):
             self.bad(f"{where}: message {msg_name!r} is not in the DBC")
             return None
-        if not signals or not all(isinstance(s, str) for s in signals):
+        if not isinstance(signals, list) or not signals or not all(isinstance(s, str) for s in signals):
             self.bad(f"{where}: signal: a signal name, or a list of them to sum")
             return None
         sigs = []
@@ -326,7 +326,7 @@ class _Builder:
             except KeyError:
                 self.bad(f"{where}: {msg_name} has no signal {s!r}")
         unit = table.get("unit")
-        kind = next((k for k in spec.kinds if unit in UNITS[k]), None)
+        kind = next((k for k in spec.kinds if unit in UNITS[k]), None) if isinstance(unit, str) else None
         if kind is None:
             allowed = ", ".join(u for k in spec.kinds for u in UNITS[k])
             self.bad(f"{where}: unit {unit!r}: the {spec.what} comes in one of {allowed}")

@@ -6,6 +6,7 @@ runtime needs.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -223,6 +224,41 @@ def _slow_fields(settings: dict, variant: str, var: dict, need_fit: bool) -> dic
     return out
 
 
+def checked(c: DesignChoice) -> DesignChoice:
+    """`c` if the design can stand on it; ValueError naming the first value that cannot
+    (NaN fails every comparison, so it fails here too). A NaN threshold is allowed: a
+    speed bin `calibrate` had no data for, SUSPENDED in the core."""
+    positive = (
+        "T_s_s",
+        "ratio1",
+        "ratio2",
+        "ratio3",
+        "signature_window_s",
+        "jump_current_A",
+        "excitation_tau_s",
+    )
+    at_least_0 = ("warmup_s", "ride_through_s", "settle_s", "excitation_cap_deg", "model_share_b")
+    bad = [k for k in positive if not 0 < getattr(c, k) < math.inf]
+    bad += [k for k in at_least_0 if not 0 <= getattr(c, k) < math.inf]
+    bad += [] if c.n_grid >= 2 and c.isolation_window_steps >= 1 else ["n_grid or isolation_window_steps"]
+    bad += [] if c.isolation in ("paper", "signature") else ["isolation (paper or signature)"]
+    bad += [] if 1.0 <= c.isolation_margin < math.inf else ["isolation_margin (at least 1)"]
+    v = c.threshold_speeds_m_s
+    if not (len(v) >= 2 and all(0 < a < b < math.inf for a, b in itertools.pairwise(v))):
+        bad.append("speeds_m_s (two or more, rising, positive)")
+    for name in ("threshold1_rad", "threshold2_rad", "threshold3_rad", "threshold_b_rad_s"):
+        row = getattr(c, name)
+        if len(row) != len(v) or not all(t > 0 or math.isnan(t) for t in row) or math.inf in row:
+            bad.append(f"{name} (one positive value a speed, NaN for a bin without data)")
+    for name in ("threshold_gain1", "threshold_gain2", "threshold_gain3", "threshold_gain_b"):
+        row = getattr(c, name)
+        if len(row) != len(v) or not all(0 <= g < math.inf or math.isnan(g) for g in row):
+            bad.append(f"{name} (one value >= 0 a speed)")
+    if bad:
+        raise ValueError(f"calibration settings (variant {c.variant!r}): out of range: {', '.join(bad)}")
+    return c
+
+
 def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: bool = True) -> DesignChoice:
     """Build a `DesignChoice` from calibration.toml for one of its variants; `cusum_fit`
     False: a CUSUM variant without its fit yet runs on its thresholds alone, a slow
@@ -243,7 +279,7 @@ def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: 
         signature = var.get("isolation", "paper") == "signature"
         # the structured rows: required by the signature rule, unused by the paper's
         need = None if signature else math.degrees(1e-3)
-        return DesignChoice(
+        return checked(DesignChoice(
             T_s_s=float(core["T_s_s"]),
             n_grid=int(core["n_grid"]),
             isolation_window_steps=int(core["isolation_window_steps"]),
@@ -272,9 +308,13 @@ def choice_from_settings(settings: dict, variant: str | None = None, cusum_fit: 
             model_share_b=float(var.get("model_share_b", 0.0)),
             **_cusum_fields(settings, variant, var, cusum_fit),
             **_slow_fields(settings, variant, var, cusum_fit),
-        )
+        ))  # fmt: skip
     except KeyError as exc:
         raise ValueError(f"calibration settings: missing {exc} (variant {variant!r})") from exc
+    except (TypeError, AttributeError, OverflowError) as exc:  # a table for a number, inf for a count
+        raise ValueError(
+            f"calibration settings: a value of the wrong kind ({exc}; variant {variant!r})"
+        ) from exc
 
 
 def design(p: VehicleParams, choice: DesignChoice) -> Calibration:
