@@ -40,12 +40,16 @@ def feed(lg, t0, t1, diag=D.NONE, state=S.ACTIVE, dt=0.005):
         (D.FAULT_UNISOLATED, Mode.SAFE_STOP),  # a fault nobody can place: no channel to switch
     ],
 )
-def test_diagnosis_selects_its_redundancy(diag, mode):
+def test_diagnosis_selects_its_redundancy(diag, mode, caplog):
     lg = logic()
     t = feed(lg, 0.1, 1.0)
     assert lg.mode is Mode.NORMAL
-    feed(lg, t, t + 0.5, diag)  # the latched diagnosis repeats every step: one transition
+    with caplog.at_level(logging.INFO, logger="sbw_can.diag.supervisor"):
+        feed(lg, t, t + 0.5, diag)  # the latched diagnosis repeats every step: one transition
     assert lg.mode is mode and len(lg.changes) == 1 and lg.changes[0].t_s == pytest.approx(t)
+    # its log line's priority (journald's, sbw_can.cli.journal): a stop is an error, a fallback a warning
+    (record,) = [r for r in caplog.records if "->" in r.getMessage()]
+    assert record.levelno == (logging.ERROR if mode is Mode.SAFE_STOP else logging.WARNING)
 
 
 def test_second_different_fault_while_degraded_is_safe_stop():

@@ -321,12 +321,21 @@ def stop_on_signals():
 
 
 def setup_logging(args: argparse.Namespace) -> None:
+    """Log lines to stderr: stamped and levelled on a terminal or in a file; under systemd
+    (stderr is the journal's stream) each line led by its syslog priority, `<3>` an
+    error ... `<7>` debug, which journald reads as the entry's priority (sd-daemon(3)),
+    and without a stamp, which journald adds."""
     import logging
 
+    from sbw_can.cli.journal import JournalFormatter, to_journal
+
+    handler = logging.StreamHandler(sys.stderr)
+    if to_journal(sys.stderr):
+        handler.setFormatter(JournalFormatter("%(name)s: %(message)s"))
+    else:
+        handler.setFormatter(logging.Formatter("%(asctime)s %(name)s %(levelname)s %(message)s"))
     logging.basicConfig(
-        level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO,
-        format="%(asctime)s %(name)s %(levelname)s %(message)s",
-        stream=sys.stderr,
+        level=logging.DEBUG if getattr(args, "verbose", False) else logging.INFO, handlers=[handler]
     )
 
 

@@ -139,7 +139,10 @@ def run(args: argparse.Namespace) -> int:
     def report() -> None:
         nonlocal seen
         for tr in engine.transitions[seen:]:
-            log.info("t=%.4f step %d %s %s -> %s %s", tr.t_s, tr.step, tr.what, tr.old, tr.new, tr.cause)
+            # a component named is a fault on the vehicle: warning priority, for journalctl -p
+            level = logging.WARNING if tr.what == "diagnosis" and tr.new != "NONE" else logging.INFO
+            log.log(level, "t=%.4f step %d %s %s -> %s %s", tr.t_s, tr.step, tr.what, tr.old, tr.new,
+                    tr.cause)  # fmt: skip
         seen = len(engine.transitions)
 
     log.info(

@@ -121,7 +121,10 @@ class SupervisorLogic:
             return
         change = ModeChange(t, self.mode, new, cause)
         self.changes.append(change)
-        log.info("t=+%.3f s %s -> %s: %s", t - self.start_s, change.old.name, new.name, cause)
+        # journald's priority by what the vehicle must do: stop (error), fall back (warning)
+        level = logging.WARNING if new is not Mode.NORMAL else logging.INFO
+        level = logging.ERROR if new is Mode.SAFE_STOP else level
+        log.log(level, "t=+%.3f s %s -> %s: %s", t - self.start_s, change.old.name, new.name, cause)
         self.mode = new
 
     @property
