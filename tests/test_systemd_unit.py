@@ -158,8 +158,9 @@ def test_the_shipped_units_are_the_commands_output(name):
         ("--interface", "can0"),
         ("--interface", "can-1", "--user", "daemon", "--variant", "paper"),
         ("--interface", "can0", "--supervisor"),
+        ("--interface", "can0", "--metrics-port", "9105", "--metrics-textfile", "/var/lib/prom/sbw-can.prom"),
     ],
-    ids=["monitor", "monitor-user", "supervisor"],
+    ids=["monitor", "monitor-user", "supervisor", "metrics"],
 )
 def test_systemd_analyze_verify_passes(tmp_path, args):
     name = "sbw-can-supervisor.service" if "--supervisor" in args else "sbw-can-monitor.service"
@@ -185,8 +186,9 @@ def test_verify_fails_for_a_program_that_is_not_there(tmp_path):
         ("--interface", "can0", "--user", "daemon"),
         ("--interface", "can0", "--supervisor"),
         ("--interface", "can0", "--exec", "/home/someone/.venv/bin/sbw-can", "--user", "someone"),
+        ("--interface", "can0", "--metrics-port", "9105", "--metrics-textfile", "/var/lib/prom/sbw-can.prom"),
     ],
-    ids=["monitor", "monitor-user", "supervisor", "home"],
+    ids=["monitor", "monitor-user", "supervisor", "home", "metrics"],
 )
 def test_every_unit_is_within_the_exposure_gate(tmp_path, args):
     """Issue 15's gate, as .ci/run applies it: exposure <= 1.5 (`--threshold=15`, systemd's
@@ -207,3 +209,17 @@ def test_the_gate_stops_a_unit_that_loses_its_system_call_filter(tmp_path):
     path = write_unit(tmp_path, "sbw-can-monitor.service", weaker)
     assert exposure(path) > EXPOSURE_GATE
     assert gate(path).returncode != 0
+
+
+def test_metrics_open_ipv4_to_the_loopback_alone_and_the_textfile_s_directory():
+    """An IP socket only with --metrics-port, and then to 127.0.0.1 only; a textfile's
+    directory writable, nothing else (ProtectSystem=strict)."""
+    plain = directives(unit("--interface", "can0"))
+    assert plain["RestrictAddressFamilies"] == ["AF_CAN AF_UNIX"] and "IPAddressAllow" not in plain
+    made = directives(
+        unit("--interface", "can0", "--metrics-port", "9105", "--metrics-textfile", "/var/lib/p/s.prom")
+    )
+    assert made["RestrictAddressFamilies"] == ["AF_CAN AF_UNIX AF_INET"]
+    assert made["IPAddressDeny"] == ["any"] and made["IPAddressAllow"] == ["localhost"]
+    assert made["ReadWritePaths"] == ["/var/lib/p"]
+    assert "--metrics-port 9105 --metrics-textfile /var/lib/p/s.prom" in made["ExecStart"][0]

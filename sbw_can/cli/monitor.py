@@ -11,6 +11,7 @@ import logging
 import signal
 import threading
 import time
+from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
@@ -109,7 +110,41 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     add_variant(p)
     add_calibration(p)
     add_profile(p)
+    p.add_argument(
+        "--metrics-port", type=int, default=None, metavar="PORT",
+        help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (needs sbw-can[metrics])",
+    )  # fmt: skip
+    p.add_argument(
+        "--metrics-textfile", type=Path, default=None, metavar="FILE",
+        help="write the metrics to FILE every 15 s and at exit, for node-exporter's textfile collector "
+        "(FILE ends in .prom; needs sbw-can[metrics])",
+    )  # fmt: skip
     p.set_defaults(func=run)
+
+
+def start_metrics(args: argparse.Namespace, engine):
+    """The engine's metrics if asked for (ValueError: no prometheus-client, a bad port or
+    file), their endpoint up."""
+    if args.metrics_port is None and args.metrics_textfile is None:
+        return None
+    from sbw_can.diag.metrics import MonitorMetrics
+
+    if args.metrics_textfile is not None and not args.metrics_textfile.name.endswith(".prom"):
+        raise ValueError(f"--metrics-textfile {args.metrics_textfile}: node-exporter reads only *.prom files")
+    metrics = MonitorMetrics(engine)
+    if args.metrics_port is not None:
+        if not 0 < args.metrics_port < 65536:
+            raise ValueError(f"--metrics-port {args.metrics_port}: a TCP port is 1-65535")
+        try:
+            metrics.serve(args.metrics_port)
+        except OSError as exc:
+            raise ValueError(f"--metrics-port {args.metrics_port}: {exc.strerror or exc}") from exc
+    if args.metrics_textfile is not None:
+        try:
+            metrics.write_textfile(args.metrics_textfile, force=True)
+        except OSError as exc:
+            raise ValueError(f"--metrics-textfile {args.metrics_textfile}: {exc.strerror or exc}") from exc
+    return metrics
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,6 +160,7 @@ def run(args: argparse.Namespace) -> int:
 
         cal, layout, spec = engine_setup(args)
         engine = MonitorEngine(cal, layout, spec=spec)
+        metrics = start_metrics(args, engine)
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in engine.inputs.streams))
         notifier = SystemdNotifier()
         frozen = freeze_heap()
@@ -152,10 +188,19 @@ def run(args: argparse.Namespace) -> int:
         time.monotonic() - t0,
         frozen,
     )
+    textfile = args.metrics_textfile
+
+    def on_batch() -> None:
+        report()
+        if textfile is not None:
+            metrics.write_textfile(textfile)
+
     try:
-        run_monitor(bus, engine, stop, notifier, on_batch=report)
+        run_monitor(bus, engine, stop, notifier, on_batch=on_batch, metrics=metrics)
     finally:
         bus.shutdown()
         notifier.close()
+        if textfile is not None:
+            metrics.write_textfile(textfile, force=True)
     log.info("stopped after %d steps; receiver %s", engine.stats.steps, dict(engine.rx.counts))
     exit_now(0)

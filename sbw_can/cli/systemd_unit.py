@@ -118,6 +118,14 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="--supervisor: supervise's --startup-grace (default its own, 1 s)",
     )
     p.add_argument(
+        "--metrics-port", type=int, default=None, metavar="PORT",
+        help="the monitor's --metrics-port: the unit then allows AF_INET, to 127.0.0.1 only",
+    )  # fmt: skip
+    p.add_argument(
+        "--metrics-textfile", type=Path, default=None, metavar="FILE",
+        help="the monitor's --metrics-textfile (absolute): the unit may write FILE's directory",
+    )  # fmt: skip
+    p.add_argument(
         "--exec",
         dest="program",
         type=Path,
@@ -213,6 +221,21 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
             raise ValueError(f"--dbc {args.dbc}: no such file")
         command += ["--dbc", str(args.dbc.resolve())]
         seen.append(str(args.dbc.resolve().parent))
+    hardening = list(HARDENING)
+    if args.supervisor and (args.metrics_port is not None or args.metrics_textfile is not None):
+        raise ValueError("--metrics-port and --metrics-textfile are the monitor's")
+    if args.metrics_port is not None:
+        if not 0 < args.metrics_port < 65536:
+            raise ValueError(f"--metrics-port {args.metrics_port}: a TCP port is 1-65535")
+        command += ["--metrics-port", str(args.metrics_port)]
+        # the endpoint's socket: IPv4 on the loopback alone (exposure 1.2, under the 1.5 gate)
+        hardening = [h + " AF_INET" if h.startswith("RestrictAddressFamilies=") else h for h in hardening]
+        hardening.append("IPAddressAllow=localhost")
+    if args.metrics_textfile is not None:
+        if not args.metrics_textfile.is_absolute() or not args.metrics_textfile.name.endswith(".prom"):
+            raise ValueError(f"--metrics-textfile {args.metrics_textfile}: an absolute path ending in .prom")
+        command += ["--metrics-textfile", str(args.metrics_textfile)]
+        hardening.append(f"ReadWritePaths={exec_word(str(args.metrics_textfile.parent))}")
     if args.supervisor:
         if args.variant is not None:
             raise ValueError("--variant is the monitor's: the supervisor has no calibration")
@@ -258,6 +281,8 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
         ("--dbc", args.dbc),
         ("--watchdog", None if args.supervisor or args.watchdog == 2.0 else f"{args.watchdog:g}"),
         ("--startup-grace", args.startup_grace),
+        ("--metrics-port", args.metrics_port),
+        ("--metrics-textfile", args.metrics_textfile),
         ("--exec", args.program),
     ):
         if value is not None:
@@ -325,7 +350,7 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
         ]
     else:
         lines.append("ProtectHome=yes")
-    lines += [*HARDENING, "", "[Install]", f"WantedBy=multi-user.target {device}", ""]
+    lines += [*hardening, "", "[Install]", f"WantedBy=multi-user.target {device}", ""]
     return "\n".join(lines), warnings
 
 

@@ -13,17 +13,22 @@ scripts/sbw-can-monitor.service). SIGTERM and SIGINT end the loop cleanly.
 from __future__ import annotations
 
 import logging
+import math
 import os
 import socket
 import threading
 import time
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import can
 
 from sbw_can.bus.frames import FrameIO, Frames, RawSocket, frame_io
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 from sbw_can.diag.episodes import Episodes
+
+if TYPE_CHECKING:
+    from sbw_can.diag.metrics import MonitorMetrics
 
 log = logging.getLogger("sbw_can.diag.daemon")
 
@@ -99,12 +104,14 @@ def _enlarge_receive_buffer(bus: can.BusABC) -> None:
 BATCH = 256  # frames taken per engine call at most
 
 
-def _send(io: FrameIO, arbitration_id: int, data: bytes, tx: Episodes) -> None:
+def _send(io: FrameIO, arbitration_id: int, data: bytes, tx: Episodes) -> bool:
     try:
         io.send(arbitration_id, data)
         tx.ok(time.monotonic())
+        return True
     except (OSError, can.CanError) as exc:
         tx.failed(exc, time.monotonic())
+        return False
 
 
 def run_monitor(
@@ -114,9 +121,11 @@ def run_monitor(
     notifier: SystemdNotifier | None = None,
     on_status: Callable[[StatusFrame], None] | None = None,
     on_batch: Callable[[], None] | None = None,
+    metrics: MonitorMetrics | None = None,
 ) -> None:
     """Receive, step, send DIAG_FaultStatus, until `stop` is set. Never raises on input.
-    `on_status` gets every status frame, `on_batch` is called after each batch."""
+    `on_status` gets every status frame, `on_batch` is called after each batch, `metrics`
+    gets each batch's figures (sbw_can.diag.metrics)."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
     reader = frame_io(bus)
@@ -140,16 +149,26 @@ def run_monitor(
             n = 0
         # With no frame, the steps still run (inputs go stale, the status says so).
         rows = engine.feed_block(fr, n) if n else engine.feed_block(engine.empty_block, 0, t_wait + T - slack)
+        sent = 0
+        t_engine = time.perf_counter()
+        compute_s = 0.0
         for count in rows:
+            compute_s += time.perf_counter() - t_engine
             out = engine.out
             for k in range(count):
-                _send(reader, engine.diag_id, out.d[k].tobytes(), tx)
+                sent += _send(reader, engine.diag_id, out.d[k].tobytes(), tx)
                 if on_status is not None:
                     on_status(engine.row(k))
+            if metrics is not None:  # each call's rows before the next call overwrites them
+                metrics.batch(count, sent, count - sent, float(fr.ts[n - 1]) if n else math.nan, compute_s)
+                sent, compute_s = 0, 0.0
+            t_engine = time.perf_counter()
         if engine.next_step_t is None and time.monotonic() >= next_idle:
             # Up, but no input has come yet: say so every cycle (MonitorState INIT), so a
             # supervisor knows the monitor is alive and not yet diagnosing.
-            _send(reader, engine.diag_id, engine.idle_frame(), tx)
+            ok = _send(reader, engine.diag_id, engine.idle_frame(), tx)
+            if metrics is not None:
+                metrics.batch(0, int(ok), int(not ok), math.nan, 0.0)
             next_idle = max(next_idle + T, time.monotonic() - T)
         if on_batch is not None:
             on_batch()
