@@ -244,8 +244,8 @@ def checked(c: DesignChoice) -> DesignChoice:
     bad += [] if c.isolation in ("paper", "signature") else ["isolation (paper or signature)"]
     bad += [] if 1.0 <= c.isolation_margin < math.inf else ["isolation_margin (at least 1)"]
     v = c.threshold_speeds_m_s
-    if not (len(v) >= 2 and all(0 < a < b < math.inf for a, b in itertools.pairwise(v))):
-        bad.append("speeds_m_s (two or more, rising, positive)")
+    if not (v and 0 < v[0] and v[-1] < math.inf and all(a < b for a, b in itertools.pairwise(v))):
+        bad.append("speeds_m_s (one or more, rising, positive)")
     for name in ("threshold1_rad", "threshold2_rad", "threshold3_rad", "threshold_b_rad_s"):
         row = getattr(c, name)
         if len(row) != len(v) or not all(t > 0 or math.isnan(t) for t in row) or math.inf in row:
