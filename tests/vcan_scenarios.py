@@ -9,6 +9,8 @@ FLOOD = {"fault": "none", "onset": 5.0, "duration": 14.0, "seed": 13, "flood_fra
 IFDOWN = {"fault": "none", "onset": 5.0, "duration": 40.0, "seed": 14}
 # The synthetic foreign vehicle (tests/data/foreign.toml) live, with its own calibration
 FOREIGN = {"fault": "yaw-rate-bias", "onset": 6.0, "duration": 14.0, "seed": 15, "speed": 15.0}
+# scripts/fault_campaign.py's session: fault-free, long enough for the faults it makes
+CAMPAIGN = {"fault": "none", "onset": 5.0, "duration": 150.0, "seed": 22}
 # The monitor and the supervisor in their units' sandbox (tests/test_vcan_sandbox.py)
 SANDBOX = {"fault": "yaw-rate-bias", "onset": 6.0, "duration": 14.0, "seed": 16}
 FOREIGN_PROFILE = Path(__file__).resolve().parent / "data" / "foreign.toml"
@@ -87,7 +89,7 @@ def warm() -> None:
     layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = None
-    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN, FOREIGN, SANDBOX):
+    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN, FOREIGN, SANDBOX, CAMPAIGN):
         args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
         meas = measurements(scenario_of(args), T_s, cache=True)
     foreign_calibration()
