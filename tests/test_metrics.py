@@ -135,3 +135,22 @@ def test_bad_metrics_options_are_clear_errors(args, message):
     out = subprocess.run([*SBW, "monitor", "-i", "virtual", "-c", "x", *args], capture_output=True, text=True,
                          timeout=120)  # fmt: skip
     assert out.returncode == 2 and message in out.stderr, out.stderr
+
+
+def test_a_textfile_that_cannot_be_written_never_stops_the_monitor(cal, layout, tmp_path, caplog):
+    """The directory gone while running: one warning for the episode, no exception; at
+    start-up (strict) the same failure is the clear error the command reports."""
+    import logging
+    import shutil
+
+    metrics = MonitorMetrics(MonitorEngine(cal, layout))
+    where = tmp_path / "node-exporter"
+    where.mkdir()
+    metrics.write_textfile(where / "sbw-can.prom", force=True, strict=True)
+    shutil.rmtree(where)
+    with caplog.at_level(logging.WARNING):
+        for _ in range(3):
+            metrics.write_textfile(where / "sbw-can.prom", force=True)
+    assert sum("metrics not written" in r.getMessage() for r in caplog.records) == 1
+    with pytest.raises(OSError):
+        metrics.write_textfile(where / "sbw-can.prom", force=True, strict=True)

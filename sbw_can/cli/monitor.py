@@ -22,6 +22,9 @@ from sbw_can.diag.episodes import freeze_heap
 if TYPE_CHECKING:
     import can
 
+    from sbw_can.diag.engine import MonitorEngine
+    from sbw_can.diag.metrics import MonitorMetrics
+
 
 class StartupStopped(BaseException):
     """SIGTERM or SIGINT while a daemon starts. A BaseException, as KeyboardInterrupt is,
@@ -122,7 +125,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.set_defaults(func=run)
 
 
-def start_metrics(args: argparse.Namespace, engine):
+def start_metrics(args: argparse.Namespace, engine: MonitorEngine) -> MonitorMetrics | None:
     """The engine's metrics if asked for (ValueError: no prometheus-client, a bad port or
     file), their endpoint up."""
     if args.metrics_port is None and args.metrics_textfile is None:
@@ -141,7 +144,7 @@ def start_metrics(args: argparse.Namespace, engine):
             raise ValueError(f"--metrics-port {args.metrics_port}: {exc.strerror or exc}") from exc
     if args.metrics_textfile is not None:
         try:
-            metrics.write_textfile(args.metrics_textfile, force=True)
+            metrics.write_textfile(args.metrics_textfile, force=True, strict=True)
         except OSError as exc:
             raise ValueError(f"--metrics-textfile {args.metrics_textfile}: {exc.strerror or exc}") from exc
     return metrics

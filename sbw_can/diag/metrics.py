@@ -13,6 +13,7 @@ Names follow Prometheus' conventions: the `sbw_can_` prefix, `_total` counters, 
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -29,6 +30,7 @@ from sbw_can.diag.feed import O_DIAG, O_STATUS
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5)
 STEP_BUCKETS_S = (1e-6, 2e-6, 5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 1e-3)
 TEXTFILE_EVERY_S = 15.0  # node-exporter reads its directory at each scrape (15 s typical)
+log = logging.getLogger("sbw_can.diag.daemon")
 
 
 def _prometheus():
@@ -61,6 +63,7 @@ class MonitorMetrics:
         )  # fmt: skip
         self.registry.register(self)
         self._next_textfile = 0.0
+        self._textfile_failing = False
 
     def batch(self, rows: int, sent: int, failed: int, t_last_frame: float, compute_s: float) -> None:
         """After a batch's status frames went out: `rows` steps, of which `sent` sent."""
@@ -146,10 +149,21 @@ class MonitorMetrics:
         """The /metrics endpoint on 127.0.0.1:port (a thread of prometheus_client's)."""
         _prometheus().start_http_server(port, addr="127.0.0.1", registry=self.registry)
 
-    def write_textfile(self, path: Path, force: bool = False) -> None:
+    def write_textfile(self, path: Path, force: bool = False, strict: bool = False) -> None:
         """The metrics into `path` for node-exporter's textfile collector (atomic: a
-        temporary file renamed), at most every TEXTFILE_EVERY_S unless `force`."""
+        temporary file renamed), at most every TEXTFILE_EVERY_S unless `force`. OSError
+        only if `strict` (the start-up's check); otherwise a failed write is logged once
+        per episode and the monitor goes on: metrics never stop the diagnosis."""
         now = time.monotonic()
-        if force or now >= self._next_textfile:
+        if not (force or now >= self._next_textfile):
+            return
+        self._next_textfile = now + TEXTFILE_EVERY_S
+        try:
             _prometheus().write_to_textfile(str(path), self.registry)
-            self._next_textfile = now + TEXTFILE_EVERY_S
+            self._textfile_failing = False
+        except OSError as exc:
+            if strict:
+                raise
+            if not self._textfile_failing:
+                log.warning("metrics not written to %s: %s (the monitor goes on)", path, exc.strerror or exc)
+            self._textfile_failing = True
