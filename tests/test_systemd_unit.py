@@ -223,3 +223,24 @@ def test_metrics_open_ipv4_to_the_loopback_alone_and_the_textfile_s_directory():
     assert made["IPAddressDeny"] == ["any"] and made["IPAddressAllow"] == ["localhost"]
     assert made["ReadWritePaths"] == ["/var/lib/p"]
     assert "--metrics-port 9105 --metrics-textfile /var/lib/p/s.prom" in made["ExecStart"][0]
+
+
+def test_an_installation_closed_to_others_is_warned_of(tmp_path):
+    """A program under a 0700 directory (a checkout made by mktemp -d): the transient user
+    of DynamicUser=yes could not exec it, so the command says so; --user silences it."""
+    closed = tmp_path / "closed"
+    (closed / "bin").mkdir(parents=True)
+    program = closed / "bin" / "sbw-can"
+    program.write_text("#!/bin/sh\n")
+    program.chmod(0o755)
+    closed.chmod(0o700)
+    args = [*SBW, "systemd-unit", "--interface", "can0", "--exec", str(program)]
+    out = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "cannot read" in out.stderr and str(closed) in out.stderr
+    out = subprocess.run([*args, "--user", "root"], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "cannot read" not in out.stderr
+    closed.chmod(0o755)
+    tmp_path.chmod(0o755)
+    opened = subprocess.run(args, capture_output=True, text=True, timeout=60)
+    if all(os.stat(p).st_mode & 0o001 for p in tmp_path.parents):  # pytest's own base may be 0700
+        assert "cannot read" not in opened.stderr

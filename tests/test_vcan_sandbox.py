@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import pwd
 import shlex
 import subprocess
 import sys
@@ -53,6 +54,10 @@ def made_unit(d: Path, *extra: str) -> tuple[Path, list[str]]:
     name = "sbw-can-supervisor.service" if "--supervisor" in extra else "sbw-can-monitor.service"
     out = subprocess.run([*SBW, "systemd-unit", "--interface", IFACE, *extra],
                          capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
+    if "cannot read" in out.stderr:  # a checkout closed to others: the command's advice, its owner
+        owner = pwd.getpwuid(os.stat(sys.prefix).st_uid).pw_name
+        out = subprocess.run([*SBW, "systemd-unit", "--interface", IFACE, *extra, "--user", owner],
+                             capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
     path = d / name
     path.write_text(out.stdout)
     (line,) = [ln for ln in out.stdout.splitlines() if ln.startswith("ExecStart=")]
@@ -76,8 +81,10 @@ def test_the_sandbox_lets_the_monitor_work_and_refuses_the_rest():
     # what the monitor needs
     assert r["af_can_bind"] == r["af_unix"] == r["numba_jit"] == "ok", r
     assert r["write_cache"] == r["write_tmp"] == "ok", r
-    # who it is: DynamicUser's stand-in, nothing privileged, filtered
-    assert r["uid"] == 65534 and r["cap_eff"] == r["cap_bnd"] == NO_CAPABILITY, r
+    # who it is: DynamicUser's stand-in (or the installation's owner), nothing privileged, filtered
+    dynamic = "DynamicUser=yes" in unit.read_text()
+    assert r["uid"] == (65534 if dynamic else os.stat(sys.prefix).st_uid), r
+    assert r["cap_eff"] == r["cap_bnd"] == NO_CAPABILITY, r
     assert r["no_new_privs"] == "1" and r["seccomp"] == "2" and r["umask"] == "0o77", r
     # what the unit refuses
     for family in ("af_inet", "af_inet6", "af_netlink", "af_packet"):

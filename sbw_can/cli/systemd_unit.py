@@ -273,6 +273,14 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
             f"this installation is in a home directory ({', '.join(hidden)}) that DynamicUser's transient "
             "user cannot read: give --user with its owner"
         )
+    # outside the homes nothing is bound in: a directory on the way closed to others (a
+    # checkout made by mktemp -d is 0700) stops the transient user at exec
+    closed = [d for d in outermost(seen) if not under(d, HOME_DIRS) and not others_can_read(d)]
+    if closed and args.user is None:
+        warnings.append(
+            f"DynamicUser's transient user cannot read {', '.join(closed)} (a directory on the way is "
+            "closed to others): give --user with its owner, or open the way (chmod o+rx)"
+        )
     made_by = ["sbw-can", "systemd-unit", "--interface", args.netdev]
     for option, value in (
         ("--supervisor", args.supervisor or None),
