@@ -27,7 +27,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tests.vcan_scenarios import CAMPAIGN, emulate_args  # the harness lives in tests/
+from tests.vcan_scenarios import CAMPAIGN, GUEST_SUPERVISOR, emulate_args  # the harness lives in tests/
 from tests.vcan_support import (
     BUS,
     SBW,
@@ -43,7 +43,6 @@ from tests.vcan_support import (
 )
 
 SAFE_STOP, NORMAL = 4, 0
-GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]  # as tests/test_vcan.py's
 
 
 def forged_status(contract, last_counter: int) -> bytes:

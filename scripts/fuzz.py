@@ -63,9 +63,7 @@ class Tally:
 
 
 def parser_campaign(n: int, rng: np.random.Generator) -> Tally:
-    from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, Frames
-    from sbw_can.bus.logs import CandumpReader
-    from tests.candump_reference import random_line, reference
+    from tests.candump_reference import parsed, random_line, reference
 
     tally = Tally("parser")
     with tempfile.TemporaryDirectory() as tmp:
@@ -76,14 +74,9 @@ def parser_campaign(n: int, rng: np.random.Generator) -> Tally:
             path.write_bytes(text)
             tally.tried += k
             try:
-                reader = CandumpReader(path, None, block_bytes=int(rng.choice([256, 4096, 1 << 20])))
-                fr, got = Frames.empty(int(rng.choice([7, 1000, 1 << 15]))), []
-                while m := reader.read(fr):
-                    for j in range(m):
-                        fl, d = int(fr.flags[j]), int(fr.dlen[j])
-                        got.append((float(fr.ts[j]), int(fr.ids[j]), fr.data[j, :d].tobytes(),
-                                    bool(fl & F_EXTENDED), bool(fl & F_REMOTE), bool(fl & F_FD)))  # fmt: skip
-                reader.close()
+                blocks = {"block_bytes": int(rng.choice([256, 4096, 1 << 20])),
+                          "block_frames": int(rng.choice([7, 1000, 1 << 15]))}  # fmt: skip
+                got, report = parsed(path, **blocks)
             except Exception as exc:  # counted: the campaign's figure
                 tally.crashed(exc)
                 continue
@@ -91,9 +84,8 @@ def parser_campaign(n: int, rng: np.random.Generator) -> Tally:
             if got != frames:
                 bad = next((i for i, (a, b) in enumerate(zip(got, frames, strict=False)) if a != b), len(got))
                 tally.diverged(f"frame {bad}: {got[bad : bad + 1]} against {frames[bad : bad + 1]}")
-            if (reader.report.malformed_lines, reader.report.other_bus_frames) != (len(malformed), other):
-                r = reader.report
-                mine = f"{r.malformed_lines}/{r.other_bus_frames}"
+            if (report.malformed_lines, report.other_bus_frames) != (len(malformed), other):
+                mine = f"{report.malformed_lines}/{report.other_bus_frames}"
                 tally.diverged(f"malformed/other-bus lines {mine} against {len(malformed)}/{other}")
             tally.extra["frames"] += len(frames)
             tally.extra["malformed lines"] += len(malformed)
@@ -148,22 +140,21 @@ class Reference:
     """Profile 1 by the autosar-e2e library and the counter rule, values by cantools."""
 
     def __init__(self, contract) -> None:
+        from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check, e2e_p01_protect
+
+        self._check, self._protect, self._mode = e2e_p01_check, e2e_p01_protect, E2E_P01_DATAID_BOTH
         self.db = contract.db
         self.wanted = {contract.message(n).frame_id: n for n in INPUTS}
         self.last: dict[str, int] = {}
         self.counts: Counter[str] = Counter()
 
     def check(self, arb: int, data: bytes, ext: bool) -> tuple[str | None, dict | None]:
-        from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
-
         name = None if ext else self.wanted.get(arb)
         if name is None:
             return None, None
         if len(data) != 8:
             status, values = "WRONG_DLC", None
-        elif not e2e_p01_check(
-            bytearray(data), arb, data_id_mode=E2E_P01_DATAID_BOTH
-        ) and not self._crc_right(data, arb):
+        elif not (self._check(bytearray(data), arb, data_id_mode=self._mode) or self._crc_right(data, arb)):
             status, values = "WRONG_CRC", None
         else:
             values = self.db.decode_message(name, data, decode_choices=False)
@@ -181,14 +172,11 @@ class Reference:
         self.counts[status] += 1
         return status, values if status == "OK" else None
 
-    @staticmethod
-    def _crc_right(data: bytes, arb: int) -> bool:
+    def _crc_right(self, data: bytes, arb: int) -> bool:
         """The library's check also fails a frame whose counter is 15 (outside 0..14); its
         own protect on the same bytes says whether the CRC itself is right."""
-        from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
-
         again = bytearray(data)
-        e2e_p01_protect(again, arb, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+        self._protect(again, arb, data_id_mode=self._mode, increment_counter=False)
         return again[0] == data[0]
 
 

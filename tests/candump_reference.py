@@ -1,10 +1,13 @@
 """References for the compiled candump parser: candump -l's line as a regular expression
-with Python's float for the time, and a generator of random and corrupted lines (used by
-tests/test_candump.py and scripts/fuzz.py)."""
+with Python's float for the time, a generator of random and corrupted lines, and the
+compiled reader's frames in the reference's tuples (tests/test_candump.py, scripts/fuzz.py)."""
 
 import re
 
 import numpy as np
+
+from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, Frames
+from sbw_can.bus.logs import CandumpReader
 
 # The reference: candump -l's line as a regular expression, Python's float for the time.
 LINE = re.compile(
@@ -74,3 +77,26 @@ def random_line(rng) -> bytes:
     if rng.random() < 0.03:
         line = rng.choice(["", "   ", "\t", "garbage"])
     return line.encode()
+
+
+def parsed(path, channel=None, block_bytes=None, block_frames=1 << 15):
+    """Every frame of a log through CandumpReader, in blocks of the given sizes."""
+    reader = CandumpReader(path, channel, **({"block_bytes": block_bytes} if block_bytes else {}))
+    fr = Frames.empty(block_frames)
+    frames = []
+    while k := reader.read(fr):
+        for j in range(k):
+            n = int(fr.dlen[j])
+            fl = int(fr.flags[j])
+            frames.append(
+                (
+                    float(fr.ts[j]),
+                    int(fr.ids[j]),
+                    fr.data[j, :n].tobytes(),
+                    bool(fl & F_EXTENDED),
+                    bool(fl & F_REMOTE),
+                    bool(fl & F_FD),
+                )
+            )
+    reader.close()
+    return frames, reader.report

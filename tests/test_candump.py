@@ -9,32 +9,8 @@ import numpy as np
 import pytest
 
 from sbw_can.bus import candump
-from sbw_can.bus.frames import F_EXTENDED, F_FD, F_REMOTE, Frames
-from sbw_can.bus.logs import CandumpReader, candump_line
-from tests.candump_reference import random_line, reference
-
-
-def parsed(path, channel=None, block_bytes=None, block_frames=1 << 15):
-    """Every frame of a log through CandumpReader, in blocks of the given sizes."""
-    reader = CandumpReader(path, channel, **({"block_bytes": block_bytes} if block_bytes else {}))
-    fr = Frames.empty(block_frames)
-    frames = []
-    while k := reader.read(fr):
-        for j in range(k):
-            n = int(fr.dlen[j])
-            fl = int(fr.flags[j])
-            frames.append(
-                (
-                    float(fr.ts[j]),
-                    int(fr.ids[j]),
-                    fr.data[j, :n].tobytes(),
-                    bool(fl & F_EXTENDED),
-                    bool(fl & F_REMOTE),
-                    bool(fl & F_FD),
-                )
-            )
-    reader.close()
-    return frames, reader.report
+from sbw_can.bus.logs import candump_line
+from tests.candump_reference import parsed, random_line, reference
 
 
 # Blocks longer than the longest line (~180 bytes) but short enough to cut lines often.

@@ -25,7 +25,7 @@ import pytest
 
 from sbw_can.bus.codec import Transmitter
 from tests.e2e_support import aligned, contiguous
-from tests.vcan_scenarios import CANPLAYER, FLOOD, IFDOWN, SESSION, emulate_args
+from tests.vcan_scenarios import CANPLAYER, FLOOD, GUEST_SUPERVISOR, IFDOWN, SESSION, emulate_args
 from tests.vcan_support import (
     BUS,
     IFACE,
@@ -44,11 +44,6 @@ from tests.vcan_support import (
     workdir,
 )
 
-# The guest runs ~20x slower than the host and stalls now and then for tens of ms: its
-# monitor's steps go STALE for that long, which the 100 ms coverage budget (tested on the
-# host, tests/test_coverage.py) would read as blindness. Here the supervisor's silence
-# rule is what is measured, so the budget is wider.
-GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]
 SETTLE_MAX_STEPS = 10  # the longest wait after a gap ridden through (4 steps shipped)
 REASON = vcan_reason()
 if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):

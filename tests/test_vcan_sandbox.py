@@ -22,7 +22,7 @@ from pathlib import Path
 import pytest
 
 from tests.unit_sandbox import prepare_cache
-from tests.vcan_scenarios import SANDBOX, emulate_args
+from tests.vcan_scenarios import GUEST_SUPERVISOR, SANDBOX, emulate_args
 from tests.vcan_support import (
     BUS,
     IFACE,
@@ -44,7 +44,6 @@ REASON = vcan_reason()
 if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
     raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
 pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
-GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]  # as tests/test_vcan.py's
 NO_CAPABILITY = "0000000000000000"
 
 

@@ -3,6 +3,11 @@ the host before booting the VM (so the emulator starts from cached measurements)
 
 from pathlib import Path
 
+# The guest runs ~20x slower than the host and stalls now and then for tens of ms: its
+# monitor's steps go STALE for that long, which the 100 ms coverage budget (tested on the
+# host, tests/test_coverage.py) would read as blindness. Here the supervisor's silence
+# rule is what is measured, so the budget is wider.
+GUEST_SUPERVISOR = ["--startup-grace", "600", "--coverage-budget", "0.5"]
 SESSION = {"fault": "yaw-rate-bias", "onset": 8.0, "duration": 36.0, "seed": 11, "stop_monitor_at_s": 33.0}
 CANPLAYER = {"fault": "yaw-rate-bias", "onset": 3.0, "duration": 5.0, "seed": 12}
 FLOOD = {"fault": "none", "onset": 5.0, "duration": 14.0, "seed": 13, "flood_frames": 3000}

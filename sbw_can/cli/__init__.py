@@ -44,6 +44,24 @@ COMMANDS = (
 Number = TypeVar("Number", int, float)
 
 
+def tcp_port(text: str) -> int:
+    """An argparse type: a TCP port, 1-65535."""
+    try:
+        port = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a port: {text!r}") from exc
+    if not 0 < port < 65536:
+        raise argparse.ArgumentTypeError(f"{port}: a TCP port is 1-65535")
+    return port
+
+
+def prom_file(text: str) -> Path:
+    """An argparse type: a metrics textfile, which node-exporter reads only as *.prom."""
+    if not text.endswith(".prom"):
+        raise argparse.ArgumentTypeError(f"{text}: node-exporter reads only *.prom files")
+    return Path(text)
+
+
 def positive(kind: Callable[[str], Number]) -> Callable[[str], Number]:
     """An argparse type: `kind(text)`, which must be positive and finite."""
 

@@ -11,11 +11,10 @@ import logging
 import signal
 import threading
 import time
-from pathlib import Path
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
-from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, setup_logging
+from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, prom_file, setup_logging, tcp_port
 from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup
 from sbw_can.diag.episodes import freeze_heap
 
@@ -114,11 +113,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     add_calibration(p)
     add_profile(p)
     p.add_argument(
-        "--metrics-port", type=int, default=None, metavar="PORT",
+        "--metrics-port", type=tcp_port, default=None, metavar="PORT",
         help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (needs sbw-can[metrics])",
     )  # fmt: skip
     p.add_argument(
-        "--metrics-textfile", type=Path, default=None, metavar="FILE",
+        "--metrics-textfile", type=prom_file, default=None, metavar="FILE",
         help="write the metrics to FILE every 15 s and at exit, for node-exporter's textfile collector "
         "(FILE ends in .prom; needs sbw-can[metrics])",
     )  # fmt: skip
@@ -126,18 +125,14 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 
 def start_metrics(args: argparse.Namespace, engine: MonitorEngine) -> MonitorMetrics | None:
-    """The engine's metrics if asked for (ValueError: no prometheus-client, a bad port or
-    file), their endpoint up."""
+    """The engine's metrics if asked for (ValueError: no prometheus-client, a port or file
+    that cannot be used), their endpoint up."""
     if args.metrics_port is None and args.metrics_textfile is None:
         return None
     from sbw_can.diag.metrics import MonitorMetrics
 
-    if args.metrics_textfile is not None and not args.metrics_textfile.name.endswith(".prom"):
-        raise ValueError(f"--metrics-textfile {args.metrics_textfile}: node-exporter reads only *.prom files")
     metrics = MonitorMetrics(engine)
     if args.metrics_port is not None:
-        if not 0 < args.metrics_port < 65536:
-            raise ValueError(f"--metrics-port {args.metrics_port}: a TCP port is 1-65535")
         try:
             metrics.serve(args.metrics_port)
         except OSError as exc:

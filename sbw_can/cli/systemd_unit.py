@@ -30,7 +30,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from sbw_can import __version__
-from sbw_can.cli import add_variant, check_variant, positive
+from sbw_can.cli import add_variant, check_variant, positive, prom_file, tcp_port
 
 HOME_DIRS = ("/home", "/root", "/run/user")  # what ProtectHome=yes hides
 MONITOR_UNIT = "sbw-can-monitor.service"
@@ -118,11 +118,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="--supervisor: supervise's --startup-grace (default its own, 1 s)",
     )
     p.add_argument(
-        "--metrics-port", type=int, default=None, metavar="PORT",
+        "--metrics-port", type=tcp_port, default=None, metavar="PORT",
         help="the monitor's --metrics-port: the unit then allows AF_INET, to 127.0.0.1 only",
     )  # fmt: skip
     p.add_argument(
-        "--metrics-textfile", type=Path, default=None, metavar="FILE",
+        "--metrics-textfile", type=prom_file, default=None, metavar="FILE",
         help="the monitor's --metrics-textfile (absolute): the unit may write FILE's directory",
     )  # fmt: skip
     p.add_argument(
@@ -225,15 +225,13 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
     if args.supervisor and (args.metrics_port is not None or args.metrics_textfile is not None):
         raise ValueError("--metrics-port and --metrics-textfile are the monitor's")
     if args.metrics_port is not None:
-        if not 0 < args.metrics_port < 65536:
-            raise ValueError(f"--metrics-port {args.metrics_port}: a TCP port is 1-65535")
         command += ["--metrics-port", str(args.metrics_port)]
         # the endpoint's socket: IPv4 on the loopback alone (exposure 1.2, under the 1.5 gate)
         hardening = [h + " AF_INET" if h.startswith("RestrictAddressFamilies=") else h for h in hardening]
         hardening.append("IPAddressAllow=localhost")
     if args.metrics_textfile is not None:
-        if not args.metrics_textfile.is_absolute() or not args.metrics_textfile.name.endswith(".prom"):
-            raise ValueError(f"--metrics-textfile {args.metrics_textfile}: an absolute path ending in .prom")
+        if not args.metrics_textfile.is_absolute():
+            raise ValueError(f"--metrics-textfile {args.metrics_textfile}: systemd needs an absolute path")
         command += ["--metrics-textfile", str(args.metrics_textfile)]
         hardening.append(f"ReadWritePaths={exec_word(str(args.metrics_textfile.parent))}")
     if args.supervisor:
