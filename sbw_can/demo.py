@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import secrets
 import sys
 import threading
 import time
@@ -19,7 +20,9 @@ from dataclasses import dataclass, field
 import can
 
 import firmware_model as fm
+from sbw_can.bus.keys import Key
 from sbw_can.bus.profile import Profile
+from sbw_can.bus.secoc import sealer_for, verifier_for
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.daemon import run_monitor
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
@@ -95,7 +98,13 @@ def run_demo(
     plant_T_s = plant_T_s or cal.T_s_s
     meas = measurements(sc, plant_T_s)
     speed = SPEED_SIGNAL if profile is None else profile.speed_signal
-    supervisor = Supervisor(layout, speed=speed)  # its start-up grace runs from here
+    # The status links authenticated as deployed, with keys of this run only (in memory)
+    diag_key, sup_key = (Key(link, secrets.token_bytes(16), "the demo") for link in ("diag", "sup"))
+    sealer = sealer_for(layout, "diag", diag_key, None)
+    supervisor = Supervisor(  # its start-up grace runs from here
+        layout, speed=speed, verifier=verifier_for(layout, "diag", diag_key, None),
+        sealer=sealer_for(layout, "sup", sup_key, None),
+    )  # fmt: skip
     onset_wall: float | None = None  # when the emulator sent the first faulty frame (frame clock)
     onset_mono: float | None = None  # the same instant on the supervisor's monotonic clock
     diag_t: float | None = None  # frame time of the first diagnosis
@@ -139,7 +148,12 @@ def run_demo(
     sup_log.setLevel(logging.INFO)
     sup_log.propagate = False
     threads = [
-        threading.Thread(target=run_monitor, args=(mon_bus, engine, stop, None, on_status), daemon=True),
+        threading.Thread(
+            target=run_monitor,
+            args=(mon_bus, engine, stop, None, on_status),
+            kwargs={"sealer": sealer},
+            daemon=True,
+        ),
         threading.Thread(target=supervisor.run, args=(sup_bus, stop), daemon=True),
     ]
     frames = list(frames_from(meas, layout, plant_T_s, 0.0, profile))  # encoded before the clock starts

@@ -1,17 +1,26 @@
 """The faults a daemon meets in a vehicle, on a real kernel's vcan0 (issue 15, part 2): run
 in the CI guest, `../shared/tools/vcan-vm python scripts/fault_campaign.py`. One session
-(candump records, emulator, monitor, supervisor as a user starts them), then each fault in
-turn; prints one row per fault: what was done, what was expected, what was measured,
-pass or fail.
+(candump records, emulator, monitor, supervisor as a user starts them, the status links
+authenticated with keys of `sbw-can keygen`), then each fault in turn; prints one row per
+fault: what was done, what was expected, what was measured, pass or fail.
 
-Rows (this first part of the campaign; the interface, flood and authenticated rows are
-tests/test_vcan.py's today and come here with the SecOC work):
-- a forged DIAG_FaultStatus (valid E2E CRC, the next counter, Diagnosis YAW_RATE_SENSOR),
-  sent by another node without any key: the supervisor's mode must not move;
+Rows:
+- forged DIAG_FaultStatus without the key (valid E2E CRC, the next counter, Diagnosis
+  YAW_RATE_SENSOR), once; then a rogue with its own counter at 100 Hz for 2 s; then the
+  monitor's own frames, recorded, sent again 1 s later: the supervisor's mode never moves;
+- forged SUP_State (Mode SAFE_STOP, valid CRC, no key): its receivers' verification refuses
+  each (the recording audited with the keys);
 - the emulator stopped (SIGSTOP) for 300 ms, then continued: no diagnosis;
+- `ip link set vcan0 down`, 2 s, `up`: both daemons live, the monitor's status frames come
+  back (time from up), the supervisor reads the silence as SAFE_STOP;
+- a flood of other frames at the full bus rate (4,500 frames/s, cangen) for --flood-s
+  (default 60 s; the issue's 10 min with --flood-s 600): status frames missed (the E2E
+  counter's gaps), false diagnoses, the monitor's CPU;
 - the monitor killed (SIGKILL): the supervisor in SAFE_STOP within 60 ms of its last frame;
 - the monitor started again, as systemd's Restart= does: time to READY=1 and to its first
-  ACTIVE status frame.
+  ACTIVE status frame; its freshness goes on above every value sent before (none reused),
+  and the supervisor, reset, takes its frames again;
+- every injected frame: 0 accepted (the whole recording verified with the keys).
 
 The guest runs Python ~16-20x slower than the host: its times are not hardware figures.
 """
@@ -19,6 +28,7 @@ The guest runs Python ~16-20x slower than the host: its times are not hardware f
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import signal
 import sys
@@ -32,8 +42,8 @@ from tests.vcan_support import (
     BUS,
     SBW,
     Notify,
+    authentic,
     end_record,
-    good,
     read_candump,
     record,
     start,
@@ -45,22 +55,14 @@ from tests.vcan_support import (
 SAFE_STOP, NORMAL = 4, 0
 
 
-def forged_status(contract, last_counter: int) -> bytes:
-    """What any node on the bus can send: DIAG_FaultStatus naming the yaw-rate sensor, its
-    E2E Profile 1 counter the next one, its CRC computed (the Data ID is in the DBC)."""
-    from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_protect
-
+def forged(contract, name: str, signals: dict, counter: int) -> bytes:
+    """What any node on the bus can send: a frame of our message with its E2E Profile 1
+    counter as it likes and its CRC computed (the Data ID is in the DBC), no key."""
     from sbw_can.bus.codec import Transmitter
 
-    _, data = Transmitter(contract.layout).encode(
-        "DIAG_FaultStatus",
-        {"Residual1": 0.0, "Residual2": 3.0, "Diagnosis": 2, "MonitorState": 1, "SlowFault": 0},
-    )
-    b = bytearray(data)
-    b[1] = (b[1] & 0xF0) | ((last_counter + 1) % 15)
-    e2e_p01_protect(b, contract.message("DIAG_FaultStatus").frame_id, data_id_mode=E2E_P01_DATAID_BOTH,
-                    increment_counter=False)  # fmt: skip
-    return bytes(b)
+    tx = Transmitter(contract.layout)
+    tx._counter[name] = counter % 15
+    return tx.encode(name, signals)[1]
 
 
 def last_status(bus, diag_id: int, timeout: float = 5.0) -> bytes:
@@ -70,6 +72,28 @@ def last_status(bus, diag_id: int, timeout: float = 5.0) -> bytes:
         if msg is not None and msg.arbitration_id == diag_id:
             return bytes(msg.data)
     raise TimeoutError("no DIAG_FaultStatus on the bus")
+
+
+def capture(bus, ids: tuple[int, ...], seconds: float) -> list:
+    """The frames of these identifiers seen for `seconds`: (monotonic time, id, data)."""
+    out, t_end = [], time.monotonic() + seconds
+    while time.monotonic() < t_end:
+        msg = bus.recv(0.05)
+        if msg is not None and msg.arbitration_id in ids:
+            out.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
+    return out
+
+
+def send(bus, frame_id: int, data: bytes) -> None:
+    import can
+
+    bus.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a process (/proc/PID/stat, fields 14 and 15)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def time_to_ready(bus_args: list[str]) -> float:
@@ -87,102 +111,171 @@ def time_to_ready(bus_args: list[str]) -> float:
         stop(proc)
 
 
+def host_rows() -> int:
+    """Without vcan0: only the restart's row, on python-can's virtual bus."""
+    took = [time_to_ready(["-i", "virtual", "-c", "campaign"]) for _ in range(3)]
+    print("| done | expected | measured | result |\n|---|---|---|---|")
+    measured, result = ", ".join(f"{t:.2f} s" for t in took), "pass" if max(took) <= 2.0 else "FAIL"
+    print(f"| monitor started on a virtual bus, 3 times | READY=1 within 2 s | {measured} | {result} |")
+    return 0 if max(took) <= 2.0 else 1
+
+
+NORMAL_STATUS = {"Diagnosis": 0, "MonitorState": 1, "SlowFault": 0}
+YAW_RATE = {"Diagnosis": 2, "MonitorState": 1, "SlowFault": 0}
+FLOOD_GAP_MS = "0.222"  # 4,500 frames/s: a 500 kbit/s bus full of 8-byte frames
+
+
+class Session:
+    """The daemons on vcan0 with their keys, the recording, and what the campaign did."""
+
+    def __init__(self, d: Path, flood_s: float) -> None:
+        import subprocess
+
+        from sbw_can.bus.contract import load_contract
+
+        self.d, self.flood_s = d, flood_s
+        self.contract = c = load_contract()
+        self.diag_id, self.diag_sync = (
+            c.message(n).frame_id for n in ("DIAG_FaultStatus", "DIAG_FreshnessSync")
+        )
+        self.keys = d / "keys"
+        subprocess.run([*SBW, "keygen", str(self.keys)], check=True, capture_output=True)
+        self.events: dict[str, float] = {}
+        self.injected = {"diag": 0, "sup": 0}
+        self.records = [d / "candump.log"]
+        self.dump = record(self.records[0])
+
+    def auth(self, who: str) -> list[str]:
+        return ["--key-dir", str(self.keys), "--state-dir", str(self.d / f"state-{who}")]
+
+    def monitor(self, log: str):
+        notify = Notify()
+        proc = start(
+            [*SBW, "monitor", *BUS, *self.auth("monitor")], self.d / log, {"NOTIFY_SOCKET": notify.path}
+        )
+        notify.wait(b"READY=1", timeout=600)
+        return proc
+
+    def mark(self, what: str) -> None:
+        self.events[what] = time.time()
+
+    def attacks(self, bus, sup) -> None:
+        """Forged once, a rogue at 100 Hz, the monitor's own frames sent again, forged SUP_State."""
+        data = last_status(bus, self.diag_id)
+        self.mark("forged")
+        send(bus, self.diag_id, forged(self.contract, "DIAG_FaultStatus", YAW_RATE, (data[1] & 0x0F) + 1))
+        time.sleep(1.0)
+        self.mark("rogue")
+        for k in range(200):
+            send(bus, self.diag_id, forged(self.contract, "DIAG_FaultStatus", YAW_RATE, k))
+            time.sleep(0.010)
+        self.mark("rogue_end")
+        time.sleep(1.0)
+        recorded = capture(bus, (self.diag_id, self.diag_sync), 1.2)
+        time.sleep(1.0)
+        self.mark("replay")
+        t0 = time.monotonic()
+        for t, i, data in recorded:
+            time.sleep(max(0.0, t0 + (t - recorded[0][0]) - time.monotonic()))
+            send(bus, i, data)
+        self.mark("replay_end")
+        sup_id = self.contract.message("SUP_State").frame_id
+        for k in range(5):
+            send(bus, sup_id, forged(self.contract, "SUP_State", {"Mode": 4}, k))
+        self.injected = {"diag": 201 + len(recorded), "sup": 5}
+        time.sleep(1.0)
+        sup.send_signal(signal.SIGUSR1)  # an operator's reset, should any of it have moved it
+        time.sleep(2.0)
+
+    def link_down_up(self) -> None:
+        import subprocess
+
+        self.mark("down")
+        subprocess.run(["ip", "link", "set", BUS[-1], "down"], check=True)
+        time.sleep(2.0)
+        subprocess.run(["ip", "link", "set", BUS[-1], "up"], check=True)
+        self.mark("up")
+        end_record(self.dump)  # candump ends with the interface: a new recording from here
+        self.records.append(self.d / "candump2.log")
+        self.dump = record(self.records[-1])
+
+    def flood(self, mon) -> float:
+        """cangen at the full bus rate for flood_s; the monitor's CPU share meanwhile."""
+        import subprocess
+
+        cpu0, self.events["flood"] = cpu_s(mon.pid), time.time()
+        gen = subprocess.Popen(["cangen", BUS[-1], "-g", FLOOD_GAP_MS, "-I", "7FF", "-L", "8", "-D", "r"])
+        time.sleep(self.flood_s)
+        gen.terminate()
+        gen.wait(timeout=10)
+        self.mark("flood_end")
+        return (cpu_s(mon.pid) - cpu0) / (self.events["flood_end"] - self.events["flood"])
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--keep", type=Path, default=None, help="copy the records and logs here")
+    ap.add_argument("--flood-s", type=float, default=60.0, help="length of the flood (the issue's: 600)")
     args = ap.parse_args()
     reason = vcan_reason()
-    if reason:  # the host: only the restart's row, on python-can's virtual bus
+    if reason:
         print(f"fault campaign: {reason}; here only the monitor's restart, on a virtual bus", file=sys.stderr)
-        took = [time_to_ready(["-i", "virtual", "-c", "campaign"]) for _ in range(3)]
-        print("| done | expected | measured | result |\n|---|---|---|---|")
-        measured, result = ", ".join(f"{t:.2f} s" for t in took), "pass" if max(took) <= 2.0 else "FAIL"
-        print(f"| monitor started on a virtual bus, 3 times | READY=1 within 2 s | {measured} | {result} |")
-        return 0 if max(took) <= 2.0 else 1
+        return host_rows()
     import can
 
-    from sbw_can.bus.contract import load_contract
-
-    contract = load_contract()
-    diag_id = contract.message("DIAG_FaultStatus").frame_id
     d = workdir()
-    rec = d / "candump.log"
-    dump = record(rec)
-    notify = Notify()
-    mon = start([*SBW, "monitor", *BUS], d / "monitor.err", {"NOTIFY_SOCKET": notify.path})
-    sup = start([*SBW, "supervise", *BUS, *GUEST_SUPERVISOR], d / "supervisor.err")
-    notify.wait(b"READY=1", timeout=600)
-    emu = start([*SBW, "emulate", *BUS, *emulate_args(CAMPAIGN)], d / "emulator.err")
+    s = Session(d, args.flood_s)
+    mon = s.monitor("monitor.err")
+    sup = start([*SBW, "supervise", *BUS, *GUEST_SUPERVISOR, *s.auth("supervisor")], d / "supervisor.err")
+    emu = start([*SBW, "emulate", *BUS, *emulate_args(CAMPAIGN | {"duration": 240 + args.flood_s})],
+                d / "emulator.err")  # fmt: skip
     bus = can.Bus(interface="socketcan", channel=BUS[-1], receive_own_messages=False)
-    events: dict[str, float] = {}
+    cpu = 0.0
     try:
-        # wait for the monitor's ACTIVE frames (the emulator starts slowly in the guest)
-        t_end = time.monotonic() + 600
+        t_end = time.monotonic() + 600  # the monitor's ACTIVE frames (the emulator starts slowly here)
         while time.monotonic() < t_end:
-            data = last_status(bus, diag_id, 60)
-            if contract.message("DIAG_FaultStatus").decode(data, decode_choices=False)["MonitorState"] == 1:
+            data = last_status(bus, s.diag_id, 60)
+            if s.contract.message("DIAG_FaultStatus").decode(data, decode_choices=False)["MonitorState"] == 1:
                 break
         time.sleep(3.0)
-        data = last_status(bus, diag_id)
-        forged = forged_status(contract, data[1] & 0x0F)
-        events["forged"] = time.time()
-        bus.send(can.Message(arbitration_id=diag_id, data=forged, is_extended_id=False))
-        time.sleep(1.0)
-        sup.send_signal(signal.SIGUSR1)  # an operator's reset, should the forgery have moved it
-        time.sleep(2.0)
-        events["sigstop"] = time.time()
+        s.attacks(bus, sup)
+        s.mark("sigstop")
         emu.send_signal(signal.SIGSTOP)
         time.sleep(0.3)
         emu.send_signal(signal.SIGCONT)
-        events["sigcont"] = time.time()
+        s.mark("sigcont")
         time.sleep(3.0)
+        bus.shutdown()
+        s.link_down_up()
+        bus = can.Bus(interface="socketcan", channel=BUS[-1], receive_own_messages=False)
+        time.sleep(8.0)
         sup.send_signal(signal.SIGUSR1)
         time.sleep(2.0)
-        events["sigkill"] = time.time()
+        cpu = s.flood(mon)
+        time.sleep(2.0)
+        sup.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        s.mark("sigkill")
         os.kill(mon.pid, signal.SIGKILL)
         mon.wait(timeout=30)
         time.sleep(1.0)
-        events["restart"] = time.time()
-        notify2 = Notify()
-        mon = start([*SBW, "monitor", *BUS], d / "monitor2.err", {"NOTIFY_SOCKET": notify2.path})
-        notify2.wait(b"READY=1", timeout=600)
-        events["ready"] = time.time()
+        s.mark("restart")
+        mon = s.monitor("monitor2.err")
+        s.mark("ready")
         time.sleep(5.0)
+        sup.send_signal(
+            signal.SIGUSR1
+        )  # the SIGKILL's SAFE_STOP reset: the restarted monitor's frames taken?
+        s.mark("reset")
+        time.sleep(4.0)
     finally:
         bus.shutdown()
         for proc in (mon, emu, sup):
             if proc.poll() is None:
                 stop(proc)
         time.sleep(0.3)
-        end_record(dump)
-    frames = read_candump(rec)
-    modes = [(t, sig["Mode"]) for t, _, sig in good(frames, contract, "SUP_State")]
-    status = [(t, sig) for t, _, sig in good(frames, contract, "DIAG_FaultStatus")]
-    rows = []
-
-    def row(done: str, expected: str, measured: str, ok: bool) -> None:
-        rows.append((done, expected, measured, "pass" if ok else "FAIL"))
-
-    t0, t1 = events["forged"], events["forged"] + 1.0
-    moved = sorted({m for t, m in modes if t0 < t < t1} - {NORMAL})
-    row("forged DIAG_FaultStatus, no key (valid CRC, next counter, YAW_RATE_SENSOR)",
-        "supervisor stays NORMAL", f"modes after it: {moved or 'NORMAL only'}", not moved)  # fmt: skip
-    t0, t1 = events["sigstop"], events["sigcont"] + 2.0
-    named = sorted({s["Diagnosis"] for t, s in status if t0 < t < t1} - {0})
-    states = sorted({s["MonitorState"] for t, s in status if t0 < t < t1})
-    row("emulator SIGSTOP 300 ms, SIGCONT", "no diagnosis",
-        f"diagnoses {named or 'none'}; monitor states {states}", not named)  # fmt: skip
-    last = max(t for t, _ in status if t < events["restart"])
-    to_stop = next((t for t, m in modes if m == SAFE_STOP and t > last), None)
-    delay = None if to_stop is None else to_stop - last
-    took = "never" if delay is None else f"{1000 * delay:.0f} ms"
-    row("monitor SIGKILL", "supervisor SAFE_STOP within 60 ms of the last status frame", took,
-        delay is not None and delay <= 0.060)  # fmt: skip
-    active = next((t for t, s in status if t > events["restart"] and s["MonitorState"] == 1), None)
-    ready_s = events["ready"] - events["restart"]
-    active_s = "never" if active is None else f"{active - events['restart']:.1f} s"
-    row("monitor started again (as Restart= does)", "READY=1, then ACTIVE status frames",
-        f"READY=1 after {ready_s:.1f} s, ACTIVE after {active_s} (guest)", active is not None)  # fmt: skip
+        end_record(s.dump)
+    rows = judge(s, cpu)
     print(f"fault campaign on {BUS[-1]} ({time.strftime('%Y-%m-%d')}, qemu guest, software emulation)")
     print("| done | expected | measured | result |\n|---|---|---|---|")
     for r in rows:
@@ -192,6 +285,136 @@ def main() -> int:
 
         shutil.copytree(d, args.keep / d.name, dirs_exist_ok=True)
     return 0 if all(r[3] == "pass" for r in rows) else 1
+
+
+def missed(status) -> int:
+    """Status frames missing from a run of them: the gaps of their E2E counter (0..14)."""
+    counters = [d[1] & 0x0F for _, d, _ in status]
+    return sum((b - a - 1) % 15 for a, b in itertools.pairwise(counters))
+
+
+def after(t: float | None, t0: float) -> str:
+    return "never" if t is None else f"{t - t0:.2f} s"
+
+
+class Judge:
+    """The recording read back, verified with the keys as the receivers verify it."""
+
+    def __init__(self, s: Session) -> None:
+        self.s, self.ev, c = s, s.events, s.contract
+        self.frames = [f for path in s.records for f in read_candump(path)]
+        sup, self.sup_counts = authentic(self.frames, c, "sup", s.keys)
+        self.modes = [(t, sig["Mode"]) for t, _, sig in sup]
+        self.status, self.diag_counts = authentic(self.frames, c, "diag", s.keys)
+        self.rows: list[tuple[str, str, str, str]] = []
+
+    def row(self, done: str, expected: str, measured: str, ok: bool) -> None:
+        self.rows.append((done, expected, measured, "pass" if ok else "FAIL"))
+
+    def moved(self, t0: float, t1: float) -> list[int]:
+        return sorted({m for t, m in self.modes if t0 < t < t1} - {NORMAL})
+
+    def refused(self, counts) -> int:
+        return sum(n for v, n in counts.items() if v.value in ("AUTH_FAILED", "REPLAYED"))
+
+    def attacks(self) -> None:
+        ev = self.ev
+        for done, t0, t1 in (
+            ("forged DIAG_FaultStatus, no key (valid CRC, next counter, YAW_RATE_SENSOR)", "forged", "rogue"),
+            ("rogue DIAG_FaultStatus at 100 Hz for 2 s, its own counter 0, 1, 2, ...", "rogue", "rogue_end"),
+            ("the monitor's own frames of 1.2 s, recorded, sent again 1 s later", "replay", "replay_end"),
+        ):
+            m = self.moved(ev[t0], ev[t1] + 0.5)
+            self.row(done, "supervisor stays NORMAL", f"modes: {m or 'NORMAL only'}", not m)
+        n = self.refused(self.sup_counts)
+        self.row(
+            "5 forged SUP_State (Mode SAFE_STOP, valid CRC, no key)",
+            "each refused by verification",
+            f"{n} of 5 refused",
+            n == self.s.injected["sup"],
+        )
+
+    def stall_and_link(self) -> None:
+        ev = self.ev
+        during = [sig for t, _, sig in self.status if ev["sigstop"] < t < ev["sigcont"] + 2.0]
+        named = sorted({sig["Diagnosis"] for sig in during} - {0})
+        states = sorted({sig["MonitorState"] for sig in during})
+        self.row(
+            "emulator SIGSTOP 300 ms, SIGCONT",
+            "no diagnosis",
+            f"diagnoses {named or 'none'}; monitor states {states}",
+            not named,
+        )
+        back = next((t for t, _, _ in self.status if t > ev["up"]), None)
+        stopped = any(m == SAFE_STOP for t, m in self.modes if ev["down"] < t < ev["up"] + 5.0)
+        self.row(
+            "ip link set vcan0 down, 2 s, up",
+            "status frames again; supervisor SAFE_STOP (silence)",
+            f"status frames {after(back, ev['up'])} after up; SAFE_STOP {stopped}",
+            back is not None and stopped,
+        )
+
+    def flood(self, cpu: float) -> None:
+        t0, t1 = self.ev["flood"], self.ev["flood_end"]
+        during = [f for f in self.status if t0 <= f[0] <= t1]
+        named = sorted({sig["Diagnosis"] for _, _, sig in during} - {0})
+        gaps = missed(during)
+        self.row(
+            f"flood of ID 0x7FF at 4,500 frames/s for {t1 - t0:.0f} s (cangen)",
+            "0 status frames missed, no diagnosis",
+            f"{len(during)} status frames, {gaps} missed; diagnoses {named or 'none'}; "
+            f"monitor CPU {100 * cpu:.0f} % (guest)",
+            gaps == 0 and not named and bool(during),
+        )
+
+    def kill_and_restart(self) -> None:
+        ev, c = self.ev, self.s.contract
+        last = max(t for t, _, _ in self.status if t < ev["restart"])
+        to_stop = next((t for t, m in self.modes if m == SAFE_STOP and t > last), None)
+        delay = None if to_stop is None else to_stop - last
+        self.row(
+            "monitor SIGKILL",
+            "supervisor SAFE_STOP within 60 ms of the last status frame",
+            "never" if delay is None else f"{1000 * delay:.0f} ms",
+            delay is not None and delay <= 0.060,
+        )
+        active = next(
+            (t for t, _, sig in self.status if t > ev["restart"] and sig["MonitorState"] == 1), None
+        )
+        sync = c.message("DIAG_FreshnessSync")
+        fv = [(t, sync.decode(d)["FreshnessValue"]) for t, i, d in self.frames if i == self.s.diag_sync]
+        before = max((v for t, v in fv if t < ev["restart"]), default=0)
+        first = min((v for t, v in fv if t > ev["restart"]), default=0)
+        normal = [m for t, m in self.modes if t > ev["reset"] + 1.0]
+        self.row(
+            "monitor started again (as Restart= does), supervisor reset",
+            "READY=1, ACTIVE; freshness above all before; NORMAL again",
+            f"READY=1 after {ev['ready'] - ev['restart']:.1f} s, ACTIVE after {after(active, ev['restart'])} "
+            f"(guest); first sync freshness {first} > {before}; NORMAL in {normal.count(NORMAL)} of "
+            f"{len(normal)} SUP_State after the reset",
+            active is not None and first > before and bool(normal) and set(normal) == {NORMAL},
+        )
+
+    def injected(self) -> None:
+        inj = self.s.injected
+        got = {"diag": self.refused(self.diag_counts), "sup": self.refused(self.sup_counts)}
+        verdicts = {v.value: n for v, n in self.diag_counts.items()}
+        self.row(
+            f"all injected frames ({inj['diag']} on the DIAG link, {inj['sup']} SUP_State)",
+            "0 accepted (the recording verified with the keys)",
+            f"refused {got['diag']} + {got['sup']}; DIAG link verdicts {verdicts}",
+            got == inj,
+        )
+
+
+def judge(s: Session, cpu: float) -> list[tuple[str, str, str, str]]:
+    j = Judge(s)
+    j.attacks()
+    j.stall_and_link()
+    j.flood(cpu)
+    j.kill_and_restart()
+    j.injected()
+    return j.rows
 
 
 if __name__ == "__main__":

@@ -27,7 +27,10 @@ def test_cantools_loads_every_name_of_the_contract():
         "ESC_Yaw": 10,
         "ESC_Speed": 20,
         "DIAG_FaultStatus": 5,
+        "DIAG_Residuals": 5,
         "SUP_State": 10,
+        "DIAG_FreshnessSync": 1000,
+        "SUP_FreshnessSync": 1000,
     }
     senders = {m.name: m.senders for m in db.messages}
     assert senders["DIAG_FaultStatus"] == ["DIAG_MON"] and senders["SUP_State"] == ["SUPERVISOR"]
@@ -47,7 +50,7 @@ def test_resolutions_do_not_limit_the_diagnosis(contract):
     assert contract.lsb("SBW_Actuator", "SteerAngle") <= 0.005
     assert contract.lsb("ESC_Yaw", "YawRate") <= 0.01  # against a 2.8 deg/s fault
     assert contract.lsb("SBW_Actuator", "MotorCurrent") <= 0.01
-    assert contract.lsb("DIAG_FaultStatus", "Residual1") <= 0.001
+    assert contract.lsb("DIAG_Residuals", "Residual1") <= 0.001
 
 
 def test_frame_bits_from_first_principles():
@@ -61,6 +64,17 @@ def test_emulator_bus_load_under_40_percent(contract):
     assert sum(r[1] for r in rows) == pytest.approx(450.0)  # frames/s: 200 + 100 + 100 + 50
     assert emulator_load(contract) == pytest.approx(450 * 135 / 500_000)
     assert emulator_load(contract) <= 0.40
+
+
+def test_secoc_fields_where_the_sealer_writes_them(tmp_path):
+    """Profile 1's 8 + 24 bits in bytes 4..7 of both secured frames: a DBC that moves them
+    is refused, as the sealer writes bytes, not signals."""
+    text = DBC.read_text()
+    assert text.count("SG_ Authenticator : 47|24@0+") == 4 and text.count("SG_ Freshness : 32|8@1+") == 2
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(text.replace("SG_ Freshness : 32|8@1+", "SG_ Freshness : 24|8@1+", 1))
+    with pytest.raises(ValueError, match="Freshness must be at"):
+        load_contract(bad)
 
 
 def test_broken_dbc_is_refused_with_reasons(tmp_path):

@@ -41,10 +41,9 @@ def test_the_default_profile_is_todays_contract(contract):
         assert m.lsb_si == pytest.approx(contract.lsb(msg, sig) * to_si, rel=1e-12)
     for name, spec in prof.messages.items():
         assert spec.cycle_s == contract.cycle_s(name) and spec.protection.name == "e2e-p01"
-    assert (prof.status_id, prof.supervisor_id) == (
-        contract.message("DIAG_FaultStatus").frame_id,
-        contract.message("SUP_State").frame_id,
-    )
+    assert prof.outputs == {n: contract.message(n).frame_id for n in prof.outputs}
+    assert set(prof.outputs) == {"DIAG_FaultStatus", "SUP_State", "DIAG_Residuals", "DIAG_FreshnessSync",
+                                 "SUP_FreshnessSync"}  # fmt: skip
     assert prof.step_s == 0.005 and prof.vehicle_path.name == "corvette_c5.toml"
 
 
@@ -155,9 +154,10 @@ protection = "crc32"
         "[yaw_rate]: missing",
         "protection = 'crc32'",
         "[messages.BrakeSysFeatures]: no cycle",
+        "[output] status_sync_id 0x091 is the vehicle's Yaw_Data_FD1",  # our default, taken there
     ):
         assert expected in text, text
-    assert "7 problem(s)" in text
+    assert "8 problem(s)" in text
     out = subprocess.run([sys.executable, "-m", "sbw_can", "profile", str(p)], capture_output=True, text=True)
     assert out.returncode == 2 and "unknown key 'chanel'" in out.stderr and "Traceback" not in out.stderr
 

@@ -12,6 +12,7 @@ import time
 import uuid
 
 import can
+import numpy as np
 import pytest
 
 from sbw_can.bus.logs import LogError, candump_line
@@ -34,12 +35,17 @@ def _restamped(line: str, t: float) -> str:
     return f"({t:.6f}){line[line.index(')') + 1 :]}"
 
 
+def _status_lines(path) -> list[str]:
+    """The DIAG_FaultStatus lines of a replay's output (each is followed by its DIAG_Residuals)."""
+    return [line for line in path.read_text().splitlines() if " 090#" in line]
+
+
 def _times(path) -> list[float]:
-    return [_time(line) for line in path.read_text().splitlines()]
+    return [_time(line) for line in _status_lines(path)]
 
 
 def _payloads(path) -> list[str]:
-    return [line.split("#")[1] for line in path.read_text().splitlines()]
+    return [line.split("#")[1] for line in _status_lines(path)]
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +67,12 @@ def test_replay_equals_simulate_and_is_repeatable(cal, layout, ids, fault_log, t
     replay(path, cal, layout, tmp_path / "d2.log")
     assert (tmp_path / "d1.log").read_bytes() == (tmp_path / "d2.log").read_bytes()
     lines = (tmp_path / "d1.log").read_text().splitlines()
-    assert len(lines) == s["steps"] and lines[0].startswith(f"(0.002500) vcan0 {ids.diag:03X}#")
+    assert len(lines) == 2 * s["steps"] and lines[0].startswith(f"(0.002500) vcan0 {ids.diag:03X}#")
+    # each status frame, then its residuals at the same time, rho' as the trace has them
+    status, residuals = lines[0::2], lines[1::2]
+    assert all(
+        " 090#" in a and " 094#" in b and _time(a) == _time(b) for a, b in zip(status, residuals, strict=True)
+    )
 
 
 def test_live_session_replays_to_the_same_status_frames(cal, layout, ids, tmp_path):
@@ -394,3 +405,17 @@ def test_a_recording_of_a_kernel_bus_replays_to_its_fault(cal, layout):
     assert eng.state.diagnosis.name == "YAW_RATE_SENSOR"
     # the first frame leaves up to a step after the emulator's clock starts
     assert -0.005 <= eng.first_diagnosis.t_s - (first_frame + 4.0) <= 0.022
+
+
+def test_the_residuals_frames_carry_the_steps_residuals(cal, layout, contract, fault_log, tmp_path):
+    """DIAG_Residuals, decoded by cantools, is each step's rho1', rho2' to its 0.001 deg
+    resolution (saturated at +-32.767 deg), in the order of the status frames."""
+    _, path = fault_log
+    _, _, trace = replay(path, cal, layout, tmp_path / "d.log", keep=True)
+    msg = contract.message("DIAG_Residuals")
+    frames = [bytes.fromhex(line.split("#")[1]) for line in (tmp_path / "d.log").read_text().splitlines()
+              if " 094#" in line]  # fmt: skip
+    got = np.array([[msg.decode(f)["Residual1"], msg.decode(f)["Residual2"]] for f in frames])
+    want = np.clip(trace.rho_deg[:, :2], -32.768, 32.767)
+    assert got.shape == want.shape and np.abs(got - want).max() <= 0.0005 + 1e-9
+    assert np.abs(want).max() > 0.1  # the fault's residuals, not only zeros

@@ -28,8 +28,8 @@ from tests.vcan_support import (
     IFACE,
     SBW,
     Notify,
+    authentic,
     end_record,
-    good,
     keep,
     read_candump,
     record,
@@ -48,9 +48,12 @@ NO_CAPABILITY = "0000000000000000"
 
 
 def made_unit(d: Path, *extra: str) -> tuple[Path, list[str]]:
-    """The unit this installation's `sbw-can systemd-unit` makes for the interface, and its
-    ExecStart's words."""
+    """The unit this installation's `sbw-can systemd-unit` makes for the interface (its
+    keys d/keys, made here), and its ExecStart's words."""
     name = "sbw-can-supervisor.service" if "--supervisor" in extra else "sbw-can-monitor.service"
+    if not (d / "keys" / "diag.key").exists():
+        subprocess.run([*SBW, "keygen", str(d / "keys")], check=True, capture_output=True, timeout=300)
+    extra = (*extra, "--keys", str(d / "keys"))
     out = subprocess.run([*SBW, "systemd-unit", "--interface", IFACE, *extra],
                          capture_output=True, text=True, check=True, timeout=300)  # fmt: skip
     if "cannot read" in out.stderr:  # a checkout closed to others: the command's advice, its owner
@@ -131,8 +134,19 @@ def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
         keep(d)
     logs = "\n".join(f"{n}:\n{(d / f'{n}.err').read_text()[-3000:]}" for n in ("monitor", "supervisor"))
     frames = read_candump(rec)
-    diagnoses = {sig["Diagnosis"] for _, _, sig in good(frames, contract, "DIAG_FaultStatus")}
-    modes = [sig["Mode"] for _, _, sig in good(frames, contract, "SUP_State")]
+    # Authenticated with the keys the units load as credentials: every frame of both links
+    # verifies, and the freshness counters were kept in the units' state directories.
+    status, diag_counts = authentic(frames, contract, "diag", d / "keys")
+    sup_state, sup_counts = authentic(frames, contract, "sup", d / "keys")
+    verdicts = {v.value for v in (*diag_counts, *sup_counts)}
+    assert verdicts == {"SYNCED", "OK"}, (diag_counts, sup_counts)
+    assert len(status) > 100 and len(sup_state) > 100, (diag_counts, sup_counts)
+    states = [c.with_name(c.name + "-state") for c in caches]
+    assert (states[0] / "diag.tx").is_file() and (states[1] / "sup.tx").is_file()
+    assert (states[1] / "diag.rx").is_file()
+    assert "authenticated (SecOC" in (d / "monitor.err").read_text(), logs
+    diagnoses = {sig["Diagnosis"] for _, _, sig in status}
+    modes = [sig["Mode"] for _, _, sig in sup_state]
     seq = [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
     assert mon_rc == 0 and sup_rc == 0, logs
     assert 2 in diagnoses and diagnoses <= {0, 2}, (diagnoses, logs)  # YAW_RATE_SENSOR, nothing else

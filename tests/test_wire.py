@@ -66,6 +66,10 @@ def test_encode_equals_cantools_and_e2e(contract, mixed, which):
     rng = np.random.default_rng(7)
     for msg in c.db.messages:
         tx = Transmitter(c.layout)
+        if not {"CRC", "Counter"} <= {s.name for s in msg.signals}:  # a sync frame: the Sealer's
+            with pytest.raises(ValueError, match="no E2E header"):
+                tx.encode(msg.name, {})
+            continue
         for n, values in enumerate(random_values(msg, rng, 400)):
             arb, data = tx.encode(msg.name, values)
             ref = bytearray(msg.encode({**values, "CRC": 0, "Counter": n % 15}, scaling=True, strict=False))

@@ -6,7 +6,9 @@ to show that numba and python-can work inside them.
 
 As root, it reads UNIT's [Service] directives, enters new mount, IPC and UTS namespaces,
 builds the file system the directives describe (everything read-only, private /tmp and
-/dev, /proc with only processes, homes hidden, CACHE as the writable CacheDirectory=),
+/dev, /proc with only processes, homes hidden, CACHE as the writable CacheDirectory=,
+CACHE-state as the StateDirectory=, LoadCredential='s files copied into a private
+read-only $CREDENTIALS_DIRECTORY the service's user alone reads),
 joins a private keyring, sets the umask, drops to the service's user and every
 capability, sets no-new-privileges, loads the system-call filter (the groups as
 `systemd-analyze syscall-filter` lists them, address families, namespaces, personality,
@@ -37,7 +39,7 @@ REBUILT = {
     "ProtectProc", "ProcSubset", "RestrictAddressFamilies", "RestrictNamespaces", "RestrictRealtime",
     "LockPersonality", "SystemCallArchitectures", "SystemCallFilter", "SystemCallErrorNumber",
     "KeyringMode", "UMask", "RestrictSUIDSGID", "ProtectHome", "BindReadOnlyPaths", "DynamicUser", "User",
-    "CacheDirectory", "Environment", "ExecStart", "WatchdogSec",
+    "CacheDirectory", "Environment", "ExecStart", "WatchdogSec", "StateDirectory", "LoadCredential",
 }  # fmt: skip
 NOT_REBUILT = {
     # the service manager's business, not a restriction of the process
@@ -66,6 +68,7 @@ AF_MAX = 46
 SERVICE_PATH = "/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin"
 HOMES = ("/home", "/root", "/run/user")
 NOBODY = 65534  # DynamicUser=yes stands in as nobody:nogroup
+CREDENTIALS = "/run/credentials/sbw-can"  # systemd's is /run/credentials/<unit>
 
 
 def service_directives(text: str) -> list[tuple[str, str]]:
@@ -254,7 +257,20 @@ def enter(d: list[tuple[str, str]], cache: Path) -> dict[str, str]:
     for where, dirs, files in os.walk(cache):  # CacheDirectory= is the service user's
         for name in (".", *dirs, *files):
             os.chown(os.path.join(where, name), uid, gid)
+    creds = [v.split(":", 1) for k, v in d if k == "LoadCredential"]
+    if creds:  # a mount point made before the system goes read-only (the guest's /run is throwaway)
+        os.makedirs(CREDENTIALS, exist_ok=True)
     read_only_everything()
+    if creds:  # LoadCredential=: copies in a private read-only tmpfs, 0400, the service user's
+        _mount("tmpfs", CREDENTIALS, "tmpfs", MS_NOSUID | MS_NODEV | MS_NOEXEC, "mode=0500")
+        for name, src in creds:
+            dst = os.path.join(CREDENTIALS, name)
+            with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+                f_out.write(f_in.read())
+            os.chmod(dst, 0o400)
+            os.chown(dst, uid, gid)
+        os.chown(CREDENTIALS, uid, gid)
+        _mount(None, CREDENTIALS, None, MS_REMOUNT | MS_RDONLY | MS_NOSUID | MS_NODEV | MS_NOEXEC)
     for tmp in ("/tmp", "/var/tmp"):  # PrivateTmp=yes
         _mount("tmpfs", tmp, "tmpfs", MS_NOSUID | MS_NODEV, "mode=1777")
     names = keys.get("CacheDirectory", "").split()
@@ -264,6 +280,15 @@ def enter(d: list[tuple[str, str]], cache: Path) -> dict[str, str]:
         _mount(str(cache), f"/var/cache/{names[0]}", None, MS_BIND)
         # a bind keeps its source's flags, made read-only above: writable again
         _mount(None, f"/var/cache/{names[0]}", None, MS_BIND | MS_REMOUNT | MS_NOSUID | MS_NODEV)
+    state = keys.get("StateDirectory", "").split()
+    if state:  # StateDirectory=: writable, the service user's; the rest of /var/lib hidden
+        src = cache.with_name(cache.name + "-state")
+        src.mkdir(exist_ok=True)
+        os.chown(src, uid, gid)
+        _mount("tmpfs", "/var/lib", "tmpfs", MS_NOSUID | MS_NODEV, "mode=755")
+        os.mkdir(f"/var/lib/{state[0]}")
+        _mount(str(src), f"/var/lib/{state[0]}", None, MS_BIND)
+        _mount(None, f"/var/lib/{state[0]}", None, MS_BIND | MS_REMOUNT | MS_NOSUID | MS_NODEV)
     hide_homes(keys.get("ProtectHome", "no"), keys.get("BindReadOnlyPaths", "").split())
     private_dev()
     opts = [f"hidepid={keys['ProtectProc']}"] if "ProtectProc" in keys else []
@@ -283,6 +308,10 @@ def enter(d: list[tuple[str, str]], cache: Path) -> dict[str, str]:
     for k, v in d:
         if k == "Environment":
             env.update(w.split("=", 1) for w in shlex.split(v))
+    if state:
+        env["STATE_DIRECTORY"] = f"/var/lib/{state[0]}"
+    if creds:
+        env["CREDENTIALS_DIRECTORY"] = CREDENTIALS
     if "WatchdogSec" in keys:
         env |= {"WATCHDOG_USEC": str(round(float(keys["WatchdogSec"].rstrip("s")) * 1e6)),
                 "WATCHDOG_PID": str(os.getpid())}  # fmt: skip

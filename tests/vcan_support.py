@@ -158,3 +158,22 @@ def good(frames, contract, name: str):
         and len(d) == 8
         and e2e_p01_check(bytearray(d), i, data_id_mode=E2E_P01_DATAID_BOTH)
     ]
+
+
+def authentic(frames, contract, link: str, key_dir: Path):
+    """The frames of a link's secured message that verify under its key (taken in the
+    recording's order, as its receiver takes them) and pass E2E, decoded; and the verdict
+    counts of all the link's frames (sbw_can.bus.secoc.Verdict)."""
+    from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
+
+    from sbw_can.bus.keys import load_key
+    from sbw_can.bus.secoc import LINK_MESSAGES, Verdict, verifier_for
+
+    verifier = verifier_for(contract.layout, link, load_key(key_dir, link), None)
+    msg = contract.message(LINK_MESSAGES[link][0])
+    out = []
+    for t, i, d in frames:
+        if i in (verifier.status_id, verifier.sync_id) and verifier.check(i, d).verdict is Verdict.OK:
+            if e2e_p01_check(bytearray(d), i, data_id_mode=E2E_P01_DATAID_BOTH):
+                out.append((t, d, msg.decode(d, decode_choices=False)))
+    return out, verifier.counts

@@ -22,6 +22,7 @@ import numpy as np
 
 from sbw_can.bus import wire
 from sbw_can.bus.frames import Frames, frame_flags
+from sbw_can.bus.secoc import SECURED_SIGNALS
 from sbw_can.bus.wire import Layout
 
 if TYPE_CHECKING:
@@ -59,11 +60,20 @@ class Transmitter:
 
     def encode(self, name: str, signals: dict[str, float | int]) -> tuple[int, bytes]:
         """(arbitration id, 8 protected bytes) for physical signal values (DBC units).
-        Every signal of the message must be given (KeyError otherwise)."""
+        Every signal of the message must be given (KeyError otherwise) but the SecOC
+        fields, which are 0 until a `sbw_can.bus.secoc.Sealer` fills them."""
         lay = self.layout
         m = lay.index(name)
         frame_id, _, first, count = (int(v) for v in lay.msg_i[m, : wire.M_PROT])  # the M_* columns
-        values = np.array([float(signals[s]) for s in lay.signal_names[m]], dtype=np.float64)
+        if lay.msg_i[m, wire.M_PROT] != wire.P_E2E_P01:
+            raise ValueError(f"{name} has no E2E header to encode (a sync frame: sbw_can.bus.secoc.Sealer)")
+        values = np.array(
+            [
+                float(signals[s] if s in signals or s not in SECURED_SIGNALS else 0)
+                for s in lay.signal_names[m]
+            ],
+            dtype=np.float64,
+        )
         counter = self._counter.get(name, 0)
         data = np.zeros(8, dtype=np.uint8)
         wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, counter, data)

@@ -31,8 +31,20 @@ REQUIRED = {
     "SBW_Actuator": ("SteerAngle", "MotorCurrent"),
     "ESC_Yaw": ("YawRate", "LatAccel"),
     "ESC_Speed": ("VehicleSpeed",),
-    "DIAG_FaultStatus": ("Residual1", "Residual2", "Diagnosis", "MonitorState"),
-    "SUP_State": ("Mode",),
+    "DIAG_FaultStatus": ("Diagnosis", "MonitorState", "Freshness", "Authenticator"),
+    "DIAG_Residuals": ("Residual1", "Residual2"),
+    "SUP_State": ("Mode", "Freshness", "Authenticator"),
+}
+# Where the sealer writes (sbw_can.bus.secoc): (start, length, byte order) in cantools' numbering
+SECOC_BITS = {
+    "Freshness": (32, 8, "little_endian"),
+    "Authenticator": (47, 24, "big_endian"),
+    "FreshnessValue": (0, 40, "little_endian"),
+}
+# The links' sync frames (sbw_can.bus.secoc): no E2E header, their MAC guards them
+SYNC = {
+    "DIAG_FreshnessSync": ("FreshnessValue", "Authenticator"),
+    "SUP_FreshnessSync": ("FreshnessValue", "Authenticator"),
 }
 # What the monitor reads (and the emulator sends), in the order of the engine's inputs:
 # the steps follow the first's frames, the core's values come from the first three.
@@ -120,6 +132,17 @@ def load_contract(path: Path | str | None = None) -> Contract:
             crc, counter = msg.get_signal_by_name("CRC"), msg.get_signal_by_name("Counter")
             if (crc.start, crc.length, counter.start, counter.length) != (0, 8, 8, 4):
                 problems.append(f"{name}: E2E Profile 1 needs CRC in byte 0 and Counter in bits 8-11")
+    for name, signals in SYNC.items():
+        try:
+            have = {s.name for s in db.get_message_by_name(name).signals}
+        except KeyError:
+            problems.append(f"message {name} missing")
+            continue
+        problems += [f"{name}.{sig} missing" for sig in signals if sig not in have]
+    for m in db.messages:
+        for sig in (s for s in m.signals if s.name in SECOC_BITS):
+            if (sig.start, sig.length, sig.byte_order) != SECOC_BITS[sig.name]:
+                problems.append(f"{m.name}.{sig.name} must be at {SECOC_BITS[sig.name]} for the sealer")
     if problems:
         raise ValueError(f"DBC {p} breaks the contract: " + "; ".join(problems))
     return Contract(db, p)

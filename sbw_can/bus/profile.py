@@ -72,8 +72,15 @@ QUANTITIES = {
 TOP_KEYS = {"name", "dbc", "channel", "vehicle", "step_s", "messages", "output", *QUANTITIES}
 QUANTITY_KEYS = {"message", "signal", "unit", "sign", "quality", "from", "steering_ratio"}
 MESSAGE_KEYS = {"protection", "counter", "checksum", "data_id", "data_id_mode", "data_id_list", "cycle_ms"}
-OUTPUT_KEYS = {"status_id", "supervisor_id"}
-DEFAULT_OUTPUT = {"status_id": 0x090, "supervisor_id": 0x080}  # DIAG_FaultStatus, SUP_State in dbc/sbw.dbc
+# Our own messages (dbc/sbw.dbc) by the [output] key that places each, with its default ID
+OUTPUT_IDS = {
+    "status_id": ("DIAG_FaultStatus", 0x090),
+    "supervisor_id": ("SUP_State", 0x080),
+    "residuals_id": ("DIAG_Residuals", 0x094),
+    "status_sync_id": ("DIAG_FreshnessSync", 0x091),
+    "supervisor_sync_id": ("SUP_FreshnessSync", 0x081),
+}
+OUTPUT_KEYS = set(OUTPUT_IDS)
 
 
 class ProfileError(ValueError):
@@ -117,8 +124,7 @@ class Profile:
     step_s: float
     quantities: dict[str, Mapped]
     messages: dict[str, MessageSpec]  # the messages the quantities come in
-    status_id: int
-    supervisor_id: int
+    outputs: dict[str, int]  # our messages' IDs on this bus, by name (OUTPUT_IDS)
     fingerprint: str  # sha256 of the profile, its DBCs and its vehicle file: what a calibration was made for
 
     def layout(self) -> Layout:
@@ -173,8 +179,7 @@ class Profile:
                 n: {"id": f"0x{s.frame_id:03X}", "cycle_s": s.cycle_s, "protection": s.protection.name}
                 for n, s in self.messages.items()
             },
-            "status_id": f"0x{self.status_id:03X}",
-            "supervisor_id": f"0x{self.supervisor_id:03X}",
+            "outputs": {n: f"0x{i:03X}" for n, i in self.outputs.items()},
             "fingerprint": self.fingerprint,
         }
 
@@ -259,7 +264,7 @@ class _Builder:
                     quantities[q] = m
             quantities = {q: quantities[q] for q in QUANTITIES if q in quantities}
         messages = self.messages(db, quantities) if db is not None else {}
-        status_id, supervisor_id = self.output(db)
+        outputs = self.output(db)
         if self.problems or db is None:
             return None
         h = hashlib.sha256(self.path.read_bytes())
@@ -267,7 +272,7 @@ class _Builder:
             h.update(p.read_bytes())
         return Profile(
             str(raw.get("name", self.path.stem)), self.path, dbc_paths, db, channel, vehicle,
-            float(step_s), quantities, messages, status_id, supervisor_id, h.hexdigest(),
+            float(step_s), quantities, messages, outputs, h.hexdigest(),
         )  # fmt: skip
 
     def load_dbc(self, entry: Any) -> tuple[Any, tuple[Path, ...]]:
@@ -416,25 +421,25 @@ class _Builder:
         self.problems.extend(problems)
         return prot
 
-    def output(self, db: Any) -> tuple[int, int]:
+    def output(self, db: Any) -> dict[str, int]:
+        """Our messages' IDs (name -> ID): the defaults, moved by [output] keys."""
         t = self.raw.get("output", {})
         self.unknown_keys(t, OUTPUT_KEYS, "[output]")
-        ids = []
-        for key in ("status_id", "supervisor_id"):
-            v = t.get(key, DEFAULT_OUTPUT[key])
-            if not isinstance(v, int) or not 0 <= v < 0x800:
+        ids: dict[str, int] = {}
+        for key, (name, default) in OUTPUT_IDS.items():
+            v = t.get(key, default)
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 0x800:
                 self.bad(f"[output] {key} = {v!r}: an 11-bit frame ID")
-                v = DEFAULT_OUTPUT[key]
-            ids.append(v)
-        if db is not None:
-            ours = {"status_id": "DIAG_FaultStatus", "supervisor_id": "SUP_State"}
-            for key, v in zip(("status_id", "supervisor_id"), ids, strict=True):
-                try:
-                    other = db.get_message_by_frame_id(v)
-                except KeyError:
-                    continue
-                if other.name != ours[key]:
-                    self.bad(f"[output] {key} 0x{v:03X} is the vehicle's {other.name}: name a free ID")
-        if ids[0] == ids[1]:
-            self.bad("[output]: status_id and supervisor_id are one ID")
-        return ids[0], ids[1]
+                v = default
+            try:
+                other = db.get_message_by_frame_id(v).name if db is not None else name
+            except KeyError:
+                other = name
+            if other != name:
+                self.bad(f"[output] {key} 0x{v:03X} is the vehicle's {other}: name a free ID")
+            ids[name] = v
+        for v in sorted(set(ids.values())):
+            same = [n for n, i in ids.items() if i == v]
+            if len(same) > 1:
+                self.bad(f"[output]: {' and '.join(same)} are on one ID 0x{v:03X}")
+        return ids

@@ -153,7 +153,8 @@ def compile_messages(
     messages: Iterable[cantools.database.can.Message], protections: Mapping[str, Protection] | None = None
 ) -> Layout:
     """cantools messages as arrays, each with its protection (`protections` by message
-    name; None: E2E Profile 1, Data ID the frame ID, mode BOTH, today's contract). An E2E
+    name; None: today's contract, E2E Profile 1, Data ID the frame ID, mode BOTH, on every
+    message with a CRC and a Counter). An E2E
     header's CRC and counter are the codec's, not values; any other counter or checksum
     signal is decoded as a value too. Raises ValueError for what the compiled codec does
     not carry (float or multiplexed signals, signals longer than 63 bits)."""
@@ -164,7 +165,12 @@ def compile_messages(
     for msg in messages:
         if msg.is_extended_frame or msg.is_multiplexed():
             raise ValueError(f"{msg.name}: extended or multiplexed messages are not supported")
-        prot = Protection("e2e-p01", "Counter", "CRC") if protections is None else protections[msg.name]
+        if protections is not None:
+            prot = protections[msg.name]
+        elif {"CRC", "Counter"} <= {s.name for s in msg.signals}:
+            prot = Protection("e2e-p01", "Counter", "CRC")
+        else:  # the sync frames: their MAC and freshness are their protection (sbw_can.bus.secoc)
+            prot = Protection("none")
         header = (prot.counter, prot.checksum) if prot.name.startswith("e2e") else ()
         sigs = [s for s in msg.signals if s.name not in header]
         id_map[msg.frame_id] = len(names)

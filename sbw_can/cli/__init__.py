@@ -39,6 +39,7 @@ COMMANDS = (
     "thresholds",
     "evaluate",
     "systemd-unit",
+    "keygen",
 )
 
 Number = TypeVar("Number", int, float)

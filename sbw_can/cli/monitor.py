@@ -15,6 +15,7 @@ from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
 from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, prom_file, setup_logging, tcp_port
+from sbw_can.cli.keygen import add_auth, auth_links
 from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup
 from sbw_can.diag.episodes import freeze_heap
 
@@ -112,6 +113,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     add_variant(p)
     add_calibration(p)
     add_profile(p)
+    add_auth(p)
     p.add_argument(
         "--metrics-port", type=tcp_port, default=None, metavar="PORT",
         help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (needs sbw-can[metrics])",
@@ -159,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
         cal, layout, spec = engine_setup(args)
         engine = MonitorEngine(cal, layout, spec=spec)
         metrics = start_metrics(args, engine)
+        sealer, _ = auth_links(args, layout, send="diag", receive=None, log=log)
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in engine.inputs.streams))
         notifier = SystemdNotifier()
         frozen = freeze_heap()
@@ -194,7 +197,7 @@ def run(args: argparse.Namespace) -> int:
             metrics.write_textfile(textfile)
 
     try:
-        run_monitor(bus, engine, stop, notifier, on_batch=on_batch, metrics=metrics)
+        run_monitor(bus, engine, stop, notifier, on_batch=on_batch, metrics=metrics, sealer=sealer)
     finally:
         bus.shutdown()
         notifier.close()

@@ -45,5 +45,5 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {q:12s} not on this vehicle's bus ({QUANTITIES[q].what})")
     for n, m in s["messages"].items():
         print(f"  message {n} ({m['id']}): every {m['cycle_s'] * 1e3:g} ms, protection {m['protection']}")
-    print(f"  outputs: DIAG_FaultStatus on {s['status_id']}, SUP_State on {s['supervisor_id']}")
+    print("  outputs: " + ", ".join(f"{n} on {i}" for n, i in s["outputs"].items()))
     return 0

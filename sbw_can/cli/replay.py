@@ -35,10 +35,13 @@ SHOWN = (
 )
 # Exit codes (docs/replay.md): read through and diagnosed over; cannot be read at all
 # (or a bad option); read, but the monitor never ran (no step, or never ACTIVE).
-EXIT_OK, EXIT_UNREADABLE, EXIT_NOT_DIAGNOSED = 0, 2, 3
+# With --key-dir: recorded frames of a link failed authentication (forged or replayed).
+EXIT_OK, EXIT_AUTH_FAILED, EXIT_UNREADABLE, EXIT_NOT_DIAGNOSED = 0, 1, 2, 3
 EPILOG = """\
 exit codes:
   0  the log was read through and the monitor diagnosed over it (whatever the diagnosis)
+  1  --key-dir: recorded frames of an authenticated link failed verification (forged,
+     replayed or under another key); the counts are in the output
   2  the log cannot be read at all (missing, not a log), or an option is wrong (an output
      that is the input, in a missing directory or a directory)
   3  the log was read but the monitor never ran: no step (none of the contract's input
@@ -77,7 +80,27 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
                 "checked and decoded, and why it is not diagnosed (exit 3)")  # fmt: skip
     add_variant(p)
     add_calibration(p)
+    p.add_argument(
+        "--key-dir", type=Path, default=None, metavar="DIR",
+        help="with the links' keys (DIR/diag.key, DIR/sup.key if there): seal the --output status "
+        "frames as the live monitor does, and verify the recorded status and sync frames of each "
+        "link in the log (forged, replayed frames counted; exit 1 if any)",
+    )  # fmt: skip
     p.set_defaults(func=run)
+
+
+def auth_of(args: argparse.Namespace, layout):  # -> (Sealer | None, dict[str, Verifier])
+    """The sealer of the diag link and a verifier per link with a key in --key-dir."""
+    if args.key_dir is None:
+        return None, {}
+    from sbw_can.bus.keys import load_key
+    from sbw_can.bus.secoc import LINK_MESSAGES, sealer_for, verifier_for
+
+    diag = load_key(args.key_dir, "diag")
+    audit = {LINK_MESSAGES["diag"][0]: verifier_for(layout, "diag", diag, None)}
+    if (args.key_dir / "sup.key").exists():
+        audit[LINK_MESSAGES["sup"][0]] = verifier_for(layout, "sup", load_key(args.key_dir, "sup"), None)
+    return sealer_for(layout, "diag", diag, None), audit
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,13 +116,17 @@ def run(args: argparse.Namespace) -> int:
     with Outputs(inputs=(Path("/dev/stdin") if stdin else args.input, args.dbc)) as outs:
         output = outs.add(args.output, "--output")
         plot = outs.add(args.plot, "--plot", plot=True)
+        sealer, audit = auth_of(args, layout)
         try:
             engine, report, trace = replay(
-                args.input, cal, layout, output, args.channel, not args.json, bool(plot), spec
-            )
+                args.input, cal, layout, output, args.channel, not args.json, bool(plot), spec,
+                sealer, tuple(audit.values()),
+            )  # fmt: skip
         except LogError as exc:
             raise ValueError(str(exc)) from exc
         s = summary(engine, report)
+        if audit:
+            s["authentication"] = {n: {k.value: c for k, c in v.counts.items()} for n, v in audit.items()}
         if profile is not None:
             s = {"profile": profile.name, **s}
         if plot:
@@ -118,6 +145,10 @@ def run(args: argparse.Namespace) -> int:
                     f"{'session ' + str(k + 1):>18s}: from step {p['first_step']}, {p['steps']} steps, "
                     f"{p['diagnosis']} at {p['detection_time_s']}"
                 )
+        for link, counts in s.get("authentication", {}).items():
+            print(
+                f"{link:>18s}: recorded frames {', '.join(f'{k} {c}' for k, c in counts.items()) or 'none'}"
+            )
         for tr in s["transitions"]:
             print(
                 f"{'':>18s}  t={tr['time']:.4f} step {tr['step']} {tr['what']} "
@@ -125,6 +156,15 @@ def run(args: argparse.Namespace) -> int:
             )
         for ex in s["malformed_examples"]:
             print(f"{'malformed':>18s}  line {ex['line']}: {ex['text']}")
+    failed = {
+        n: sum(c for k, c in v.items() if k in ("AUTH_FAILED", "REPLAYED"))
+        for n, v in s.get("authentication", {}).items()
+    }
+    if any(failed.values()):
+        sys.stdout.flush()
+        bad = ", ".join(f"{n} {c}" for n, c in failed.items() if c)
+        print(f"sbw-can replay: {name}: recorded frames failed authentication: {bad}", file=sys.stderr)
+        return EXIT_AUTH_FAILED
     why = not_diagnosed(args.input, engine, report, layout)
     if why is None:
         return EXIT_OK

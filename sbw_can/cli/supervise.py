@@ -8,6 +8,7 @@ import signal
 import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
+from sbw_can.cli.keygen import add_auth, auth_links
 from sbw_can.cli.monitor import DaemonSignals, stopped_in_startup
 from sbw_can.cli.vehicle import add_profile, bus_layout, profile_of
 from sbw_can.diag.episodes import freeze_heap
@@ -35,6 +36,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "degrades (default 0.1 s, the fault-tolerant time interval of steering)",
     )
     add_profile(p, "the status and supervisor frames on the IDs it names, one status frame per its step")
+    add_auth(p)
     p.set_defaults(func=run)
 
 
@@ -51,12 +53,14 @@ def run(args: argparse.Namespace) -> int:
         profile = profile_of(args, diagnosing=False)
         layout = bus_layout(args, profile)
         speed = SPEED_SIGNAL if profile is None else profile.speed_signal
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in reads(speed)))
+        sealer, verifier = auth_links(args, layout, send="sup", receive="diag", log=log)
+        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in reads(speed, verifier is not None)))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.
         supervisor = Supervisor(
-            layout, grace_s=args.startup_grace, budget_s=args.coverage_budget, speed=speed
-        )
+            layout, grace_s=args.startup_grace, budget_s=args.coverage_budget, speed=speed,
+            verifier=verifier, sealer=sealer,
+        )  # fmt: skip
         # SIGUSR1: an operator's reset of the latched mode, taken by the loop at its next cycle
         signal.signal(signal.SIGUSR1, lambda signum, frame: supervisor.reset_requested.set())
         stop = signals.started()
@@ -72,5 +76,7 @@ def run(args: argparse.Namespace) -> int:
         supervisor.run(bus, stop)
     finally:
         bus.shutdown()
-    log.info("stopped in mode %s", supervisor.logic.mode.name)
+    counts = {} if verifier is None else {k.value: n for k, n in verifier.counts.items()}
+    auth = f"; authentication {counts}" if counts else ""
+    log.info("stopped in mode %s%s", supervisor.logic.mode.name, auth)
     exit_now(0)

@@ -33,6 +33,7 @@ from sbw_can import __version__
 from sbw_can.cli import add_variant, check_variant, positive, prom_file, tcp_port
 
 HOME_DIRS = ("/home", "/root", "/run/user")  # what ProtectHome=yes hides
+KEYS_DIR = Path("/etc/sbw-can/keys")
 MONITOR_UNIT = "sbw-can-monitor.service"
 SUPERVISOR_UNIT = "sbw-can-supervisor.service"
 
@@ -124,6 +125,10 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.add_argument(
         "--metrics-textfile", type=prom_file, default=None, metavar="FILE",
         help="the monitor's --metrics-textfile (absolute): the unit may write FILE's directory",
+    )  # fmt: skip
+    p.add_argument(
+        "--keys", type=Path, default=KEYS_DIR, metavar="DIR",
+        help=f"the links' keys (sbw-can keygen DIR), passed as credentials (default {KEYS_DIR})",
     )  # fmt: skip
     p.add_argument(
         "--exec",
@@ -255,6 +260,14 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
             environment.append(f"{SETTINGS_ENV}={settings.resolve()}")
             seen.append(str(settings.resolve().parent))
         name, cache = MONITOR_UNIT, "sbw-can"
+    if not args.keys.is_absolute():
+        raise ValueError(f"--keys {args.keys}: systemd needs an absolute path")
+    links = ("diag", "sup") if args.supervisor else ("diag",)
+    missing = [str(args.keys / f"{k}.key") for k in links if not (args.keys / f"{k}.key").exists()]
+    if missing:
+        warnings.append(
+            f"no key {', '.join(missing)} here now: sudo sbw-can keygen {args.keys}, before starting"
+        )
     if not Path("/sys/class/net", args.netdev).exists():
         warnings.append(f"no interface {args.netdev} here now: the service starts once it appears")
     if args.user is not None:
@@ -289,6 +302,7 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
         ("--startup-grace", args.startup_grace),
         ("--metrics-port", args.metrics_port),
         ("--metrics-textfile", args.metrics_textfile),
+        ("--keys", None if args.keys == KEYS_DIR else args.keys),
         ("--exec", args.program),
     ):
         if value is not None:
@@ -346,6 +360,10 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
         f"CacheDirectory={cache}",
         f"Environment=NUMBA_CACHE_DIR=/var/cache/{cache} SBW_CAN_CACHE_DIR=/var/cache/{cache}",
         *(f"Environment={exec_word(e)}" for e in environment),
+        "# The links' keys, readable by this service alone in $CREDENTIALS_DIRECTORY; the",
+        "# freshness counters, kept across restarts so that a restart opens no replay window.",
+        *(f"LoadCredential={k}.key:{exec_word(str(args.keys / f'{k}.key'))}" for k in links),
+        f"StateDirectory={name.removesuffix('.service')}",
         "DynamicUser=yes" if args.user is None else f"User={exec_word(args.user)}",
     ]
     if hidden:

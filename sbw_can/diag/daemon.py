@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING
 import can
 
 from sbw_can.bus.frames import FrameIO, Frames, RawSocket, frame_io
+from sbw_can.bus.secoc import SYNC_CYCLE_S, Sealer
 from sbw_can.diag.engine import MonitorEngine, StatusFrame
 from sbw_can.diag.episodes import Episodes
 
@@ -122,10 +123,13 @@ def run_monitor(
     on_status: Callable[[StatusFrame], None] | None = None,
     on_batch: Callable[[], None] | None = None,
     metrics: MonitorMetrics | None = None,
+    sealer: Sealer | None = None,
 ) -> None:
-    """Receive, step, send DIAG_FaultStatus, until `stop` is set. Never raises on input.
-    `on_status` gets every status frame, `on_batch` is called after each batch, `metrics`
-    gets each batch's figures (sbw_can.diag.metrics)."""
+    """Receive, step, send DIAG_FaultStatus (and DIAG_Residuals after each), until `stop`
+    is set. Never raises on input. `on_status` gets every status frame, `on_batch` is
+    called after each batch, `metrics` gets each batch's figures (sbw_can.diag.metrics),
+    `sealer` authenticates the status frames (sbw_can.bus.secoc; None: sent without) and
+    sends the link's sync frame at the start and every SYNC_CYCLE_S."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
     reader = frame_io(bus)
@@ -135,10 +139,14 @@ def run_monitor(
     slack = 0.0 if isinstance(reader, RawSocket) else 2 * T
     fr = Frames.empty(BATCH)
     rx, tx = Episodes(log, "receive"), Episodes(log, "DIAG_FaultStatus send")
+    tx_aux = Episodes(log, "DIAG_Residuals and sync send")
     if notifier is not None:
         notifier.notify("READY=1")
-    next_idle = time.monotonic()
+    next_idle = next_sync = time.monotonic()
     while not stop.is_set():
+        if sealer is not None and time.monotonic() >= next_sync:
+            _send(reader, *sealer.sync_frame(), tx_aux)
+            next_sync = max(next_sync + SYNC_CYCLE_S, time.monotonic())
         t_wait = time.time()
         try:
             n = reader.read(fr, T)
@@ -154,9 +162,14 @@ def run_monitor(
         compute_s = 0.0
         for count in rows:
             compute_s += time.perf_counter() - t_engine
-            out = engine.out
+            status = engine.out.d[:count]
+            if sealer is not None:
+                sealer.seal(status)  # in place: the rows engine.row reads
+            res = engine.residual_rows(count) if engine.residuals_id is not None else None
             for k in range(count):
-                sent += _send(reader, engine.diag_id, out.d[k].tobytes(), tx)
+                sent += _send(reader, engine.diag_id, status[k].tobytes(), tx)
+                if res is not None:
+                    _send(reader, engine.residuals_id, res[k].tobytes(), tx_aux)
                 if on_status is not None:
                     on_status(engine.row(k))
             if metrics is not None:  # each call's rows before the next call overwrites them
@@ -166,7 +179,8 @@ def run_monitor(
         if engine.next_step_t is None and time.monotonic() >= next_idle:
             # Up, but no input has come yet: say so every cycle (MonitorState INIT), so a
             # supervisor knows the monitor is alive and not yet diagnosing.
-            ok = _send(reader, engine.diag_id, engine.idle_frame(), tx)
+            idle = engine.idle_frame()
+            ok = _send(reader, engine.diag_id, idle if sealer is None else sealer.seal_bytes(idle), tx)
             if metrics is not None:
                 metrics.batch(0, int(ok), int(not ok), math.nan, 0.0)
             next_idle = max(next_idle + T, time.monotonic() - T)

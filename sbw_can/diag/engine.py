@@ -158,11 +158,12 @@ class MonitorEngine:
         ei[NEW_SESSIONS] = sessions
         sel = np.zeros(N_SEL, dtype=np.int64)
         sel[DIAG] = lay.index("DIAG_FaultStatus")
-        signals = ("Residual1", "Residual2", "Diagnosis", "MonitorState")
-        for col, sig in zip((DG_R1, DG_R2, DG_DIAG, DG_STATE), signals, strict=True):
-            sel[col] = lay.signal("DIAG_FaultStatus", sig)
         names = lay.signal_names[lay.index("DIAG_FaultStatus")]
-        sel[DG_SLOW] = names.index("SlowFault") if "SlowFault" in names else -1
+        signals = ("Residual1", "Residual2", "Diagnosis", "MonitorState", "SlowFault")
+        for col, sig in zip((DG_R1, DG_R2, DG_DIAG, DG_STATE, DG_SLOW), signals, strict=True):
+            sel[col] = names.index(sig) if sig in names else -1
+        if sel[DG_DIAG] < 0 or sel[DG_STATE] < 0:
+            raise ValueError("DIAG_FaultStatus needs Diagnosis and MonitorState")
         stream_of = np.full(len(lay.names), -1, dtype=np.int64)
         stream_of[inp.stream_msg] = np.arange(len(inp.streams))
         self.grid = Grid(
@@ -180,6 +181,15 @@ class MonitorEngine:
         self._idle_values = np.zeros(max(lay.max_signals, 1))
         self._idle_values[lay.signal("DIAG_FaultStatus", "MonitorState")] = int(fm.Status.INIT)
         self._idle_data = np.zeros(8, dtype=np.uint8)
+        # DIAG_Residuals (when the DBC has it): one per status frame, packed per block
+        self.residuals_id = lay.frame_id("DIAG_Residuals") if "DIAG_Residuals" in lay.names else None
+        if self.residuals_id is not None:
+            m = lay.index("DIAG_Residuals")
+            self._res_sig = tuple(int(v) for v in lay.msg_i[m, wire.M_FIRST : wire.M_PROT])
+            cols = {"Residual1": O_RHO1, "Residual2": O_RHO2}
+            self._res_cols = [cols[n] for n in lay.signal_names[m]]
+            self._res_data = np.zeros((capacity, 8), dtype=np.uint8)
+            self._res_counter = 0
         # The arrays are updated in place, so the argument list is built once: the fields
         # of Core, Codec, Rx, Lattice, Ring and Grid, in feed's order.
         core = Core(cal.buffer, self.state.s)
@@ -290,6 +300,19 @@ class MonitorEngine:
         wire.encode_into(lay.sig_i, lay.sig_f, first, count, frame_id, values, ei[TX_COUNTER], data)
         ei[TX_COUNTER] = (ei[TX_COUNTER] + 1) % wire.COUNTER_MODULO
         return data.tobytes()
+
+    def residual_rows(self, n: int) -> np.ndarray:
+        """DIAG_Residuals frames of the last call's first n rows, (n, 8): rho1', rho2' (deg)
+        with their own alive counter and E2E CRC. A view, valid until the next call."""
+        data = self._res_data[:n]
+        first, count = self._res_sig
+        wire.pack_rows(
+            self.layout.sig_i, self.layout.sig_f, first, count, self.out.f[:n, self._res_cols], data
+        )
+        data[:, 1] = (data[:, 1] & 0xF0) | ((self._res_counter + np.arange(n)) % wire.COUNTER_MODULO)
+        self._res_counter = (self._res_counter + n) % wire.COUNTER_MODULO
+        wire.seal_p01_rows(data, self.residuals_id)
+        return data
 
     def row(self, n: int) -> StatusFrame:
         """Row n of the last call's outputs as a StatusFrame."""

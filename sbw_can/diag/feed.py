@@ -69,8 +69,8 @@ LAST_TS, PEND_TS, T_S, MAX_GAP, RESYNC, LATE, N_EF = range(7)
     ANCHORED, K, STEPS, FRAMES, BACKWARDS, JUMPS, BAD_TS, PREV_STATUS, PREV_DIAG, TX_COUNTER, PHASE,
     REANCHOR, PEND_M, NEW_SESSIONS, BACK_RUN, N_EI,
 ) = range(16)  # fmt: skip
-# Grid.sel: the status message's index and value columns the engine writes (DG_SLOW -1:
-# a DBC of our frames from before the slow flag)
+# Grid.sel: the status message's index and value columns the engine writes (-1: not in
+# this DBC's status frame: the slow flag before it was added, the residuals since SecOC)
 DIAG, DG_R1, DG_R2, DG_DIAG, DG_STATE, DG_SLOW, N_SEL = range(7)
 # events (Out.ev_i columns): step, kind, old, new, cause; Out.ev_f: t, a, b
 EV_STATUS, EV_DIAGNOSIS, EV_TIMEBASE = range(3)
@@ -241,12 +241,11 @@ def _step(core, codec, rx, lat, ring, grid, out, n, e):
     dm = sel[DIAG]
     scratch = grid.scratch
     # encode_into saturates at the signal's range (a residual beyond 32 deg is "large")
-    scratch[sel[DG_R1]] = rho1
-    scratch[sel[DG_R2]] = rho2
     scratch[sel[DG_DIAG]] = dg
     scratch[sel[DG_STATE]] = status
-    if sel[DG_SLOW] >= 0:
-        scratch[sel[DG_SLOW]] = core.s[S_SLOW]
+    for col, value in ((DG_R1, rho1), (DG_R2, rho2), (DG_SLOW, core.s[S_SLOW])):
+        if sel[col] >= 0:  # -1: not in this DBC's status frame (the residuals have their own)
+            scratch[sel[col]] = value
     msg_i = codec.msg_i
     wire.encode_into(
         codec.sig_i, codec.sig_f, msg_i[dm, wire.M_FIRST], msg_i[dm, wire.M_COUNT], msg_i[dm, wire.M_ID],

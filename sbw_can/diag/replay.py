@@ -23,6 +23,7 @@ import firmware_model as fm
 from firmware_model.batch import less_allowance
 from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
+from sbw_can.bus.secoc import SYNC_CYCLE_S, Sealer, Verifier
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.feed import (
@@ -43,6 +44,7 @@ from sbw_can.diag.feed import (
     O_THR3,
     O_THRB,
     O_V,
+    Out,
 )
 from sbw_can.diag.inputs import InputSpec
 
@@ -96,24 +98,57 @@ class StatusTrace:
 
 
 class _Sink:
-    """Writes the engine's status rows as candump lines; keeps them for a plot if asked."""
+    """Writes the engine's status rows as candump lines, each DIAG_FaultStatus followed by
+    its DIAG_Residuals, sealed as the live monitor seals them when given the link's
+    sealer (with a sync frame first and every SYNC_CYCLE_S of the log's time); keeps
+    the rows for a plot if asked."""
 
-    def __init__(self, engine: MonitorEngine, output: Path | None, keep: bool) -> None:
-        self.engine = engine
+    def __init__(self, engine: MonitorEngine, output: Path | None, keep: bool, sealer: Sealer | None) -> None:
+        self.engine, self.sealer = engine, sealer
         self.file = open(output, "wb") if output is not None else None
         self.writer: CandumpWriter | None = None
-        self.ids = np.full(len(engine.out.f), engine.diag_id, dtype=np.int64)
+        cap = len(engine.out.f)
+        ours = [engine.diag_id] if engine.residuals_id is None else [engine.diag_id, engine.residuals_id]
+        self.per = len(ours)
+        self.ids = np.tile(np.array(ours, dtype=np.int64), cap)
+        self.t = np.zeros(self.per * cap)
+        self.d = np.zeros((self.per * cap, 8), dtype=np.uint8)
+        self.next_sync_s = -math.inf
         self.chunks: list[tuple[np.ndarray, np.ndarray]] | None = [] if keep else None
         self.channel: str | None = None  # of the log, for the status lines (can0 until known)
 
     def rows(self, n: int) -> None:
         out = self.engine.out
         if self.file is not None:
-            if self.writer is None:
-                self.writer = CandumpWriter(self.file, self.channel or "can0", rows=len(self.ids))
-            self.writer.write(out.f[:, O_T], self.ids, out.d, n)
+            self._write(out, n)
         if self.chunks is not None:
             self.chunks.append((out.f[:n].copy(), out.i[:n].copy()))
+
+    def _write(self, out: Out, n: int) -> None:
+        if self.writer is None:
+            self.writer = CandumpWriter(self.file, self.channel or "can0", rows=len(self.ids))
+        res = self.engine.residual_rows(n) if self.per == 2 else None
+        t, k = out.f[:n, O_T], 0
+        while k < n:
+            j = n if self.sealer is None else self._seal(out, t, k, n)
+            m = self.per * (j - k)
+            for c in range(self.per):
+                self.t[c : m : self.per] = t[k:j]
+                self.d[c : m : self.per] = out.d[k:j] if c == 0 else res[k:j]
+            self.writer.write(self.t, self.ids, self.d, m)
+            k = j
+
+    def _seal(self, out: Out, t: np.ndarray, k: int, n: int) -> int:
+        """Seal rows k.. up to the next sync frame due (written first if due now); returns
+        where the sealed rows end."""
+        if t[k] >= self.next_sync_s:
+            sync_id, data = self.sealer.sync_frame()
+            self.writer.write(t[k : k + 1], np.array([sync_id]), np.frombuffer(data, np.uint8)[None], 1)
+            self.next_sync_s = t[k] + SYNC_CYCLE_S
+        due = np.flatnonzero(t[k:n] >= self.next_sync_s)
+        j = k + int(due[0]) if len(due) else n
+        self.sealer.seal(out.d[k:j])
+        return j
 
     def trace(self) -> StatusTrace | None:
         if self.chunks is None:
@@ -151,15 +186,18 @@ def replay(
     progress: bool = False,
     keep: bool = False,
     spec: InputSpec | None = None,
+    sealer: Sealer | None = None,
+    audit: tuple[Verifier, ...] = (),
 ) -> tuple[MonitorEngine, ReplayReport, StatusTrace | None]:
     """Feed every frame of the log to a fresh engine (reading the bus as `spec` says, a
     vehicle profile's; default today's contract); write its status frames as a candump
-    log. With `keep`, the status frames come back as arrays (for a plot). Raises
-    LogError when the log cannot be read at all."""
+    log (sealed by `sealer`, as live). With `keep`, the status frames come back as arrays
+    (for a plot). `audit`: verifiers of the links whose recorded frames are checked
+    (their `counts`). Raises LogError when the log cannot be read at all."""
     path = Path(path)
     engine = MonitorEngine(cal, layout, sessions=True, spec=spec)
     reader = open_log(path, channel)
-    sink = _Sink(engine, output, keep)
+    sink = _Sink(engine, output, keep, sealer)
     bar = _Progress(path, progress)
     fr = Frames.empty(BLOCK_FRAMES)
     t0 = time.perf_counter()
@@ -168,6 +206,8 @@ def replay(
             if sink.channel is None:
                 sink.channel = reader.report.channel
             _drain_to_sink(engine, sink, fr, k)
+            for verifier in audit:
+                verifier.check_block(fr.ids[:k], fr.data[:k], fr.dlen[:k])
             bar.update(reader.report)
         if engine.last_frame_t is not None:
             # The step that holds the last frame completes too (the one step in [last, last + T_s)).

@@ -1,6 +1,7 @@
 """Supervisor: from the monitor's diagnosis and coverage to a redundancy mode.
 
-State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
+State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass authentication
+(with a key: `sbw_can.bus.secoc`) and then E2E:
 
     NORMAL --STEER_ANGLE_SENSOR------> REDUNDANT_STEER_ANGLE_SENSOR
     NORMAL --YAW_RATE_SENSOR---------> REDUNDANT_YAW_RATE_SENSOR
@@ -11,6 +12,7 @@ State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass E2E:
     a redundancy mode --a different diagnosis, or not diagnosing--> SAFE_STOP
     any mode --no good DIAG_FaultStatus for 10 cycle times (50 ms)---> SAFE_STOP
     any mode --MonitorState INPUT_INVALID without pause for 500 ms---> SAFE_STOP
+    any mode --more than 250 frames failing authentication in 1 s---> SAFE_STOP
     start --monitor not ACTIVE within the start-up window (10 s)----> SAFE_STOP
     SAFE_STOP and MONITOR_DEGRADED hold until the supervisor is reset (SIGUSR1, `reset`)
     or restarted.
@@ -43,6 +45,7 @@ import can
 import firmware_model as fm
 from sbw_can.bus.codec import E2EStatus, Received, Receiver, Transmitter
 from sbw_can.bus.frames import FrameIO, Frames, frame_io
+from sbw_can.bus.secoc import FAILED, SYNC_CYCLE_S, Sealer, Verdict, Verifier
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.episodes import Episodes
 
@@ -77,15 +80,24 @@ BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 
 # SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
 MOVING_M_S = 3.0
 BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
+# Frames failing authentication (forged, replayed) in any 1 s, at most: a genuine stream
+# has none; a lone spoof, a rogue at 100 Hz, NONE frames after each genuine one (200 Hz)
+# stay below and move nothing, their frames dropped. More is a flood past the monitor's
+# own rate, or a brute force of the 24-bit MAC, which this bounds to 250 tries/s: 2^24
+# tries, 18.6 h on average, for one forged frame. Taken as the silent monitor it is.
+AUTH_FAIL_LIMIT = 250
+AUTH_WINDOW_S = 1.0
+AUTH_REPORT_S = 10.0  # a failing link's warnings, at most one per this
 BATCH = 64  # frames read at a time
 DRAIN_MAX = 1024  # frames taken before a cycle's SUP_State at most: a flood must not hold it back
 # The vehicle speed it reads: message, signal, factor to m/s (a vehicle profile's speed)
 SPEED_SIGNAL = ("ESC_Speed", "VehicleSpeed", 1.0)
 
 
-def reads(speed: tuple[str, str, float] = SPEED_SIGNAL) -> tuple[str, str]:
-    """The messages the supervisor reads (its kernel filter): our status, the vehicle's speed."""
-    return ("DIAG_FaultStatus", speed[0])
+def reads(speed: tuple[str, str, float] = SPEED_SIGNAL, authenticated: bool = False) -> tuple[str, ...]:
+    """The messages the supervisor reads (its kernel filter): our status (and its link's
+    sync frames when authenticated), the vehicle's speed."""
+    return ("DIAG_FaultStatus", speed[0], *(("DIAG_FreshnessSync",) if authenticated else ()))
 
 
 @dataclass
@@ -113,7 +125,9 @@ class SupervisorLogic:
     invalid_since_s: float | None = None
     armed: bool = False  # the monitor has been ACTIVE since the start (or the reset)
     changes: list[ModeChange] = field(default_factory=list)
+    auth_failures: int = 0
     _recent: deque = field(default_factory=deque)  # (t, blind) of the status frames in the window
+    _failed: deque = field(default_factory=deque)  # times of the frames failing authentication
     _blind: int = 0
 
     def _go(self, t: float, new: Mode, cause: str) -> None:
@@ -185,6 +199,22 @@ class SupervisorLogic:
         self._coverage(t)
         self.tick(t)
 
+    def on_auth_failure(self, t: float, cause: str) -> None:
+        """A status frame that failed authentication: dropped, counted; a run of them is
+        a silent monitor (AUTH_FAIL_LIMIT)."""
+        self.auth_failures += 1
+        self._failed.append(t)
+        while self._failed and self._failed[0] <= t - AUTH_WINDOW_S:
+            self._failed.popleft()
+        if len(self._failed) > AUTH_FAIL_LIMIT and self.mode is not Mode.SAFE_STOP:
+            self._go(
+                t,
+                Mode.SAFE_STOP,
+                f"{len(self._failed)} DIAG_FaultStatus frames failed authentication within "
+                f"{AUTH_WINDOW_S:g} s (last: {cause})",
+            )
+        self.tick(t)
+
     def _coverage(self, t: float) -> None:
         if not self.armed:
             return
@@ -197,6 +227,13 @@ class SupervisorLogic:
                 self._go(t, Mode.MONITOR_DEGRADED, why)
             elif self.mode in REDUNDANT:
                 self._go(t, Mode.SAFE_STOP, f"{why} while in {self.mode.name}")
+
+    def silence_ends_s(self) -> float | None:
+        """When the silence limit runs out with no good status frame before (None: not
+        watched now: before the monitor is ACTIVE, or in SAFE_STOP)."""
+        if not self.armed or self.last_ok_s is None or self.mode is Mode.SAFE_STOP:
+            return None
+        return self.last_ok_s + self.silence_s + 1e-4  # just past it: `tick` sees it crossed
 
     def tick(self, t: float) -> None:
         """Time-driven checks: start-up window, silence, persistent invalid inputs."""
@@ -233,11 +270,17 @@ class Supervisor:
         grace_s: float = STARTUP_WINDOW_S,
         budget_s: float = BLIND_BUDGET_S,
         speed: tuple[str, str, float] = SPEED_SIGNAL,
+        verifier: Verifier | None = None,
+        sealer: Sealer | None = None,
     ) -> None:
-        """`speed`: where the vehicle's speed is (message, signal, factor to m/s)."""
+        """`speed`: where the vehicle's speed is (message, signal, factor to m/s);
+        `verifier`: of the monitor's link (None: its frames are taken unauthenticated);
+        `sealer`: of our own link, SUP_State's (None: sent unauthenticated)."""
         self.layout = layout
         self.speed = speed
         self.rx = Receiver(layout, reads(speed))
+        self.verifier, self.sealer = verifier, sealer
+        self._unreported, self._next_report_s = 0, -math.inf
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
             silence_s=layout.timeout_s("DIAG_FaultStatus"),
@@ -251,11 +294,34 @@ class Supervisor:
 
     def on_message(self, msg: can.Message, now: float | None = None) -> None:
         """A frame, at `now` on the supervisor's clock (default: the frame's timestamp)."""
-        self._take(self.rx.check_message(msg), msg.timestamp if now is None else now, msg.timestamp)
+        t = msg.timestamp if now is None else now
+        if self._authentic(msg.arbitration_id, bytes(msg.data), t):
+            self._take(self.rx.check_message(msg), t, msg.timestamp)
 
     def on_frame(self, fr: Frames, k: int, now: float) -> None:
         """Row k of a block of received frames, at `now` on the supervisor's clock."""
-        self._take(self.rx.check_row(fr, k), now, float(fr.ts[k]))
+        if self._authentic(int(fr.ids[k]), fr.data[k, : fr.dlen[k]].tobytes(), now):
+            self._take(self.rx.check_row(fr, k), now, float(fr.ts[k]))
+
+    def _authentic(self, frame_id: int, data: bytes, t: float) -> bool:
+        """Whether a frame goes on to the E2E check: any frame but the monitor link's,
+        and those of its frames that verify. Verified first, so that a forged frame never
+        reaches the E2E receiver's counter state."""
+        v = self.verifier
+        if v is None or frame_id not in (v.status_id, v.sync_id):
+            return True
+        got = v.check(frame_id, data)
+        if got.verdict is Verdict.OK:
+            return True
+        if got.verdict in FAILED:
+            self._report_failure(t, f"{got.verdict.value}: {got.cause}")
+            if frame_id == v.status_id:
+                self.logic.on_auth_failure(t, f"{got.verdict.value}, {got.cause}")
+                return False
+        elif got.verdict is Verdict.SYNCED:
+            log.info("DIAG link synchronised at freshness %d", got.fv)
+        self.logic.tick(t)
+        return False
 
     def _take(self, got: Received, t: float, stamp: float) -> None:
         """A checked frame seen at `t`; `stamp`, its receive time, dates its freshness."""
@@ -267,9 +333,19 @@ class Supervisor:
         else:
             self.logic.tick(t)  # any frame moves time on: silence counts from here too
 
+    def _report_failure(self, t: float, what: str) -> None:
+        """One warning at the first failure, then at most one per AUTH_REPORT_S with the
+        count since: a rogue beside the genuine stream must not flood the journal."""
+        self._unreported += 1
+        if t >= self._next_report_s:
+            log.warning("DIAG link: %d frame(s) failed authentication since the last report; last %s",
+                        self._unreported, what)  # fmt: skip
+            self._unreported, self._next_report_s = 0, t + AUTH_REPORT_S
+
     def state(self) -> tuple[int, bytes]:
         """This cycle's SUP_State: (arbitration id, protected bytes); its counter moves on."""
-        return self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
+        arb, data = self.tx.encode("SUP_State", {"Mode": int(self.logic.mode)})
+        return arb, data if self.sealer is None else self.sealer.seal_bytes(data)
 
     def state_frame(self) -> can.Message:
         arb, data = self.state()
@@ -306,24 +382,37 @@ class Supervisor:
         io, fr = frame_io(bus), Frames.empty(BATCH)
         rx, tx = Episodes(log, "receive"), Episodes(log, "SUP_State send")
         start = last = time.monotonic()
-        n = 0
+        n, next_sync = 0, start
         while not stop.is_set():
             if self.reset_requested.is_set():
                 self.reset_requested.clear()
                 last = time.monotonic()  # frames queued before the reset count from it
                 self.logic.reset(last)
-            if stop.wait(max(start + n * cycle - time.monotonic(), 0.0)):
+            # Wake at the cycle, or earlier when the silence limit runs out before it: the
+            # SAFE_STOP then goes out at once, not up to a cycle later (cyclic and on change).
+            due = start + n * cycle
+            silent = self.logic.silence_ends_s()
+            early = silent is not None and last < silent < due
+            if stop.wait(max((silent if early else due) - time.monotonic(), 0.0)):
                 break
             # Judge silence only on what is on the bus: every queued frame first, so that
             # a supervisor late on its cycle does not read its own lag as silence.
+            mode = self.logic.mode
             now = last = self.take_queued(io, fr, last, rx)
             self.logic.tick(now)
+            if early and self.logic.mode is mode:
+                continue  # a frame came in time: the cycle's frame goes out at its time
             try:
+                if self.sealer is not None and now >= next_sync:  # the link's full freshness
+                    io.send(*self.sealer.sync_frame())
+                    next_sync = max(next_sync + SYNC_CYCLE_S, now)
                 io.send(*self.state())
                 self.sent += 1
                 tx.ok(now)
             except (can.CanError, OSError) as exc:
                 tx.failed(exc, now)
+            if early:
+                continue  # the mode change's own frame: the cycle's still goes out at its time
             n += 1
             if time.monotonic() - (start + n * cycle) > 10 * cycle:
                 n = int((time.monotonic() - start) / cycle) + 1  # overrun: skip, do not burst

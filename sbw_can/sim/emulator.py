@@ -282,7 +282,8 @@ def info(contract: Contract) -> str:
         f"{'emulator total':>18s} {'':>5s} {'':>9s} {'':>9s} {100 * total_nom:>10.2f}"
         f" {100 * total_worst:>8.2f}"
     )
-    rest = bus_load(contract, ("DIAG_FaultStatus", "SUP_State"))
+    ours = ("DIAG_FaultStatus", "DIAG_Residuals", "SUP_State", "DIAG_FreshnessSync", "SUP_FreshnessSync")
+    rest = bus_load(contract, ours)
     all_worst = total_worst + sum(r[4] for r in rest)
     lines.append(
         f"{'with monitor+sup':>18s} {'':>5s} {'':>9s} {'':>9s} "

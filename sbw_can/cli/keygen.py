@@ -1,0 +1,99 @@
+"""`sbw-can keygen`: the links' keys; and the key and state options of the daemons.
+
+A key per link (`diag`: monitor -> supervisor, `sup`: supervisor -> the vehicle), each
+16 random bytes in `<dir>/<link>.key`, mode 0600. Both ends of a link hold the same key:
+install it with the units' `LoadCredential=` (docs/bus.md, key rotation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sbw_can.bus.secoc import Sealer, Verifier
+    from sbw_can.bus.wire import Layout
+
+LINKS = ("diag", "sup")
+
+
+def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
+    p = sub.add_parser("keygen", help="new keys for the authenticated status links (one file per link)")
+    p.add_argument("directory", type=Path, help="where to write diag.key and sup.key (created 0700)")
+    p.add_argument("--link", choices=LINKS, action="append", help="only this link's key (repeatable)")
+    p.add_argument("--force", action="store_true", help="replace existing keys (key rotation)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from sbw_can.bus.keys import write_key
+
+    args.directory.mkdir(mode=0o700, parents=True, exist_ok=True)
+    for link in args.link or LINKS:
+        path = args.directory / f"{link}.key"
+        try:
+            write_key(path, force=args.force)
+        except FileExistsError:
+            raise ValueError(f"{path} exists: --force replaces it (both ends need the new key)") from None
+        except OSError as exc:
+            raise ValueError(f"cannot write {path}: {exc.strerror or exc}") from None
+        print(f"{path}: new {link} key (16 bytes, mode 0600)")
+    return 0
+
+
+def add_auth(p: argparse.ArgumentParser) -> None:
+    """The daemons' --key-dir and --state-dir."""
+    p.add_argument(
+        "--key-dir", type=Path, default=None, metavar="DIR",
+        help="authenticate the status links with the keys DIR/diag.key, DIR/sup.key (sbw-can keygen); "
+        "default $CREDENTIALS_DIRECTORY (systemd's LoadCredential=); without either, frames go "
+        "unauthenticated (a warning says so)",
+    )  # fmt: skip
+    p.add_argument(
+        "--state-dir", type=Path, default=None, metavar="DIR",
+        help="where the links' freshness counters persist (default $STATE_DIRECTORY, else "
+        "$XDG_STATE_HOME/sbw-can or ~/.local/state/sbw-can)",
+    )  # fmt: skip
+
+
+def _state_dir(arg: Path | None) -> Path:
+    from sbw_can.bus.keys import state_dir
+
+    found = state_dir(arg)
+    if found is None:
+        base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local", "state")
+        found = Path(base) / "sbw-can"
+    try:
+        found.mkdir(mode=0o700, parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"state directory {found}: {exc.strerror or exc}") from None
+    return found
+
+
+def auth_links(
+    args: argparse.Namespace, layout: Layout, send: str | None, receive: str | None, log: logging.Logger
+) -> tuple[Sealer | None, Verifier | None]:
+    """The sealer of the link this daemon sends on and the verifier of the one it
+    receives, or (None, None) with a warning when no key is configured. Raises ValueError
+    (a missing or exposed key, a damaged state file): never a silent fall back to clear."""
+    from sbw_can.bus.keys import key_dir, load_key
+    from sbw_can.bus.secoc import sealer_for, verifier_for
+
+    where = key_dir(args.key_dir)
+    if where is None:
+        log.warning(
+            "no --key-dir and no $CREDENTIALS_DIRECTORY: status frames are NOT authenticated, any node "
+            "on the bus can forge them (E2E is not authentication; sbw-can keygen, docs/bus.md)"
+        )
+        return None, None
+    state = _state_dir(args.state_dir)
+    sealer = sealer_for(layout, send, load_key(where, send), state) if send else None
+    verifier = verifier_for(layout, receive, load_key(where, receive), state) if receive else None
+    ends = (f"sending on {send}" if send else "", f"verifying {receive}" if receive else "")
+    links = " and ".join(x for x in ends if x)
+    log.info("authenticated (SecOC profile 1: 8-bit freshness, 24-bit CMAC) %s; keys in %s, state in %s",
+             links, where, state)  # fmt: skip
+    return sealer, verifier
