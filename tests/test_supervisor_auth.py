@@ -148,3 +148,33 @@ def test_a_flood_of_failures_is_a_silent_monitor(layout, link) -> None:
         sup.on_message(m)
     assert sup.logic.mode is Mode.SAFE_STOP
     assert "failed authentication within 1 s" in sup.logic.changes[-1].cause
+
+
+def test_the_supervisor_s_metrics_are_its_counts(layout, link) -> None:
+    """The mode, its changes, the frames by status and the link's verdicts, at a scrape,
+    as the supervisor counted them (prometheus-client's own exposition and parser)."""
+    from prometheus_client import generate_latest
+    from prometheus_client.parser import text_string_to_metric_families
+
+    from sbw_can.diag.metrics import SupervisorMetrics
+
+    sup, mon = link
+    metrics = SupervisorMetrics(sup)
+    sup.on_message(mon.sync(0.0))
+    sent: list[float] = []  # the rogue's frames, one after each genuine one for a second
+    t = _run(sup, mon, 0.001, 1.0, rogue=lambda t: sent.append(t) or _forged(layout, D.YAW_RATE_SENSOR, 1))
+    _run(sup, mon, t, t + 0.1, D.YAW_RATE_SENSOR)
+    got = {
+        (s.name, tuple(sorted(s.labels.items()))): s.value
+        for fam in text_string_to_metric_families(generate_latest(metrics.registry).decode())
+        for s in fam.samples
+    }
+    assert got[("sbw_can_supervisor_mode", (("mode", "REDUNDANT_YAW_RATE_SENSOR"),))] == 1.0
+    assert got[("sbw_can_supervisor_mode", (("mode", "NORMAL"),))] == 0.0
+    assert got[("sbw_can_supervisor_mode_changes_total", (("mode", "REDUNDANT_YAW_RATE_SENSOR"),))] == 1
+    genuine, rogue = mon.sealer.sealed, len(sent)
+    assert got[("sbw_can_auth_verdicts_total", (("verdict", "OK"),))] == sup.rx.counts["OK"] == genuine
+    assert got[("sbw_can_auth_verdicts_total", (("verdict", "AUTH_FAILED"),))] == rogue
+    assert got[("sbw_can_auth_verdicts_total", (("verdict", "SYNCED"),))] == 1
+    assert got[("sbw_can_auth_failures_total", ())] == sup.logic.auth_failures == rogue
+    assert got[("sbw_can_supervisor_frames_received_total", (("status", "OK"),))] == genuine

@@ -187,8 +187,9 @@ def test_verify_fails_for_a_program_that_is_not_there(tmp_path):
         ("--interface", "can0", "--supervisor"),
         ("--interface", "can0", "--exec", "/home/someone/.venv/bin/sbw-can", "--user", "someone"),
         ("--interface", "can0", "--metrics-port", "9105", "--metrics-textfile", "/var/lib/prom/sbw-can.prom"),
+        ("--interface", "can0", "--supervisor", "--metrics-port", "9106"),
     ],
-    ids=["monitor", "monitor-user", "supervisor", "home", "metrics"],
+    ids=["monitor", "monitor-user", "supervisor", "home", "metrics", "supervisor-metrics"],
 )
 def test_every_unit_is_within_the_exposure_gate(tmp_path, args):
     """Issue 15's gate, as .ci/run applies it: exposure <= 1.5 (`--threshold=15`, systemd's
@@ -244,3 +245,22 @@ def test_an_installation_closed_to_others_is_warned_of(tmp_path):
     opened = subprocess.run(args, capture_output=True, text=True, timeout=60)
     if all(os.stat(p).st_mode & 0o001 for p in tmp_path.parents):  # pytest's own base may be 0700
         assert "cannot read" not in opened.stderr
+
+
+def test_the_units_load_their_keys_as_credentials_and_keep_their_freshness(tmp_path):
+    """LoadCredential= for each key the daemon needs (the supervisor both links', the
+    monitor its own), a StateDirectory= per unit; a missing key is a warning that says how
+    to make it."""
+    keys = tmp_path / "keys"
+    mon = unit("--interface", "can0", "--keys", str(keys))
+    sup = unit("--interface", "can0", "--supervisor", "--keys", str(keys))
+    assert f"LoadCredential=diag.key:{keys}/diag.key" in mon.splitlines()
+    assert not any(ln.startswith("LoadCredential=sup.key") for ln in mon.splitlines())
+    assert {f"LoadCredential={k}.key:{keys}/{k}.key" for k in ("diag", "sup")} <= set(sup.splitlines())
+    assert "StateDirectory=sbw-can-monitor" in mon and "StateDirectory=sbw-can-supervisor" in sup
+    out = subprocess.run([*SBW, "systemd-unit", "--interface", "can0", "--keys", str(keys)],
+                         capture_output=True, text=True)  # fmt: skip
+    assert f"sbw-can keygen {keys}" in out.stderr
+    bad = subprocess.run([*SBW, "systemd-unit", "--interface", "can0", "--keys", "rel/keys"],
+                         capture_output=True, text=True)  # fmt: skip
+    assert bad.returncode == 2 and "absolute" in bad.stderr

@@ -257,15 +257,20 @@ def enter(d: list[tuple[str, str]], cache: Path) -> dict[str, str]:
     for where, dirs, files in os.walk(cache):  # CacheDirectory= is the service user's
         for name in (".", *dirs, *files):
             os.chown(os.path.join(where, name), uid, gid)
+    state = keys.get("StateDirectory", "").split()
+    state_src = cache.with_name(cache.name + "-state")  # made and given to the service user while writable
+    if state:
+        state_src.mkdir(exist_ok=True)
+        os.chown(state_src, uid, gid)
     creds = [v.split(":", 1) for k, v in d if k == "LoadCredential"]
     if creds:  # a mount point made before the system goes read-only (the guest's /run is throwaway)
         os.makedirs(CREDENTIALS, exist_ok=True)
     read_only_everything()
     if creds:  # LoadCredential=: copies in a private read-only tmpfs, 0400, the service user's
         _mount("tmpfs", CREDENTIALS, "tmpfs", MS_NOSUID | MS_NODEV | MS_NOEXEC, "mode=0500")
-        for name, src in creds:
+        for name, path in creds:
             dst = os.path.join(CREDENTIALS, name)
-            with open(src, "rb") as f_in, open(dst, "wb") as f_out:
+            with open(path, "rb") as f_in, open(dst, "wb") as f_out:
                 f_out.write(f_in.read())
             os.chmod(dst, 0o400)
             os.chown(dst, uid, gid)
@@ -280,14 +285,10 @@ def enter(d: list[tuple[str, str]], cache: Path) -> dict[str, str]:
         _mount(str(cache), f"/var/cache/{names[0]}", None, MS_BIND)
         # a bind keeps its source's flags, made read-only above: writable again
         _mount(None, f"/var/cache/{names[0]}", None, MS_BIND | MS_REMOUNT | MS_NOSUID | MS_NODEV)
-    state = keys.get("StateDirectory", "").split()
     if state:  # StateDirectory=: writable, the service user's; the rest of /var/lib hidden
-        src = cache.with_name(cache.name + "-state")
-        src.mkdir(exist_ok=True)
-        os.chown(src, uid, gid)
         _mount("tmpfs", "/var/lib", "tmpfs", MS_NOSUID | MS_NODEV, "mode=755")
         os.mkdir(f"/var/lib/{state[0]}")
-        _mount(str(src), f"/var/lib/{state[0]}", None, MS_BIND)
+        _mount(str(state_src), f"/var/lib/{state[0]}", None, MS_BIND)
         _mount(None, f"/var/lib/{state[0]}", None, MS_BIND | MS_REMOUNT | MS_NOSUID | MS_NODEV)
     hide_homes(keys.get("ProtectHome", "no"), keys.get("BindReadOnlyPaths", "").split())
     private_dev()

@@ -11,6 +11,7 @@ import logging
 import signal
 import threading
 import time
+from collections.abc import Callable
 from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
@@ -22,8 +23,7 @@ from sbw_can.diag.episodes import freeze_heap
 if TYPE_CHECKING:
     import can
 
-    from sbw_can.diag.engine import MonitorEngine
-    from sbw_can.diag.metrics import MonitorMetrics
+    from sbw_can.diag.metrics import Exporter
 
 
 class StartupStopped(BaseException):
@@ -114,6 +114,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     add_calibration(p)
     add_profile(p)
     add_auth(p)
+    add_metrics(p)
+    p.set_defaults(func=run)
+
+
+def add_metrics(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--metrics-port", type=tcp_port, default=None, metavar="PORT",
         help="serve Prometheus metrics on http://127.0.0.1:PORT/metrics (needs sbw-can[metrics])",
@@ -123,17 +128,14 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="write the metrics to FILE every 15 s and at exit, for node-exporter's textfile collector "
         "(FILE ends in .prom; needs sbw-can[metrics])",
     )  # fmt: skip
-    p.set_defaults(func=run)
 
 
-def start_metrics(args: argparse.Namespace, engine: MonitorEngine) -> MonitorMetrics | None:
-    """The engine's metrics if asked for (ValueError: no prometheus-client, a port or file
-    that cannot be used), their endpoint up."""
+def start_metrics(args: argparse.Namespace, make: Callable[[], Exporter]) -> Exporter | None:
+    """The daemon's metrics (`make` builds its collector) if asked for, their endpoint up.
+    ValueError: no prometheus-client, a port or file that cannot be used."""
     if args.metrics_port is None and args.metrics_textfile is None:
         return None
-    from sbw_can.diag.metrics import MonitorMetrics
-
-    metrics = MonitorMetrics(engine)
+    metrics = make()
     if args.metrics_port is not None:
         try:
             metrics.serve(args.metrics_port)
@@ -157,11 +159,12 @@ def run(args: argparse.Namespace) -> int:
         log.info("starting: loading the compiled core (a first start compiles it, ~10 s)")
         from sbw_can.diag.daemon import SystemdNotifier, run_monitor
         from sbw_can.diag.engine import MonitorEngine
+        from sbw_can.diag.metrics import MonitorMetrics
 
         cal, layout, spec = engine_setup(args)
         engine = MonitorEngine(cal, layout, spec=spec)
-        metrics = start_metrics(args, engine)
         sealer, _ = auth_links(args, layout, send="diag", receive=None, log=log)
+        metrics = start_metrics(args, lambda: MonitorMetrics(engine, sealer))
         bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in engine.inputs.streams))
         notifier = SystemdNotifier()
         frozen = freeze_heap()

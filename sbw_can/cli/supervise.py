@@ -9,7 +9,7 @@ import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
 from sbw_can.cli.keygen import add_auth, auth_links
-from sbw_can.cli.monitor import DaemonSignals, stopped_in_startup
+from sbw_can.cli.monitor import DaemonSignals, add_metrics, start_metrics, stopped_in_startup
 from sbw_can.cli.vehicle import add_profile, bus_layout, profile_of
 from sbw_can.diag.episodes import freeze_heap
 
@@ -37,6 +37,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     )
     add_profile(p, "the status and supervisor frames on the IDs it names, one status frame per its step")
     add_auth(p)
+    add_metrics(p)
     p.set_defaults(func=run)
 
 
@@ -61,6 +62,9 @@ def run(args: argparse.Namespace) -> int:
             layout, grace_s=args.startup_grace, budget_s=args.coverage_budget, speed=speed,
             verifier=verifier, sealer=sealer,
         )  # fmt: skip
+        from sbw_can.diag.metrics import SupervisorMetrics
+
+        metrics = start_metrics(args, lambda: SupervisorMetrics(supervisor))
         # SIGUSR1: an operator's reset of the latched mode, taken by the loop at its next cycle
         signal.signal(signal.SIGUSR1, lambda signum, frame: supervisor.reset_requested.set())
         stop = signals.started()
@@ -72,10 +76,15 @@ def run(args: argparse.Namespace) -> int:
     log.info(
         "supervising %s (start-up %.2f s; %d objects frozen)", bus.channel_info, time.monotonic() - t0, frozen
     )
+    textfile = args.metrics_textfile
     try:
-        supervisor.run(bus, stop)
+        supervisor.run(
+            bus, stop, on_cycle=None if textfile is None else lambda: metrics.write_textfile(textfile)
+        )
     finally:
         bus.shutdown()
+        if textfile is not None:
+            metrics.write_textfile(textfile, force=True)
     counts = {} if verifier is None else {k.value: n for k, n in verifier.counts.items()}
     auth = f"; authentication {counts}" if counts else ""
     log.info("stopped in mode %s%s", supervisor.logic.mode.name, auth)

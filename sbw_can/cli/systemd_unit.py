@@ -120,11 +120,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     )
     p.add_argument(
         "--metrics-port", type=tcp_port, default=None, metavar="PORT",
-        help="the monitor's --metrics-port: the unit then allows AF_INET, to 127.0.0.1 only",
+        help="the daemon's --metrics-port: the unit then allows AF_INET, to 127.0.0.1 only",
     )  # fmt: skip
     p.add_argument(
         "--metrics-textfile", type=prom_file, default=None, metavar="FILE",
-        help="the monitor's --metrics-textfile (absolute): the unit may write FILE's directory",
+        help="the daemon's --metrics-textfile (absolute): the unit may write FILE's directory",
     )  # fmt: skip
     p.add_argument(
         "--keys", type=Path, default=KEYS_DIR, metavar="DIR",
@@ -227,8 +227,6 @@ def unit_text(args: argparse.Namespace) -> tuple[str, list[str]]:
         command += ["--dbc", str(args.dbc.resolve())]
         seen.append(str(args.dbc.resolve().parent))
     hardening = list(HARDENING)
-    if args.supervisor and (args.metrics_port is not None or args.metrics_textfile is not None):
-        raise ValueError("--metrics-port and --metrics-textfile are the monitor's")
     if args.metrics_port is not None:
         command += ["--metrics-port", str(args.metrics_port)]
         # the endpoint's socket: IPv4 on the loopback alone (exposure 1.2, under the 1.5 gate)

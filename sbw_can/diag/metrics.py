@@ -17,6 +17,7 @@ import logging
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -25,6 +26,10 @@ from sbw_can.bus import wire
 from sbw_can.bus.codec import OTHER_KINDS, STATUSES
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.feed import O_DIAG, O_STATUS
+
+if TYPE_CHECKING:
+    from sbw_can.bus.secoc import Sealer
+    from sbw_can.diag.supervisor import Supervisor
 
 # frame to status frame: the monitor's budget is a step (5 ms); the guest's tail is 100 ms
 LATENCY_BUCKETS_S = (0.0005, 0.001, 0.002, 0.003, 0.005, 0.01, 0.02, 0.05, 0.1, 0.5)
@@ -43,13 +48,45 @@ def _prometheus():
     return prometheus_client
 
 
-class MonitorMetrics:
+class Exporter:
+    """A registry with this collector in it, served on localhost or written to a textfile."""
+
+    def __init__(self) -> None:
+        self.registry = _prometheus().CollectorRegistry()
+        self._next_textfile = 0.0
+        self._textfile_failing = False
+
+    def serve(self, port: int) -> None:
+        """The /metrics endpoint on 127.0.0.1:port (a thread of prometheus_client's)."""
+        _prometheus().start_http_server(port, addr="127.0.0.1", registry=self.registry)
+
+    def write_textfile(self, path: Path, force: bool = False, strict: bool = False) -> None:
+        """The metrics into `path` for node-exporter's textfile collector (atomic: a
+        temporary file renamed), at most every TEXTFILE_EVERY_S unless `force`. OSError
+        only if `strict` (the start-up's check); otherwise a failed write is logged once
+        per episode and the daemon goes on: metrics never stop its work."""
+        now = time.monotonic()
+        if not (force or now >= self._next_textfile):
+            return
+        self._next_textfile = now + TEXTFILE_EVERY_S
+        try:
+            _prometheus().write_to_textfile(str(path), self.registry)
+            self._textfile_failing = False
+        except OSError as exc:
+            if strict:
+                raise
+            if not self._textfile_failing:
+                log.warning("metrics not written to %s: %s (the daemon goes on)", path, exc.strerror or exc)
+            self._textfile_failing = True
+
+
+class MonitorMetrics(Exporter):
     """A Prometheus collector over one engine, and the per-batch figures beside it."""
 
-    def __init__(self, engine: MonitorEngine) -> None:
+    def __init__(self, engine: MonitorEngine, sealer: Sealer | None = None) -> None:
+        super().__init__()
         pc = _prometheus()
-        self.engine = engine
-        self.registry = pc.CollectorRegistry()
+        self.engine, self.sealer = engine, sealer
         self.sent = self.send_failed = 0
         self.by_status = np.zeros(max(int(s) for s in fm.Status) + 1, dtype=np.int64)
         self.by_diagnosis = np.zeros(max(int(d) for d in fm.Diagnosis) + 1, dtype=np.int64)
@@ -62,8 +99,6 @@ class MonitorMetrics:
             buckets=STEP_BUCKETS_S, registry=self.registry,
         )  # fmt: skip
         self.registry.register(self)
-        self._next_textfile = 0.0
-        self._textfile_failing = False
 
     def batch(self, rows: int, sent: int, failed: int, t_last_frame: float, compute_s: float) -> None:
         """After a batch's status frames went out: `rows` steps, of which `sent` sent."""
@@ -134,6 +169,9 @@ class MonitorMetrics:
         )
         yield CounterMetricFamily("sbw_can_status_frames_send_failed", "DIAG_FaultStatus sends that failed",
                                   value=self.send_failed)  # fmt: skip
+        if self.sealer is not None:
+            yield CounterMetricFamily("sbw_can_frames_sealed", "Status frames authenticated",
+                                      value=self.sealer.sealed)  # fmt: skip
         moves = CounterMetricFamily("sbw_can_transitions", "Transitions of the monitor", labels=("what",))
         for what in ("status", "diagnosis", "timebase"):
             moves.add_metric((what,), sum(tr.what == what for tr in eng.transitions))
@@ -145,25 +183,43 @@ class MonitorMetrics:
             now.add_metric((d.name,), 1.0 if d.name == latched else 0.0)
         yield now
 
-    def serve(self, port: int) -> None:
-        """The /metrics endpoint on 127.0.0.1:port (a thread of prometheus_client's)."""
-        _prometheus().start_http_server(port, addr="127.0.0.1", registry=self.registry)
 
-    def write_textfile(self, path: Path, force: bool = False, strict: bool = False) -> None:
-        """The metrics into `path` for node-exporter's textfile collector (atomic: a
-        temporary file renamed), at most every TEXTFILE_EVERY_S unless `force`. OSError
-        only if `strict` (the start-up's check); otherwise a failed write is logged once
-        per episode and the monitor goes on: metrics never stop the diagnosis."""
-        now = time.monotonic()
-        if not (force or now >= self._next_textfile):
-            return
-        self._next_textfile = now + TEXTFILE_EVERY_S
-        try:
-            _prometheus().write_to_textfile(str(path), self.registry)
-            self._textfile_failing = False
-        except OSError as exc:
-            if strict:
-                raise
-            if not self._textfile_failing:
-                log.warning("metrics not written to %s: %s (the monitor goes on)", path, exc.strerror or exc)
-            self._textfile_failing = True
+class SupervisorMetrics(Exporter):
+    """A Prometheus collector over the supervisor: its mode and mode changes, the status
+    frames by E2E status, and the monitor link's verdicts, read at the scrape."""
+
+    def __init__(self, supervisor: Supervisor) -> None:
+        super().__init__()
+        self.supervisor = supervisor
+        self.registry.register(self)
+
+    def collect(self) -> Iterator:
+        from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
+
+        from sbw_can.bus.secoc import Verdict
+        from sbw_can.diag.supervisor import Mode
+
+        sup, logic = self.supervisor, self.supervisor.logic
+        mode = GaugeMetricFamily("sbw_can_supervisor_mode", "The mode in force (1 for it)", labels=("mode",))
+        for m in Mode:
+            mode.add_metric((m.name,), 1.0 if m is logic.mode else 0.0)
+        yield mode
+        changes = CounterMetricFamily("sbw_can_supervisor_mode_changes", "Mode changes, by the mode entered",
+                                      labels=("mode",))  # fmt: skip
+        for m in Mode:
+            changes.add_metric((m.name,), sum(c.new is m for c in logic.changes))
+        yield changes
+        frames = CounterMetricFamily("sbw_can_supervisor_frames_received", "Frames by receiver status",
+                                     labels=("status",))  # fmt: skip
+        for status, k in sorted(sup.rx.counts.items()):
+            frames.add_metric((status,), k)
+        yield frames
+        if sup.verifier is not None:
+            auth = CounterMetricFamily("sbw_can_auth_verdicts", "DIAG link frames by verdict",
+                                       labels=("verdict",))  # fmt: skip
+            for v in Verdict:
+                auth.add_metric((v.value,), sup.verifier.counts[v])
+            yield auth
+        yield CounterMetricFamily("sbw_can_auth_failures", "Status frames failing authentication",
+                                  value=logic.auth_failures)  # fmt: skip
+        yield CounterMetricFamily("sbw_can_state_frames_sent", "SUP_State frames sent", value=sup.sent)

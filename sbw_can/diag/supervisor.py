@@ -37,6 +37,7 @@ import math
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import IntEnum
 
@@ -374,10 +375,11 @@ class Supervisor:
                 return now
         return time.monotonic()
 
-    def run(self, bus: can.BusABC, stop: threading.Event) -> None:
+    def run(self, bus: can.BusABC, stop: threading.Event, on_cycle: Callable[[], None] | None = None) -> None:
         """Until `stop`, a cyclic task on monotonic deadlines of the DBC's SUP_State cycle:
-        take the queued frames, judge, send SUP_State. One wake a cycle, not one a frame:
-        in the emulated CI guest a wake for each of 250 frames/s took half a core."""
+        take the queued frames, judge, send SUP_State, call `on_cycle`. One wake a cycle,
+        not one a frame: in the emulated CI guest a wake for each of 250 frames/s took
+        half a core."""
         cycle = self.layout.cycle_s("SUP_State")
         io, fr = frame_io(bus), Frames.empty(BATCH)
         rx, tx = Episodes(log, "receive"), Episodes(log, "SUP_State send")
@@ -413,6 +415,8 @@ class Supervisor:
                 tx.failed(exc, now)
             if early:
                 continue  # the mode change's own frame: the cycle's still goes out at its time
+            if on_cycle is not None:
+                on_cycle()
             n += 1
             if time.monotonic() - (start + n * cycle) > 10 * cycle:
                 n = int((time.monotonic() - start) / cycle) + 1  # overrun: skip, do not burst
