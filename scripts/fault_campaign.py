@@ -66,20 +66,23 @@ def forged(contract, name: str, signals: dict, counter: int) -> bytes:
 
 
 def last_status(bus, diag_id: int, timeout: float = 5.0) -> bytes:
-    t_end = time.monotonic() + timeout
+    """The first status frame received from now on (not one queued before: see capture)."""
+    t_end, t_wall = time.monotonic() + timeout, time.time()
     while time.monotonic() < t_end:
         msg = bus.recv(0.5)
-        if msg is not None and msg.arbitration_id == diag_id:
+        if msg is not None and msg.arbitration_id == diag_id and msg.timestamp >= t_wall:
             return bytes(msg.data)
     raise TimeoutError("no DIAG_FaultStatus on the bus")
 
 
 def capture(bus, ids: tuple[int, ...], seconds: float) -> list:
-    """The frames of these identifiers seen for `seconds`: (monotonic time, id, data)."""
-    out, t_end = [], time.monotonic() + seconds
+    """The frames of these identifiers seen for `seconds`: (monotonic time, id, data). The
+    socket's queue holds frames of long before (the campaign's bus reads only now and
+    then): those received before the start (kernel stamps) are not taken."""
+    out, t_end, t_wall = [], time.monotonic() + seconds, time.time()
     while time.monotonic() < t_end:
         msg = bus.recv(0.05)
-        if msg is not None and msg.arbitration_id in ids:
+        if msg is not None and msg.arbitration_id in ids and msg.timestamp >= t_wall:
             out.append((time.monotonic(), msg.arbitration_id, bytes(msg.data)))
     return out
 
@@ -268,6 +271,7 @@ def main() -> int:
         )  # the SIGKILL's SAFE_STOP reset: the restarted monitor's frames taken?
         s.mark("reset")
         time.sleep(4.0)
+        s.mark("end")  # the teardown's SAFE_STOP (the monitor stopped first) is not judged
     finally:
         bus.shutdown()
         for proc in (mon, emu, sup):
@@ -385,7 +389,7 @@ class Judge:
         fv = [(t, sync.decode(d)["FreshnessValue"]) for t, i, d in self.frames if i == self.s.diag_sync]
         before = max((v for t, v in fv if t < ev["restart"]), default=0)
         first = min((v for t, v in fv if t > ev["restart"]), default=0)
-        normal = [m for t, m in self.modes if t > ev["reset"] + 1.0]
+        normal = [m for t, m in self.modes if ev["reset"] + 1.0 < t < ev["end"]]
         self.row(
             "monitor started again (as Restart= does), supervisor reset",
             "READY=1, ACTIVE; freshness above all before; NORMAL again",

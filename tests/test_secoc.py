@@ -6,9 +6,14 @@ from __future__ import annotations
 
 import os
 import stat
+import threading
+import time
+from collections import Counter
 
+import can
 import numpy as np
 import pytest
+from can.interfaces.virtual import VirtualBus
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 from e2e.p01 import E2E_P01_DATAID_BOTH, e2e_p01_check
@@ -226,3 +231,53 @@ def test_a_frame_sealed_alone_equals_one_sealed_in_a_block(tmp_path) -> None:
     rows = np.array([np.frombuffer(f, dtype=np.uint8) for f in frames])
     again.seal(rows)
     assert [r.tobytes() for r in rows] == one
+
+
+class _Unplugged(VirtualBus):
+    """python-can's virtual bus whose sends fail, as SocketCAN's with its interface down."""
+
+    down = False
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        if self.down:
+            raise can.CanOperationError("Network is down", error_code=100)
+        super().send(msg, timeout)
+
+
+def test_after_the_interface_comes_back_every_status_frame_verifies(cal, layout) -> None:
+    """The monitor's sends fail for 2 s (400 status frames' freshness taken, past the 8-bit
+    window of 256): a sync goes out before the next block is sealed, so the receiver
+    refuses only the frames sealed in the loop in which the interface came back (one, at
+    most two, ~5 ms: before, up to 1 s of frames, until the periodic sync)."""
+    from sbw_can.diag.daemon import run_monitor
+    from sbw_can.diag.engine import MonitorEngine
+
+    channel = f"unplug-{os.getpid()}"
+    mon = _Unplugged(channel=channel)
+    rx = can.Bus(interface="virtual", channel=channel)
+    key = _key(os.urandom(16))
+    engine = MonitorEngine(cal, layout)
+    stop = threading.Event()
+    sealer = secoc.sealer_for(layout, "diag", key, None)
+    th = threading.Thread(target=run_monitor, args=(mon, engine, stop), kwargs={"sealer": sealer})
+    th.start()
+    verifier = secoc.verifier_for(layout, "diag", key, None)
+    ids = (verifier.status_id, verifier.sync_id)
+    verdicts: list[list[secoc.Verdict]] = [[], []]  # before the outage, after it
+    for phase, seconds in ((0, 1.0), (None, 2.0), (1, 1.5)):
+        mon.down = phase is None
+        t_end = time.monotonic() + seconds
+        while time.monotonic() < t_end:
+            m = rx.recv(0.05)
+            if m is not None and m.arbitration_id in ids and phase is not None:
+                verdicts[phase].append(verifier.check(m.arbitration_id, bytes(m.data)).verdict)
+    stop.set()
+    th.join()
+    for b in (mon, rx):
+        b.shutdown()
+    after = Counter(verdicts[1])
+    assert Counter(verdicts[0])[secoc.Verdict.OK] > 100  # idle INIT frames at 200 Hz, sealed
+    assert after[secoc.Verdict.OK] > 150 and after[secoc.Verdict.SYNCED] >= 1
+    first_sync = verdicts[1].index(secoc.Verdict.SYNCED)
+    assert first_sync <= 2 and set(verdicts[1][:first_sync]) <= {secoc.Verdict.AUTH_FAILED}
+    assert set(verdicts[1][first_sync:]) == {secoc.Verdict.OK, secoc.Verdict.SYNCED}, after

@@ -135,19 +135,26 @@ def test_recorded_frames_sent_again_are_replays(link) -> None:
 
 
 def test_a_flood_of_failures_is_a_silent_monitor(layout, link) -> None:
-    """A brute force of the MAC beside the genuine frames: at the monitor's own rate it
-    stays below AUTH_FAIL_LIMIT in 1 s; a burst over it -> SAFE_STOP, as a silent monitor."""
+    """A brute force of the MAC beside the genuine frames: at the monitor's own rate for
+    12 s (2,000 failures in any 10 s) it stays below AUTH_FAIL_LIMIT; a burst past the
+    limit -> SAFE_STOP, as a silent monitor."""
     sup, mon = link
     sup.on_message(mon.sync(0.0))
     t = _run(sup, mon, 0.001, 1.5)
-    t = _run(sup, mon, t, t + 1.2, rogue=lambda t: _forged(layout, D.YAW_RATE_SENSOR, 3))
-    assert sup.logic.mode is Mode.NORMAL and 240 <= sup.logic.auth_failures <= 241
-    for k in range(AUTH_FAIL_LIMIT - 200 + 1):  # the last second's 200, and these
-        m = _forged(layout, D.YAW_RATE_SENSOR, k % 15)
-        m.timestamp = t
-        sup.on_message(m)
+    t = _run(sup, mon, t, t + 12.0, rogue=lambda t: _forged(layout, D.YAW_RATE_SENSOR, 3))
+    assert sup.logic.mode is Mode.NORMAL and 2399 <= sup.logic.auth_failures <= 2401
+
+    def burst(n: int) -> None:
+        for k in range(n):
+            m = _forged(layout, D.YAW_RATE_SENSOR, k % 15)
+            m.timestamp = t
+            sup.on_message(m)
+
+    burst(AUTH_FAIL_LIMIT - 2000 - 100)  # the last 10 s's 2,000, and these: below
+    assert sup.logic.mode is Mode.NORMAL
+    burst(105)
     assert sup.logic.mode is Mode.SAFE_STOP
-    assert "failed authentication within 1 s" in sup.logic.changes[-1].cause
+    assert "failed authentication within 10 s" in sup.logic.changes[-1].cause
 
 
 def test_the_supervisor_s_metrics_are_its_counts(layout, link) -> None:

@@ -143,10 +143,16 @@ def run_monitor(
     if notifier is not None:
         notifier.notify("READY=1")
     next_idle = next_sync = time.monotonic()
+    synced_failures = 0  # status sends failed, as counted when the last sync went out
     while not stop.is_set():
-        if sealer is not None and time.monotonic() >= next_sync:
-            _send(reader, *sealer.sync_frame(), tx_aux)
-            next_sync = max(next_sync + SYNC_CYCLE_S, time.monotonic())
+        # the link's full freshness every SYNC_CYCLE_S, and first after failed status sends
+        # (the interface down): their freshness values were taken, and a gap past the 8-bit
+        # window would make the receivers refuse the frames until the next sync
+        synced_failures = min(synced_failures, tx.failures)
+        if sealer is not None and (time.monotonic() >= next_sync or tx.failures > synced_failures):
+            if _send(reader, *sealer.sync_frame(), tx_aux):
+                next_sync = max(next_sync + SYNC_CYCLE_S, time.monotonic())
+                synced_failures = tx.failures
         t_wait = time.time()
         try:
             n = reader.read(fr, T)

@@ -12,7 +12,7 @@ State machine (`SupervisorLogic`), on DIAG_FaultStatus frames that pass authenti
     a redundancy mode --a different diagnosis, or not diagnosing--> SAFE_STOP
     any mode --no good DIAG_FaultStatus for 10 cycle times (50 ms)---> SAFE_STOP
     any mode --MonitorState INPUT_INVALID without pause for 500 ms---> SAFE_STOP
-    any mode --more than 250 frames failing authentication in 1 s---> SAFE_STOP
+    any mode --more than 2,500 frames failing authentication in 10 s-> SAFE_STOP
     start --monitor not ACTIVE within the start-up window (10 s)----> SAFE_STOP
     SAFE_STOP and MONITOR_DEGRADED hold until the supervisor is reset (SIGUSR1, `reset`)
     or restarted.
@@ -81,13 +81,15 @@ BLIND_BUDGET_S = 0.100  # fault-tolerant time interval of steering (ISO 26262-1 
 # SUSPENDED step is counted as blind only at or above this speed (or with it unknown).
 MOVING_M_S = 3.0
 BLIND = (fm.Status.INIT, fm.Status.INPUT_INVALID)
-# Frames failing authentication (forged, replayed) in any 1 s, at most: a genuine stream
-# has none; a lone spoof, a rogue at 100 Hz, NONE frames after each genuine one (200 Hz)
-# stay below and move nothing, their frames dropped. More is a flood past the monitor's
-# own rate, or a brute force of the 24-bit MAC, which this bounds to 250 tries/s: 2^24
-# tries, 18.6 h on average, for one forged frame. Taken as the silent monitor it is.
-AUTH_FAIL_LIMIT = 250
-AUTH_WINDOW_S = 1.0
+# Frames failing authentication (forged, replayed) in any 10 s, at most: a genuine stream
+# has none; a lone spoof, a rogue at 100 Hz, NONE frames after each genuine one, a replay
+# of up to 12 s of the monitor's own frames at their 200 Hz stay below and move nothing,
+# their frames dropped. More is a flood past the monitor's own rate, or a brute force of
+# the 24-bit MAC, which this bounds to 250 tries/s: 2^24 tries, 18.6 h on average, for
+# one forged frame. Taken as the silent monitor it is. A window of 10 s, not 1 s: a
+# replayed burst bunched by a stalled sender must not cross it.
+AUTH_FAIL_LIMIT = 2500
+AUTH_WINDOW_S = 10.0
 AUTH_REPORT_S = 10.0  # a failing link's warnings, at most one per this
 BATCH = 64  # frames read at a time
 DRAIN_MAX = 1024  # frames taken before a cycle's SUP_State at most: a flood must not hold it back
@@ -405,7 +407,9 @@ class Supervisor:
             if early and self.logic.mode is mode:
                 continue  # a frame came in time: the cycle's frame goes out at its time
             try:
-                if self.sealer is not None and now >= next_sync:  # the link's full freshness
+                # the link's full freshness, every SYNC_CYCLE_S and first after failed sends:
+                # frames lost past the 8-bit window would fail at the receivers until it
+                if self.sealer is not None and (now >= next_sync or tx.failures):
                     io.send(*self.sealer.sync_frame())
                     next_sync = max(next_sync + SYNC_CYCLE_S, now)
                 io.send(*self.state())
