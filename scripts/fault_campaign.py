@@ -145,7 +145,7 @@ class Session:
         subprocess.run([*SBW, "keygen", str(self.keys)], check=True, capture_output=True)
         self.events: dict[str, float] = {}
         self.injected = {"diag": 0, "sup": 0}
-        self.records = [d / "candump.log"]
+        self.records = [d / "candump.log"]  # one, through the interface's down and up
         self.dump = record(self.records[0])
 
     def auth(self, who: str) -> list[str]:
@@ -198,9 +198,6 @@ class Session:
         time.sleep(2.0)
         subprocess.run(["ip", "link", "set", BUS[-1], "up"], check=True)
         self.mark("up")
-        end_record(self.dump)  # candump ends with the interface: a new recording from here
-        self.records.append(self.d / "candump2.log")
-        self.dump = record(self.records[-1])
 
     def flood(self, mon) -> float:
         """cangen at the full bus rate for flood_s; the monitor's CPU share meanwhile."""

@@ -125,8 +125,10 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> t
 
 
 def record(path: Path) -> subprocess.Popen:
-    """candump -L of everything on the bus, into path."""
-    return subprocess.Popen(["candump", "-L", IFACE], stdout=open(path, "w"), stderr=subprocess.DEVNULL)
+    """candump -L of everything on the bus, into path; -D: on through the interface going
+    down and up (without it candump ends, and a recording started after `up` misses the
+    first frames, among them the monitor's sync)."""
+    return subprocess.Popen(["candump", "-D", "-L", IFACE], stdout=open(path, "w"), stderr=subprocess.DEVNULL)
 
 
 def end_record(dump: subprocess.Popen) -> None:
