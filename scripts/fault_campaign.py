@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import os
+import re
 import signal
 import sys
 import time
@@ -124,6 +125,8 @@ def host_rows() -> int:
 
 
 NORMAL_STATUS = {"Diagnosis": 0, "MonitorState": 1, "SlowFault": 0}
+# a mode change in the supervisor's log: its stamp, then new mode and cause
+CHANGE = re.compile(r"(\S+ \S+),(\d{3}) sbw_can\.diag\.supervisor \w+ t=\+\S+ s \w+ -> (\w+): (.*)")
 YAW_RATE = {"Diagnosis": 2, "MonitorState": 1, "SlowFault": 0}
 FLOOD_GAP_MS = "0.222"  # 4,500 frames/s: a 500 kbit/s bus full of 8-byte frames
 
@@ -315,6 +318,17 @@ class Judge:
     def moved(self, t0: float, t1: float) -> list[int]:
         return sorted({m for t, m in self.modes if t0 < t < t1} - {NORMAL})
 
+    def changes(self, t0: float, t1: float) -> list[tuple[str, str]]:
+        """The supervisor's mode changes between t0 and t1 as its log gives them: (new
+        mode, cause). Its stamps are local time to the millisecond, as time.time()'s."""
+        out = []
+        for line in (self.s.d / "supervisor.err").read_text().splitlines():
+            if m := CHANGE.match(line):
+                t = time.mktime(time.strptime(m[1], "%Y-%m-%d %H:%M:%S")) + int(m[2]) / 1000
+                if t0 < t < t1:
+                    out.append((m[3], m[4]))
+        return out
+
     def refused(self, counts) -> int:
         return sum(n for v, n in counts.items() if v.value in ("AUTH_FAILED", "REPLAYED"))
 
@@ -325,8 +339,12 @@ class Judge:
             ("rogue DIAG_FaultStatus at 100 Hz for 2 s, its own counter 0, 1, 2, ...", "rogue", "rogue_end"),
             ("the monitor's own frames of 1.2 s, recorded, sent again 1 s later", "replay", "replay_end"),
         ):
-            m = self.moved(ev[t0], ev[t1] + 0.5)
-            self.row(done, "supervisor stays NORMAL", f"modes: {m or 'NORMAL only'}", not m)
+            # moved by them: to the forged diagnosis' mode, or for their failed authentication;
+            # a change of another cause in the window (the guest's stalls) is shown with it
+            got = self.changes(ev[t0], ev[t1] + 0.5)
+            ok = not any(new == "REDUNDANT_YAW_RATE_SENSOR" or "authentication" in why for new, why in got)
+            said = "; ".join(f"{new} ({why})" for new, why in got) or "NORMAL only"
+            self.row(done, "supervisor's mode not moved by them", f"modes: {said}", ok)
         n = self.refused(self.sup_counts)
         self.row(
             "5 forged SUP_State (Mode SAFE_STOP, valid CRC, no key)",

@@ -246,9 +246,10 @@ class _Unplugged(VirtualBus):
 
 def test_after_the_interface_comes_back_every_status_frame_verifies(cal, layout) -> None:
     """The monitor's sends fail for 2 s (400 status frames' freshness taken, past the 8-bit
-    window of 256): a sync goes out before the next block is sealed, so the receiver
-    refuses only the frames sealed in the loop in which the interface came back (one, at
-    most two, ~5 ms: before, up to 1 s of frames, until the periodic sync)."""
+    window of 256): a sync goes out before the next block is sealed, so the receiver takes
+    every frame after the outage. (A frame may be refused if the interface comes back in
+    the microseconds between a failed sync and the block's sends: at most two here; before
+    the rule, up to 1 s of frames, until the periodic sync.)"""
     from sbw_can.diag.daemon import run_monitor
     from sbw_can.diag.engine import MonitorEngine
 

@@ -143,16 +143,14 @@ def run_monitor(
     if notifier is not None:
         notifier.notify("READY=1")
     next_idle = next_sync = time.monotonic()
-    synced_failures = 0  # status sends failed, as counted when the last sync went out
+    # A sync frame is due before the next sealed frames: at the start, every SYNC_CYCLE_S,
+    # and after failed status sends (the interface down), whose freshness values were
+    # taken: a gap past the 8-bit window would have the receivers refuse the frames until
+    # a sync. Sent before a block is sealed, so that the block's frames are newer than it.
+    resync = sealer is not None
     while not stop.is_set():
-        # the link's full freshness every SYNC_CYCLE_S, and first after failed status sends
-        # (the interface down): their freshness values were taken, and a gap past the 8-bit
-        # window would make the receivers refuse the frames until the next sync
-        synced_failures = min(synced_failures, tx.failures)
-        if sealer is not None and (time.monotonic() >= next_sync or tx.failures > synced_failures):
-            if _send(reader, *sealer.sync_frame(), tx_aux):
-                next_sync = max(next_sync + SYNC_CYCLE_S, time.monotonic())
-                synced_failures = tx.failures
+        if sealer is not None and time.monotonic() >= next_sync:
+            resync, next_sync = True, max(next_sync + SYNC_CYCLE_S, time.monotonic())
         t_wait = time.time()
         try:
             n = reader.read(fr, T)
@@ -170,10 +168,12 @@ def run_monitor(
             compute_s += time.perf_counter() - t_engine
             status = engine.out.d[:count]
             if sealer is not None:
+                resync = resync and not _send(reader, *sealer.sync_frame(), tx_aux)
                 sealer.seal(status)  # in place: the rows engine.row reads
             res = engine.residual_rows(count) if engine.residuals_id is not None else None
             for k in range(count):
-                sent += _send(reader, engine.diag_id, status[k].tobytes(), tx)
+                ok = _send(reader, engine.diag_id, status[k].tobytes(), tx)
+                sent, resync = sent + ok, resync or (sealer is not None and not ok)
                 if res is not None:
                     _send(reader, engine.residuals_id, res[k].tobytes(), tx_aux)
                 if on_status is not None:
@@ -186,7 +186,11 @@ def run_monitor(
             # Up, but no input has come yet: say so every cycle (MonitorState INIT), so a
             # supervisor knows the monitor is alive and not yet diagnosing.
             idle = engine.idle_frame()
-            ok = _send(reader, engine.diag_id, idle if sealer is None else sealer.seal_bytes(idle), tx)
+            if sealer is not None:
+                resync = resync and not _send(reader, *sealer.sync_frame(), tx_aux)
+                idle = sealer.seal_bytes(idle)
+            ok = _send(reader, engine.diag_id, idle, tx)
+            resync = resync or (sealer is not None and not ok)
             if metrics is not None:
                 metrics.batch(0, int(ok), int(not ok), math.nan, 0.0)
             next_idle = max(next_idle + T, time.monotonic() - T)

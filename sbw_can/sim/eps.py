@@ -115,7 +115,8 @@ def eps_params(
 N_CARRY = plant.N_X
 
 
-@njit(cache=True)
+# nogil: the emulator's thread that simulates pieces ahead must not stall its sender
+@njit(cache=True, nogil=True)
 def _integrate(tp, ep, k_t_truth, hw, s0, tq_noise, carry, n_sub, x_log, i_log, tq_log, ay_log):
     """RK4 at the controller's 1 kHz from step s0, logging every `n_sub`-th step.
 

@@ -197,7 +197,8 @@ INTEG = N_X
 N_CARRY = N_X + 1
 
 
-@njit(cache=True)
+# nogil: the emulator's thread that simulates pieces ahead must not stall its sender
+@njit(cache=True, nogil=True)
 def _integrate(p, cmd, s0, steer_noise, carry, n_sub, x_log, i_log, ay_log, steer_meas_log):
     """RK4 over the 1 kHz controller grid from controller step s0, logging every
     `n_sub`-th step into the logs' rows; `carry` holds x and the PID integral in and out,
