@@ -13,9 +13,11 @@ Rows:
 - the emulator stopped (SIGSTOP) for 300 ms, then continued: no diagnosis;
 - `ip link set vcan0 down`, 2 s, `up`: both daemons live, the monitor's status frames come
   back (time from up), the supervisor reads the silence as SAFE_STOP;
-- a flood of other frames at the full bus rate (4,500 frames/s, cangen) for --flood-s
-  (default 60 s; the issue's 10 min with --flood-s 600): status frames missed (the E2E
-  counter's gaps), false diagnoses, the monitor's CPU;
+- a flood of other frames by cangen for --flood-s (default 60 s; the issue's 10 min with
+  --flood-s 600), a frame every --flood-gap ms (default 0.222: 4,500 frames/s, a 500
+  kbit/s bus full of 8-byte frames; 0: as fast as cangen goes): the rate reached, status
+  frames missed (the E2E counter's gaps), false diagnoses, the share of steps with the
+  inputs intact (ACTIVE), the monitor's CPU;
 - the monitor killed (SIGKILL): the supervisor in SAFE_STOP within 60 ms of its last frame;
 - the monitor started again, as systemd's Restart= does: time to READY=1 and to its first
   ACTIVE status frame; its freshness goes on above every value sent before (none reused),
@@ -128,18 +130,18 @@ NORMAL_STATUS = {"Diagnosis": 0, "MonitorState": 1, "SlowFault": 0}
 # a mode change in the supervisor's log: its stamp, then new mode and cause
 CHANGE = re.compile(r"(\S+ \S+),(\d{3}) sbw_can\.diag\.supervisor \w+ t=\+\S+ s \w+ -> (\w+): (.*)")
 YAW_RATE = {"Diagnosis": 2, "MonitorState": 1, "SlowFault": 0}
-FLOOD_GAP_MS = "0.222"  # 4,500 frames/s: a 500 kbit/s bus full of 8-byte frames
+FLOOD_ID = 0x7FF
 
 
 class Session:
     """The daemons on vcan0 with their keys, the recording, and what the campaign did."""
 
-    def __init__(self, d: Path, flood_s: float) -> None:
+    def __init__(self, d: Path, flood_s: float, flood_gap_ms: str) -> None:
         import subprocess
 
         from sbw_can.bus.contract import load_contract
 
-        self.d, self.flood_s = d, flood_s
+        self.d, self.flood_s, self.flood_gap_ms = d, flood_s, flood_gap_ms
         self.contract = c = load_contract()
         self.diag_id, self.diag_sync = (
             c.message(n).frame_id for n in ("DIAG_FaultStatus", "DIAG_FreshnessSync")
@@ -203,11 +205,11 @@ class Session:
         self.mark("up")
 
     def flood(self, mon) -> float:
-        """cangen at the full bus rate for flood_s; the monitor's CPU share meanwhile."""
+        """cangen for flood_s, a frame every flood_gap_ms; the monitor's CPU share meanwhile."""
         import subprocess
 
         cpu0, self.events["flood"] = cpu_s(mon.pid), time.time()
-        gen = subprocess.Popen(["cangen", BUS[-1], "-g", FLOOD_GAP_MS, "-I", "7FF", "-L", "8", "-D", "r"])
+        gen = subprocess.Popen(["cangen", BUS[-1], "-g", self.flood_gap_ms, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r"])
         time.sleep(self.flood_s)
         gen.terminate()
         gen.wait(timeout=10)
@@ -219,6 +221,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--keep", type=Path, default=None, help="copy the records and logs here")
     ap.add_argument("--flood-s", type=float, default=60.0, help="length of the flood (the issue's: 600)")
+    ap.add_argument("--flood-gap", default="0.222", metavar="MS", help="cangen's gap (0: as fast as it goes)")
     args = ap.parse_args()
     reason = vcan_reason()
     if reason:
@@ -227,7 +230,7 @@ def main() -> int:
     import can
 
     d = workdir()
-    s = Session(d, args.flood_s)
+    s = Session(d, args.flood_s, args.flood_gap)
     mon = s.monitor("monitor.err")
     sup = start([*SBW, "supervise", *BUS, *GUEST_SUPERVISOR, *s.auth("supervisor")], d / "supervisor.err")
     emu = start([*SBW, "emulate", *BUS, *emulate_args(CAMPAIGN | {"duration": 240 + args.flood_s})],
@@ -378,11 +381,14 @@ class Judge:
         during = [f for f in self.status if t0 <= f[0] <= t1]
         named = sorted({sig["Diagnosis"] for _, _, sig in during} - {0})
         gaps = missed(during)
+        rate = sum(t0 <= t <= t1 and i == FLOOD_ID for t, i, _ in self.frames) / (t1 - t0)
+        active = sum(sig["MonitorState"] == 1 for _, _, sig in during) / max(len(during), 1)
         self.row(
-            f"flood of ID 0x7FF at 4,500 frames/s for {t1 - t0:.0f} s (cangen)",
+            f"flood of ID 0x{FLOOD_ID:X}, cangen -g {self.s.flood_gap_ms}, for {t1 - t0:.0f} s",
             "0 status frames missed, no diagnosis",
-            f"{len(during)} status frames, {gaps} missed; diagnoses {named or 'none'}; "
-            f"monitor CPU {100 * cpu:.0f} % (guest)",
+            f"{rate:,.0f} frames/s reached; {len(during)} status frames, {gaps} missed; diagnoses "
+            f"{named or 'none'}; inputs intact (ACTIVE) {100 * active:.1f} % of steps; monitor CPU "
+            f"{100 * cpu:.0f} % (guest)",
             gaps == 0 and not named and bool(during),
         )
 
