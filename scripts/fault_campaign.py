@@ -209,7 +209,9 @@ class Session:
         import subprocess
 
         cpu0, self.events["flood"] = cpu_s(mon.pid), time.time()
-        gen = subprocess.Popen(["cangen", BUS[-1], "-g", self.flood_gap_ms, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r"])
+        gen = subprocess.Popen(
+            ["cangen", BUS[-1], "-g", self.flood_gap_ms, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r"]
+        )
         time.sleep(self.flood_s)
         gen.terminate()
         gen.wait(timeout=10)
