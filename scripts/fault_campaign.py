@@ -5,24 +5,19 @@ authenticated with keys of `sbw-can keygen`), then each fault in turn; prints on
 fault: what was done, what was expected, what was measured, pass or fail.
 
 Rows:
-- forged DIAG_FaultStatus without the key (valid E2E CRC, the next counter, Diagnosis
-  YAW_RATE_SENSOR), once; then a rogue with its own counter at 100 Hz for 2 s; then the
-  monitor's own frames, recorded, sent again 1 s later: the supervisor's mode never moves;
-- forged SUP_State (Mode SAFE_STOP, valid CRC, no key): its receivers' verification refuses
-  each (the recording audited with the keys);
+- forged DIAG_FaultStatus without the key (valid E2E CRC, next counter, YAW_RATE_SENSOR)
+  once; a rogue with its own counter at 100 Hz for 2 s; the monitor's own frames, recorded,
+  sent again 1 s later; forged SUP_State (Mode SAFE_STOP): none moves the supervisor, each
+  is refused (the recording audited with the keys);
 - the emulator stopped (SIGSTOP) for 300 ms, then continued: no diagnosis;
-- `ip link set vcan0 down`, 2 s, `up`: both daemons live, the monitor's status frames come
-  back (time from up), the supervisor reads the silence as SAFE_STOP;
-- a flood of other frames by cangen for --flood-s (default 60 s; the issue's 10 min with
-  --flood-s 600), a frame every --flood-gap ms (default 0.222: 4,500 frames/s, a 500
-  kbit/s bus full of 8-byte frames; 0: as fast as cangen goes): the rate reached, status
-  frames missed (the E2E counter's gaps), false diagnoses, the share of steps with the
-  inputs intact (ACTIVE), the monitor's CPU;
+- `ip link set vcan0 down`, 2 s, `up`: both daemons live, status frames come back, the
+  supervisor reads the silence as SAFE_STOP;
+- cangen's flood for --flood-s (60 s; the issue's 600), a frame every --flood-gap ms (0.222:
+  4,500 frames/s, a 500 kbit/s bus full; 0: as fast as it goes): the bus's rate (interface
+  counters), status frames missed (E2E counter gaps), diagnoses, steps ACTIVE, monitor CPU;
 - the monitor killed (SIGKILL): the supervisor in SAFE_STOP within 60 ms of its last frame;
-- the monitor started again, as systemd's Restart= does: time to READY=1 and to its first
-  ACTIVE status frame; its freshness goes on above every value sent before (none reused),
-  and the supervisor, reset, takes its frames again;
-- every injected frame: 0 accepted (the whole recording verified with the keys).
+- the monitor started again, as systemd's Restart= does: time to READY=1 and to ACTIVE; its
+  freshness above every value sent before; the supervisor, reset, takes its frames again.
 
 The guest runs Python ~16-20x slower than the host: its times are not hardware figures.
 """
@@ -102,6 +97,11 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def bus_frames() -> int:
+    """Frames the interface has carried (vcan counts each frame sent as received too)."""
+    return int(Path(f"/sys/class/net/{BUS[-1]}/statistics/rx_packets").read_text())
+
+
 def time_to_ready(bus_args: list[str]) -> float:
     """Seconds from starting `sbw-can monitor` to its READY=1."""
     import subprocess
@@ -151,7 +151,8 @@ class Session:
         self.events: dict[str, float] = {}
         self.injected = {"diag": 0, "sup": 0}
         self.records = [d / "candump.log"]  # one, through the interface's down and up
-        self.dump = record(self.records[0])
+        self.dump = record(self.records[0], without=FLOOD_ID)
+        self.flood_frames = 0  # frames on the bus during the flood, by the interface's counter
 
     def auth(self, who: str) -> list[str]:
         return ["--key-dir", str(self.keys), "--state-dir", str(self.d / f"state-{who}")]
@@ -208,7 +209,7 @@ class Session:
         """cangen for flood_s, a frame every flood_gap_ms; the monitor's CPU share meanwhile."""
         import subprocess
 
-        cpu0, self.events["flood"] = cpu_s(mon.pid), time.time()
+        cpu0, n0, self.events["flood"] = cpu_s(mon.pid), bus_frames(), time.time()
         gen = subprocess.Popen(
             ["cangen", BUS[-1], "-g", self.flood_gap_ms, "-I", f"{FLOOD_ID:X}", "-L", "8", "-D", "r"]
         )
@@ -216,6 +217,7 @@ class Session:
         gen.terminate()
         gen.wait(timeout=10)
         self.mark("flood_end")
+        self.flood_frames = bus_frames() - n0
         return (cpu_s(mon.pid) - cpu0) / (self.events["flood_end"] - self.events["flood"])
 
 
@@ -383,12 +385,12 @@ class Judge:
         during = [f for f in self.status if t0 <= f[0] <= t1]
         named = sorted({sig["Diagnosis"] for _, _, sig in during} - {0})
         gaps = missed(during)
-        rate = sum(t0 <= t <= t1 and i == FLOOD_ID for t, i, _ in self.frames) / (t1 - t0)
+        rate = self.s.flood_frames / (t1 - t0)  # all of the bus's, the flood's and the rest
         active = sum(sig["MonitorState"] == 1 for _, _, sig in during) / max(len(during), 1)
         self.row(
             f"flood of ID 0x{FLOOD_ID:X}, cangen -g {self.s.flood_gap_ms}, for {t1 - t0:.0f} s",
             "0 status frames missed, no diagnosis",
-            f"{rate:,.0f} frames/s reached; {len(during)} status frames, {gaps} missed; diagnoses "
+            f"{rate:,.0f} frames/s on the bus; {len(during)} status frames, {gaps} missed; diagnoses "
             f"{named or 'none'}; inputs intact (ACTIVE) {100 * active:.1f} % of steps; monitor CPU "
             f"{100 * cpu:.0f} % (guest)",
             gaps == 0 and not named and bool(during),

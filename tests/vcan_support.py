@@ -124,11 +124,13 @@ def stop(proc: subprocess.Popen, sig=signal.SIGTERM, timeout: float = 10.0) -> t
     return rc, time.monotonic() - t0
 
 
-def record(path: Path) -> subprocess.Popen:
-    """candump -L of everything on the bus, into path; -D: on through the interface going
-    down and up (without it candump ends, and a recording started after `up` misses the
-    first frames, among them the monitor's sync)."""
-    return subprocess.Popen(["candump", "-D", "-L", IFACE], stdout=open(path, "w"), stderr=subprocess.DEVNULL)
+def record(path: Path, without: int | None = None) -> subprocess.Popen:
+    """candump -L of everything on the bus (but the identifier `without`, refused by the
+    kernel's filter before candump's queue: a flood of it cannot make candump drop the
+    rest), into path; -D: on through the interface going down and up (without it candump
+    ends, and a recording started after `up` misses the first frames)."""
+    where = IFACE if without is None else f"{IFACE},{without:03X}~7FF"
+    return subprocess.Popen(["candump", "-D", "-L", where], stdout=open(path, "w"), stderr=subprocess.DEVNULL)
 
 
 def end_record(dump: subprocess.Popen) -> None:
