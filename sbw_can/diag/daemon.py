@@ -129,7 +129,7 @@ def run_monitor(
     is set. Never raises on input. `on_status` gets every status frame, `on_batch` is
     called after each batch, `metrics` gets each batch's figures (sbw_can.diag.metrics),
     `sealer` authenticates the status frames (sbw_can.bus.secoc; None: sent without) and
-    sends the link's sync frame at the start and every SYNC_CYCLE_S."""
+    sends the link's sync frame at the start, every SYNC_CYCLE_S and after failed sends."""
     T = engine.cal.T_s_s
     _enlarge_receive_buffer(bus)
     reader = frame_io(bus)
