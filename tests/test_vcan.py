@@ -190,7 +190,8 @@ def test_replay_of_the_recording_gives_the_live_decisions(session, ids):
     assert r.returncode == 0, r.stderr
     first_input = min(t for t, i, _ in session["frames"] if i == ids.actuator)
     live = [d for t, i, d in session["frames"] if i == ids.diag and t >= first_input]  # the steps'
-    replayed = [d for _, _, d in read_candump(out)]
+    # the status frames (the residuals' DIAG_Residuals lines come between them)
+    replayed = [d for _, i, d in read_candump(out) if i == ids.diag]
     assert contiguous(replayed)
     live, replayed = aligned(live, replayed, ids.diag)
     n = min(len(live), len(replayed))
