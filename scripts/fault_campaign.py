@@ -150,8 +150,8 @@ class Session:
         subprocess.run([*SBW, "keygen", str(self.keys)], check=True, capture_output=True)
         self.events: dict[str, float] = {}
         self.injected = {"diag": 0, "sup": 0}
-        self.records = [d / "candump.log"]  # one, through the interface's down and up
-        self.dump = record(self.records[0], without=FLOOD_ID)
+        self.record = d / "candump.log"  # one, through the interface's down and up
+        self.dump = record(self.record, without=FLOOD_ID)
         self.flood_frames = 0  # frames on the bus during the flood, by the interface's counter
 
     def auth(self, who: str) -> list[str]:
@@ -313,7 +313,7 @@ class Judge:
 
     def __init__(self, s: Session) -> None:
         self.s, self.ev, c = s, s.events, s.contract
-        self.frames = [f for path in s.records for f in read_candump(path)]
+        self.frames = read_candump(s.record)
         sup, self.sup_counts = authentic(self.frames, c, "sup", s.keys)
         self.modes = [(t, sig["Mode"]) for t, _, sig in sup]
         self.status, self.diag_counts = authentic(self.frames, c, "diag", s.keys)
@@ -321,9 +321,6 @@ class Judge:
 
     def row(self, done: str, expected: str, measured: str, ok: bool) -> None:
         self.rows.append((done, expected, measured, "pass" if ok else "FAIL"))
-
-    def moved(self, t0: float, t1: float) -> list[int]:
-        return sorted({m for t, m in self.modes if t0 < t < t1} - {NORMAL})
 
     def changes(self, t0: float, t1: float) -> list[tuple[str, str]]:
         """The supervisor's mode changes between t0 and t1 as its log gives them: (new

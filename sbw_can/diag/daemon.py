@@ -148,6 +148,11 @@ def run_monitor(
     # taken: a gap past the 8-bit window would have the receivers refuse the frames until
     # a sync. Sent before a block is sealed, so that the block's frames are newer than it.
     resync = sealer is not None
+
+    def sync_if_due() -> bool:
+        """Still due after this: the sync frame sent, if due and the bus takes it."""
+        return resync and not _send(reader, *sealer.sync_frame(), tx_aux)
+
     while not stop.is_set():
         if sealer is not None and time.monotonic() >= next_sync:
             resync, next_sync = True, max(next_sync + SYNC_CYCLE_S, time.monotonic())
@@ -168,7 +173,7 @@ def run_monitor(
             compute_s += time.perf_counter() - t_engine
             status = engine.out.d[:count]
             if sealer is not None:
-                resync = resync and not _send(reader, *sealer.sync_frame(), tx_aux)
+                resync = sync_if_due()
                 sealer.seal(status)  # in place: the rows engine.row reads
             res = engine.residual_rows(count) if engine.residuals_id is not None else None
             for k in range(count):
@@ -187,7 +192,7 @@ def run_monitor(
             # supervisor knows the monitor is alive and not yet diagnosing.
             idle = engine.idle_frame()
             if sealer is not None:
-                resync = resync and not _send(reader, *sealer.sync_frame(), tx_aux)
+                resync = sync_if_due()
                 idle = sealer.seal_bytes(idle)
             ok = _send(reader, engine.diag_id, idle, tx)
             resync = resync or (sealer is not None and not ok)
