@@ -12,6 +12,11 @@ scripts/bench_replay.py (default 16 M frames), without and with `--key-dir`; the
 recording of the bus as it is with the monitor on it (the inputs, the sealed status,
 residuals and sync frames, merged by time) replayed with `--key-dir`, which verifies its
 status frames too.
+Secured inputs (a profile's [auth], sbw_can.bus.secured_inputs): the guard's check of a
+live batch of one frame and of a replay block of 4,096, and `sbw-can replay` of an
+emulated log of tests/data/secured.toml (ESC_Yaw and ESC_Speed secured, every copy with
+freshness values of its own) with `--key-dir`, beside the same log read by the bundled
+profile, which verifies nothing.
 
 Usage: python scripts/bench_auth.py [--frames 1000000] [--repeat 16] [--keep DIR]
 """
@@ -136,9 +141,10 @@ def end_to_end(args: argparse.Namespace) -> dict:
     work = args.keep or Path(tempfile.mkdtemp(prefix="sbw-auth-"))
     work.mkdir(parents=True, exist_ok=True)
     keys = work / "keys"
-    if not (keys / "diag.key").exists():
+    if not (keys / "vehicle.key").exists():
+        cmd = [sys.executable, "-m", "sbw_can", "keygen", str(keys), "--force"]
         subprocess.run(
-            [sys.executable, "-m", "sbw_can", "keygen", str(keys)], check=True, capture_output=True
+            [*cmd, "--link", "diag", "--link", "sup", "--link", "vehicle"], check=True, capture_output=True
         )
     from sbw_can.bus.contract import load_layout
     from sbw_can.sim.calibration import default_calibration
@@ -182,6 +188,72 @@ def end_to_end(args: argparse.Namespace) -> dict:
         f"{s['frames'] / wall / 1e6:.2f} M frames/s; {s['authentication']}",
         flush=True,
     )
+    res.update(secured_inputs(args, keys, work))
+    return res
+
+
+def secured_inputs(args: argparse.Namespace, keys: Path, work: Path) -> dict:
+    from sbw_can.bus.frames import Frames
+    from sbw_can.bus.keys import read_key
+    from sbw_can.bus.logs import write_frames
+    from sbw_can.bus.profile import load_profile
+    from sbw_can.bus.secured_inputs import InputGuard, InputSealer
+    from sbw_can.sim.emulator import frame_arrays
+    from sbw_can.sim.scenario import Scenario
+    from sbw_can.sim.simulate import measurements
+
+    profile = load_profile(ROOT / "tests" / "data" / "secured.toml")
+    key = read_key(keys / "vehicle.key", "vehicle")
+    duration = 600.0
+    meas = measurements(Scenario(duration_s=duration, seed=2, speed_m_s=20.0), 0.005)
+    sealer, log = InputSealer(profile.auth, key), work / f"secured-{args.repeat}.log"
+    per_copy = round(duration / 0.01)  # frames of the fastest secured message (ESC_Yaw)
+    one_copy = frame_arrays(meas, profile.layout(), 0.005, 0.0, profile, InputSealer(profile.auth, key))
+    copies = -(-args.frames * max(args.repeat, 1) // len(one_copy.t))  # as many frames as the other log
+    if not log.exists():
+        with open(log, "wb") as out:
+            for c in range(copies):
+                sealer.base = c * 2 * (per_copy + 1)  # each copy's values above the last's
+                f = frame_arrays(meas, profile.layout(), 0.005, c * duration, profile, sealer)
+                write_frames(out, f.t, f.ids, f.data, "vcan0", f.lens)
+    # the guard alone: a live batch of one ESC_Yaw frame, and a block of 4,096 frames
+    f = one_copy
+    block = Frames.empty(4096)
+    for k in range(4096):
+        block.put(k, float(f.t[k]), int(f.ids[k]), 0, f.data[k, : f.lens[k]].tobytes())
+    guard = InputGuard(profile.auth, key, None)
+    guard.screen(block, 4096)  # synced by the block's first frames
+    t0 = time.perf_counter()
+    guard.screen(block, 4096)  # the same frames again: replays, each judged alone
+    replayed_us = (time.perf_counter() - t0) * 1e6
+    fresh = InputGuard(profile.auth, key, None)
+    t0 = time.perf_counter()
+    fresh.screen(block, 4096)
+    block_ns = (time.perf_counter() - t0) * 1e9 / 4096
+    one = Frames.empty(1)
+    yaw = np.flatnonzero(f.ids == 0x0C0)
+    state = InputGuard(profile.auth, key, None)
+    state.screen(block, int(yaw[0]) + 1)  # synced
+    k = iter(yaw[1:])
+
+    def live() -> None:
+        r = next(k)
+        one.put(0, float(f.t[r]), 0x0C0, 0, f.data[r, :8].tobytes())
+        state.screen(one, 1)
+
+    live_us = per_call_us(live, 2000)
+    res = {"guard_live_frame_us": round(live_us, 2), "guard_block_ns_per_frame": round(block_ns, 1),
+           "guard_block_of_replays_us": round(replayed_us)}  # fmt: skip
+    print(f"secured inputs: a live batch of one secured frame {live_us:.1f} us; a replay block "
+          f"{block_ns:.0f} ns a frame (4,096; of replays: {replayed_us / 1e3:.1f} ms)")  # fmt: skip
+    secured = ("--profile", str(ROOT / "tests" / "data" / "secured.toml"), "--key-dir", str(keys))
+    for name, more in (("unverified", ()), ("verified", secured)):
+        s, wall = replay_json(log, work / f"out-in-{name}.log", *more)
+        res[f"inputs_{name}"] = {"frames": s["frames"], "wall_s": round(wall, 2),
+                                 "frames_per_s": round(s["frames"] / wall)}  # fmt: skip
+        rate = s["frames"] / wall / 1e6
+        print(f"replay of secured inputs, {name:>10s}: {s['frames']} frames, {wall:.2f} s, "
+              f"{rate:.2f} M frames/s ({s.get('authentication', {})})", flush=True)  # fmt: skip
     return res
 
 

@@ -18,6 +18,8 @@ FOREIGN = {"fault": "yaw-rate-bias", "onset": 6.0, "duration": 14.0, "seed": 15,
 CAMPAIGN = {"fault": "none", "onset": 5.0, "duration": 150.0, "seed": 22}
 # The monitor and the supervisor in their units' sandbox (tests/test_vcan_sandbox.py)
 SANDBOX = {"fault": "yaw-rate-bias", "onset": 6.0, "duration": 14.0, "seed": 16}
+# The secured vehicle (tests/data/secured.toml) with a rogue yaw-rate sender (tests/test_vcan_secured.py)
+SECURED = {"fault": "none", "onset": 5.0, "duration": 12.0, "seed": 17, "speed": 20.0}
 FOREIGN_PROFILE = Path(__file__).resolve().parent / "data" / "foreign.toml"
 FOREIGN_CAL_LOGS = ("slalom", "lane-change", "constant-radius")  # 30 s each at 15 m/s
 
@@ -94,7 +96,7 @@ def warm() -> None:
     layout = load_layout()
     T_s = float(load_settings()["core"]["T_s_s"])
     meas = None
-    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN, FOREIGN, SANDBOX, CAMPAIGN):
+    for sc in (SESSION, CANPLAYER, FLOOD, IFDOWN, FOREIGN, SANDBOX, CAMPAIGN, SECURED):
         args = build_parser("emulate").parse_args(["emulate", *emulate_args(sc)])
         meas = measurements(scenario_of(args), T_s, cache=True)
     foreign_calibration()

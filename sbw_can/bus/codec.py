@@ -40,11 +40,12 @@ class E2EStatus(Enum):
     WRONG_DLC = "WRONG_DLC"  # not an E2E status: the frame cannot be checked at all
     STALE = "STALE"  # not an E2E status: good, but older than the caller can use
     NOT_VALID = "NOT_VALID"  # not an E2E status: the sender's quality signal disowns the value
+    AUTH_FAILED = "AUTH_FAILED"  # not an E2E status: a secured input's MAC or freshness failed
 
 
 STATUSES = tuple(E2EStatus)
 OTHER_KINDS = ("unknown_id", "other_contract_id", "error_frame", "remote_frame", "fd_frame")
-E2E_ERRORS = (wire.REPEATED, wire.WRONG_SEQUENCE, wire.WRONG_CRC, wire.WRONG_DLC)
+E2E_ERRORS = (wire.REPEATED, wire.WRONG_SEQUENCE, wire.WRONG_CRC, wire.WRONG_DLC, wire.AUTH_FAILED)
 
 
 class Transmitter:

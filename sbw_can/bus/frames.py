@@ -27,8 +27,9 @@ if TYPE_CHECKING:
     import can
 
 MAX_DATA = 64  # bytes of a CAN FD frame, the longest frame a log can hold
-# Flag bits of a frame
-F_EXTENDED, F_REMOTE, F_ERROR, F_FD = 1, 2, 4, 8
+# Flag bits of a frame; F_UNAUTH is not the bus's: a secured frame that failed
+# verification before the compiled receiver (sbw_can.bus.secured_inputs)
+F_EXTENDED, F_REMOTE, F_ERROR, F_FD, F_UNAUTH = 1, 2, 4, 8, 16
 _TIMESPEC = struct.Struct("@ll")
 
 

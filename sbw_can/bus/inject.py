@@ -8,6 +8,12 @@ signal's bits change, and the message's checksum or CRC is recomputed for them
 other line of the log is copied byte for byte. A fault is given in the monitor's terms
 (road-wheel degrees, deg/s, A or N m) and converted through the profile's mapping, so a
 1 deg steer-angle bias on a car whose angle is the handwheel's is ratio x 1 deg there.
+
+A message the profile secures ([auth], sbw_can.bus.secured_inputs) is re-authenticated
+with its key: its frames' full freshness values are followed through the log (its sync
+frames, then each frame verified as recorded) and the changed frame's MAC computed at the
+value it had. Without the key the changed frames keep the recorded MAC, which no longer
+holds: the monitor counts them AUTH_FAILED, as it would a node that forged them.
 """
 
 from __future__ import annotations
@@ -18,7 +24,11 @@ from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any, BinaryIO
 
+import numpy as np
+
+from sbw_can.bus.keys import Key, RxFreshness
 from sbw_can.bus.profile import DEG, Mapped, Profile
+from sbw_can.bus.secoc import Verdict, Verified, Verifier, mac_rows
 
 # fault name: (quantity, unit of the magnitude, factor to SI, a ramp)
 FAULTS = {
@@ -53,6 +63,8 @@ class InjectReport:
     bad_length: int = 0
     lines: int = 0
     not_frames: int = 0
+    secured: str = "no"  # "re-authenticated", "MAC broken" (no key), or "no"
+    unverified: int = 0  # secured frames changed whose recorded MAC did not verify (MAC broken)
 
     def summary(self) -> dict[str, Any]:
         return {
@@ -60,7 +72,8 @@ class InjectReport:
             "id": f"0x{self.frame_id:03X}", "onset_s": self.onset_s, "log_start_s": self.t0_s,
             "frames_changed": self.changed, "frames_before_onset": self.before_onset,
             "frames_clipped": self.clipped, "frames_wrong_length": self.bad_length,
-            "lines": self.lines, "lines_not_frames": self.not_frames,
+            "lines": self.lines, "lines_not_frames": self.not_frames, "secured": self.secured,
+            "frames_unverified": self.unverified,
         }  # fmt: skip
 
 
@@ -135,7 +148,9 @@ def split_sum(target: float, c: Field, f: Field) -> tuple[int, int, bool]:
 class Injector:
     """Rewrites frames of the mapped message: `apply(t, data)` returns the new payload."""
 
-    def __init__(self, profile: Profile, fault: str, magnitude: float, onset_s: float) -> None:
+    def __init__(
+        self, profile: Profile, fault: str, magnitude: float, onset_s: float, key: Key | None = None
+    ) -> None:
         if fault not in FAULTS:
             raise ValueError(f"unknown fault {fault!r}; one of {', '.join(FAULTS)}")
         quantity, _, to_si, self.ramp = FAULTS[fault]
@@ -158,9 +173,23 @@ class Injector:
         if len(self.fields) > 2:
             raise ValueError(f"{mapped.quantity}: inject writes a sum of at most two signals (coarse + fine)")
         self.protection = profile.messages[mapped.message].protection
+        secured = {s.message: s for s in profile.auth.inputs} if profile.auth is not None else {}
+        self.secured = secured.get(mapped.message)
+        self.sync_id = self.secured.sync_id if self.secured is not None else -1
+        self.tracker = None  # follows the message's freshness through the log, with the key
+        if self.secured is not None and key is not None:
+            s = self.secured
+            fresh = RxFreshness(None)
+            self.tracker = Verifier(key, s.frame_id, s.sync_id, fresh, s.layout, s.protection.check)
 
-    def apply(self, t_since_onset: float, data: bytes) -> tuple[bytes, bool]:
-        """The frame with the fault added at this time since the onset; clipped or not."""
+    def observe(self, frame_id: int, data: bytes) -> Verified | None:
+        """A secured message's frame or sync frame as recorded: its freshness followed."""
+        return self.tracker.check(frame_id, data) if self.tracker is not None else None
+
+    def apply(self, t_since_onset: float, data: bytes) -> tuple[bytes, bool, bool]:
+        """The frame with the fault added at this time since the onset; clipped or not,
+        authenticated or not (a secured message: re-MACed where its recorded MAC held)."""
+        seen = self.observe(self.mapped.frame_id, data)
         add = self.delta_phys * (t_since_onset if self.ramp else 1.0)
         target = sum(f.value(data) for f in self.fields) + add
         out = bytearray(data)
@@ -171,8 +200,14 @@ class Injector:
             raw_c, raw_f, clipped = split_sum(target, *self.fields)
             _put(out, self.fields[0].positions, raw_c)
             _put(out, self.fields[1].positions, raw_f)
+        verified = seen is not None and seen.verdict is Verdict.OK
+        if verified:
+            row = np.frombuffer(bytes(out), dtype=np.uint8).copy()[None, :]
+            s = self.secured
+            mac_rows(self.tracker.cmac, s.frame_id, s.layout, row, np.array([seen.fv], dtype=np.uint64))
+            out = bytearray(row[0].tobytes())
         self.protection.seal(self.mapped.frame_id, out)
-        return bytes(out), clipped
+        return bytes(out), clipped, verified or self.secured is None
 
 
 def inject_lines(
@@ -180,6 +215,8 @@ def inject_lines(
 ) -> Iterator[bytes]:
     """The log's lines with the fault written into the mapped message's frames."""
     frame_id = injector.mapped.frame_id
+    if injector.secured is not None:
+        report.secured = "re-authenticated" if injector.tracker is not None else "MAC broken"
     for line in lines:
         report.lines += 1
         m = LINE.match(line)
@@ -190,35 +227,44 @@ def inject_lines(
         t = float(m["t"])
         if report.t0_s is None:
             report.t0_s = t
+        ident = int(m["id"], 16)
         if (
-            int(m["id"], 16) != frame_id
+            ident not in (frame_id, injector.sync_id)
             or len(m["id"]) != 3
             or (channel is not None and m["chan"].decode() != channel)
         ):
             yield line
             continue
-        since = t - report.t0_s - injector.onset_s
-        if since < 0:
-            report.before_onset += 1
-            yield line
-            continue
         hexdata = m["data"]
-        if len(hexdata) != 2 * injector.length:
-            report.bad_length += 1  # a frame the DBC does not describe: left as it came
+        since = t - report.t0_s - injector.onset_s
+        if ident != frame_id or since < 0 or len(hexdata) != 2 * injector.length:
+            if ident == frame_id:
+                report.before_onset += since < 0
+                report.bad_length += since >= 0  # a frame the DBC does not describe: left as it came
+            if len(hexdata) % 2 == 0:
+                injector.observe(ident, bytes.fromhex(hexdata.decode()))
             yield line
             continue
-        new, clipped = injector.apply(since, bytes.fromhex(hexdata.decode()))
+        new, clipped, authentic = injector.apply(since, bytes.fromhex(hexdata.decode()))
         report.changed += 1
         report.clipped += clipped
+        report.unverified += not authentic
         text = new.hex().upper() if hexdata.upper() == hexdata else new.hex()
         yield line[: m.start("data")] + text.encode() + line[m.end("data") :]
 
 
 def inject(
-    src: BinaryIO, out: BinaryIO, profile: Profile, fault: str, magnitude: float, onset_s: float
+    src: BinaryIO,
+    out: BinaryIO,
+    profile: Profile,
+    fault: str,
+    magnitude: float,
+    onset_s: float,
+    key: Key | None = None,
 ) -> InjectReport:
-    """Copy candump log `src` to `out` with the fault injected; the report of what changed."""
-    injector = Injector(profile, fault, magnitude, onset_s)
+    """Copy candump log `src` to `out` with the fault injected; the report of what changed.
+    `key`: the profile's [auth] key, to re-authenticate a secured message's changed frames."""
+    injector = Injector(profile, fault, magnitude, onset_s, key)
     mapped = injector.mapped
     report = InjectReport(fault, mapped.quantity, mapped.message, mapped.frame_id, onset_s)
     for line in inject_lines(src, injector, profile.channel, report):

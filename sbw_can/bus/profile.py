@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from sbw_can.bus.protection import Protection, protection_of
+from sbw_can.bus.secured_inputs import InputAuth, input_auth
 
 if TYPE_CHECKING:
     import cantools.database
@@ -69,7 +70,7 @@ QUANTITIES = {
     "driver_torque": QuantitySpec(("torque",), False, "driver's column torque (EPS)"),
     "lat_accel": QuantitySpec(("accel",), False, "lateral acceleration (not read: the emulator sends it)"),
 }
-TOP_KEYS = {"name", "dbc", "channel", "vehicle", "step_s", "messages", "output", *QUANTITIES}
+TOP_KEYS = {"name", "dbc", "channel", "vehicle", "step_s", "messages", "output", "auth", *QUANTITIES}
 QUANTITY_KEYS = {"message", "signal", "unit", "sign", "quality", "from", "steering_ratio"}
 MESSAGE_KEYS = {"protection", "counter", "checksum", "data_id", "data_id_mode", "data_id_list", "cycle_ms"}
 # Our own messages (dbc/sbw.dbc) by the [output] key that places each, with its default ID
@@ -126,6 +127,7 @@ class Profile:
     messages: dict[str, MessageSpec]  # the messages the quantities come in
     outputs: dict[str, int]  # our messages' IDs on this bus, by name (OUTPUT_IDS)
     fingerprint: str  # sha256 of the profile, its DBCs and its vehicle file: what a calibration was made for
+    auth: InputAuth | None = None  # the secured inputs ([auth], sbw_can.bus.secured_inputs)
 
     def layout(self) -> Layout:
         """The vehicle's bus compiled: its input messages and our outputs (profile_layout)."""
@@ -180,6 +182,7 @@ class Profile:
                 for n, s in self.messages.items()
             },
             "outputs": {n: f"0x{i:03X}" for n, i in self.outputs.items()},
+            "auth": None if self.auth is None else self.auth.summary(),
             "fingerprint": self.fingerprint,
         }
 
@@ -265,6 +268,7 @@ class _Builder:
             quantities = {q: quantities[q] for q in QUANTITIES if q in quantities}
         messages = self.messages(db, quantities) if db is not None else {}
         outputs = self.output(db)
+        auth = input_auth(db, raw.get("auth"), messages, self.problems) if db is not None else None
         if self.problems or db is None:
             return None
         h = hashlib.sha256(self.path.read_bytes())
@@ -272,7 +276,7 @@ class _Builder:
             h.update(p.read_bytes())
         return Profile(
             str(raw.get("name", self.path.stem)), self.path, dbc_paths, db, channel, vehicle,
-            float(step_s), quantities, messages, outputs, h.hexdigest(),
+            float(step_s), quantities, messages, outputs, h.hexdigest(), auth,
         )  # fmt: skip
 
     def load_dbc(self, entry: Any) -> tuple[Any, tuple[Path, ...]]:

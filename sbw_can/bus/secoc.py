@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import hmac
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
 from pathlib import Path
@@ -53,9 +54,11 @@ BODY = slice(1, 4)  # the authentic bytes: after the CRC, before the freshness
 FV_BYTE = 4
 MAC_BYTES = slice(5, 8)
 SYNC_FV = slice(0, 5)
+FV_BYTES = FV_BITS // 8
 SYNC_CYCLE_S = 1.0
 WINDOW = 1 << FV_TX_BITS
 REPLAY_EPOCHS = 4  # older windows tried on a failed MAC: to tell a replay from a forgery
+FEW_ROWS = 8  # fewer frames of a link in a block are verified one by one (numpy's per-call cost)
 # The links: secured message, its sync message (dbc/sbw.dbc)
 LINK_MESSAGES = {
     "diag": ("DIAG_FaultStatus", "DIAG_FreshnessSync"),
@@ -111,12 +114,33 @@ def _fv_bytes(fv: np.ndarray) -> np.ndarray:
     return ((fv[:, None] >> _FV_SHIFTS) & np.uint64(0xFF)).astype(np.uint8)
 
 
-def status_messages(data_id: int, bodies: np.ndarray, fv: np.ndarray) -> np.ndarray:
-    """(n, 16) MAC inputs of secured frames: Data ID | bytes 1..3 | FV (10 bytes used)."""
+@dataclass(frozen=True, slots=True)
+class SecuredLayout:
+    """Where a secured frame of `length` bytes keeps the authentic bytes (`body`), the
+    freshness value's low byte and the truncated MAC; its checksum, if any, is in none of
+    them (sealed last, outside the MAC)."""
+
+    length: int
+    body: slice
+    fv_byte: int
+    mac: slice
+
+    @property
+    def msg_len(self) -> int:
+        """Bytes of the MAC's input: Data ID (2) | body | FV (5); at most one AES block."""
+        return 2 + self.body.stop - self.body.start + FV_BYTES
+
+
+STATUS_LAYOUT = SecuredLayout(8, BODY, FV_BYTE, MAC_BYTES)  # DIAG_FaultStatus and SUP_State (dbc/sbw.dbc)
+
+
+def mac_messages(data_id: int, bodies: np.ndarray, fv: np.ndarray) -> np.ndarray:
+    """(n, 16) MAC inputs of secured frames: Data ID | body | FV (big-endian)."""
+    width = bodies.shape[1]
     msgs = np.zeros((len(fv), 16), dtype=np.uint8)
     msgs[:, 0], msgs[:, 1] = (data_id >> 8) & 0xFF, data_id & 0xFF
-    msgs[:, 2:5] = bodies
-    msgs[:, 5:10] = _fv_bytes(fv)
+    msgs[:, 2 : 2 + width] = bodies
+    msgs[:, 2 + width : 2 + width + FV_BYTES] = _fv_bytes(fv)
     return msgs
 
 
@@ -128,8 +152,25 @@ def sync_messages(data_id: int, fv: np.ndarray) -> np.ndarray:
     return msgs
 
 
-STATUS_MSG_LEN, SYNC_MSG_LEN = 10, 7
+SYNC_MSG_LEN = 7
 TAG_BYTES = MAC_TX_BITS // 8
+
+
+def mac_rows(cmac: Cmac, data_id: int, lay: SecuredLayout, rows: np.ndarray, fv: np.ndarray) -> None:
+    """Freshness byte and MAC into rows (n, length) uint8 at the values `fv` (n,) uint64,
+    in place; the checksum is the caller's to seal after."""
+    rows[:, lay.fv_byte] = (fv & np.uint64(0xFF)).astype(np.uint8)
+    rows[:, lay.mac] = cmac.tags(mac_messages(data_id, rows[:, lay.body], fv), lay.msg_len)[:, :TAG_BYTES]
+
+
+def sync_data(cmac: Cmac, sync_id: int, fv: int) -> bytes:
+    """A sync frame's 8 bytes: FV little-endian in bytes 0..4 (the DBC's Intel signal),
+    the MAC over sync ID | FV in bytes 5..7."""
+    data = np.zeros(8, dtype=np.uint8)
+    one = np.array([fv], dtype=np.uint64)
+    data[SYNC_FV] = _fv_bytes(one)[0, ::-1]
+    data[MAC_BYTES] = cmac.tags(sync_messages(sync_id, one), SYNC_MSG_LEN)[0, :TAG_BYTES]
+    return data.tobytes()
 
 
 class Sealer:
@@ -152,17 +193,14 @@ class Sealer:
         if not n:
             return
         fv = np.uint64(self.freshness.take(n)) + np.arange(n, dtype=np.uint64)
-        rows[:, FV_BYTE] = (fv & np.uint64(0xFF)).astype(np.uint8)
-        rows[:, MAC_BYTES] = self.cmac.tags(
-            status_messages(self.status_id, rows[:, BODY], fv), STATUS_MSG_LEN
-        )[:, :TAG_BYTES]
+        mac_rows(self.cmac, self.status_id, STATUS_LAYOUT, rows, fv)
         self._seal_crc(rows, self.status_id)
         self.sealed += n
 
     def seal_bytes(self, data: bytes) -> bytes:
         """One frame sealed, as `seal` does a block (live: a frame at a time)."""
         fv = self.freshness.take(1)
-        mac = self.cmac.tag(self._data_id + data[BODY] + fv.to_bytes(5, "big"))
+        mac = self.cmac.tag(self._data_id + data[BODY] + fv.to_bytes(FV_BYTES, "big"))
         out = bytearray(data[:FV_BYTE])
         out += bytes((fv & 0xFF,)) + mac[:TAG_BYTES]
         self._protect(out, self.status_id, increment_counter=False)  # the CRC over it all, as `seal`'s
@@ -171,11 +209,7 @@ class Sealer:
 
     def sync_frame(self) -> tuple[int, bytes]:
         """(arbitration id, data) of a sync frame; it takes the link's next FV."""
-        fv = np.array([self.freshness.take(1)], dtype=np.uint64)
-        data = np.zeros(8, dtype=np.uint8)
-        data[SYNC_FV] = _fv_bytes(fv)[0, ::-1]  # little-endian, as the DBC's Intel signal
-        data[MAC_BYTES] = self.cmac.tags(sync_messages(self.sync_id, fv), SYNC_MSG_LEN)[0, :TAG_BYTES]
-        return self.sync_id, data.tobytes()
+        return self.sync_id, sync_data(self.cmac, self.sync_id, self.freshness.take(1))
 
 
 class Verdict(Enum):
@@ -197,16 +231,27 @@ class Verified:
 
 
 class Verifier:
-    """The receiver's side of a link: verifies its secured and sync frames."""
+    """The receiver's side of a link: verifies its secured and sync frames. `lay`: where
+    the secured frames keep their parts; `checksum_ok(frame_id, data)`: the frame's own
+    checksum, for the evidence a failed frame gives (default: our E2E Profile 1 CRC);
+    `e2e_counter`: the frames carry Profile 1's counter in byte 1's low nibble."""
 
-    def __init__(self, key: Key, status_id: int, sync_id: int, state: RxFreshness) -> None:
-        from sbw_can.bus.wire import crc_p01
-
+    def __init__(
+        self,
+        key: Key,
+        status_id: int,
+        sync_id: int,
+        state: RxFreshness,
+        lay: SecuredLayout = STATUS_LAYOUT,
+        checksum_ok: Callable[[int, bytes], bool] | None = None,
+        e2e_counter: bool = True,
+    ) -> None:
         self.cmac, self.status_id, self.sync_id, self.state = Cmac(key), status_id, sync_id, state
+        self.lay, self.e2e_counter = lay, e2e_counter
         self.last: int | None = None  # last accepted FV; None until the first sync
         self.last_counter = -1  # E2E counter of the last authentic status frame
         self.counts: Counter[Verdict] = Counter()
-        self._crc = crc_p01
+        self._checksum_ok = checksum_ok or _p01_ok
         self._data_id, self._sync_id = status_id.to_bytes(2, "big"), sync_id.to_bytes(2, "big")
 
     def check(self, frame_id: int, data: bytes) -> Verified:
@@ -215,60 +260,75 @@ class Verifier:
         self.counts[got.verdict] += 1
         return got
 
+    def _tag(self, head: bytes, fv: int) -> bytes:
+        return self.cmac.tag(head + fv.to_bytes(FV_BYTES, "big"))[:TAG_BYTES]
+
     def _check(self, frame_id: int, data: bytes) -> Verified:
-        if len(data) != 8:
-            return Verified(Verdict.AUTH_FAILED, -1, f"{len(data)} bytes, not 8")
+        lay = self.lay
         if frame_id == self.sync_id:
+            if len(data) != 8:
+                return Verified(Verdict.AUTH_FAILED, -1, f"sync frame of {len(data)} bytes, not 8")
             return self._sync(data)
+        if len(data) != lay.length:
+            return Verified(Verdict.AUTH_FAILED, -1, f"{len(data)} bytes, not {lay.length}")
         if self.last is None:
             return Verified(Verdict.UNSYNCED, -1, "no sync frame yet")
         # The FV whose low bits these are, above the last accepted one; then older windows
-        base = (self.last & ~(WINDOW - 1)) | data[FV_BYTE]
+        base = (self.last & ~(WINDOW - 1)) | data[lay.fv_byte]
         fv0 = base if base > self.last else base + WINDOW
-        head, sent = self._data_id + data[BODY], data[MAC_BYTES]
-        if hmac.compare_digest(self.cmac.tag(head + fv0.to_bytes(5, "big"))[:TAG_BYTES], sent):
+        head, sent = self._data_id + data[lay.body], data[lay.mac]
+        if hmac.compare_digest(self._tag(head, fv0), sent):
             self.last, self.last_counter = fv0, data[1] & 0x0F
             return Verified(Verdict.OK, fv0)
         for k in range(1, REPLAY_EPOCHS + 1):
             fv = fv0 - k * WINDOW
-            if fv >= 0 and hmac.compare_digest(self.cmac.tag(head + fv.to_bytes(5, "big"))[:TAG_BYTES], sent):
+            if fv >= 0 and hmac.compare_digest(self._tag(head, fv), sent):
                 return Verified(Verdict.REPLAYED, fv, f"a recorded frame (freshness {fv})")
-        return Verified(Verdict.AUTH_FAILED, fv0, self._evidence(np.frombuffer(data, dtype=np.uint8)))
+        return Verified(Verdict.AUTH_FAILED, fv0, self._evidence(frame_id, data))
 
-    def check_block(self, ids: np.ndarray, data: np.ndarray, dlen: np.ndarray) -> None:
-        """Verify the link's frames among a block of a recording (replay's audit), counting
-        the verdicts: a run of genuine status frames in sequence is one AES call, any
-        other frame (a sync, the first failure of a run) goes through `check`. Offline, so
-        the tags are compared with ==, not in constant time."""
+    def check_block(self, ids: np.ndarray, data: np.ndarray, dlen: np.ndarray) -> np.ndarray:
+        """Verify the link's frames among a block of frames (replay's audit, the monitor's
+        secured inputs), counting the verdicts; returns the rows of the block's secured
+        frames that are not authentic and fresh (OK). A run of genuine frames in sequence
+        is one AES call; any other frame (a sync, the first failure of a run) goes through
+        `check`. The tags of a run are compared with ==, not in constant time: a forger
+        learns nothing from the time of a block he did not send alone."""
+        lay, span = self.lay, self.lay.length
         rows = np.flatnonzero((ids == self.status_id) | (ids == self.sync_id))
         syncs = ids[rows] == self.sync_id
+        failed: list[int] = []
+        few = len(rows) < FEW_ROWS  # a live batch: a frame or two, cheaper one by one
         k = 0
         while k < len(rows):
             r = rows[k]
-            if self.last is None or syncs[k] or dlen[r] != 8:
-                self.check(int(ids[r]), data[r, : dlen[r]].tobytes())
+            if few or self.last is None or syncs[k] or dlen[r] != span:
+                got = self.check(int(ids[r]), data[r, : max(dlen[r], 0)].tobytes())
+                if not syncs[k] and got.verdict is not Verdict.OK:
+                    failed.append(int(r))
                 k += 1
                 continue
-            nxt = np.flatnonzero(syncs[k:])
-            seg = data[rows[k : k + (nxt[0] if len(nxt) else len(rows) - k)]]
-            lsb = seg[:, FV_BYTE].astype(np.int64)
+            nxt = np.flatnonzero(syncs[k:] | (dlen[rows[k:]] != span))
+            seg = data[rows[k : k + (nxt[0] if len(nxt) else len(rows) - k)], :span]
+            lsb = seg[:, lay.fv_byte].astype(np.int64)
             prev = np.concatenate(([self.last & (WINDOW - 1)], lsb[:-1]))
             fv = (self.last + np.cumsum((lsb - prev - 1) % WINDOW + 1)).astype(np.uint64)
-            tags = self.cmac.tags(status_messages(self.status_id, seg[:, BODY], fv), STATUS_MSG_LEN)
-            ok = (tags[:, :TAG_BYTES] == seg[:, MAC_BYTES]).all(axis=1)
+            tags = self.cmac.tags(mac_messages(self.status_id, seg[:, lay.body], fv), lay.msg_len)
+            ok = (tags[:, :TAG_BYTES] == seg[:, lay.mac]).all(axis=1)
             good = len(ok) if ok.all() else int(np.argmin(ok))
             if good:
                 self.last, self.last_counter = int(fv[good - 1]), int(seg[good - 1, 1] & 0x0F)
                 self.counts[Verdict.OK] += good
                 k += good
             if good < len(ok):  # the first that fails: judged on its own, the run goes on after it
-                self.check(int(ids[rows[k]]), data[rows[k], : dlen[rows[k]]].tobytes())
+                r = rows[k]
+                if self.check(int(ids[r]), data[r, :span].tobytes()).verdict is not Verdict.OK:
+                    failed.append(int(r))
                 k += 1
+        return np.array(failed, dtype=np.int64)
 
     def _sync(self, data: bytes) -> Verified:
         fv = int.from_bytes(data[SYNC_FV], "little")
-        tag = self.cmac.tag(self._sync_id + fv.to_bytes(5, "big"))
-        if not hmac.compare_digest(tag[:TAG_BYTES], data[MAC_BYTES]):
+        if not hmac.compare_digest(self._tag(self._sync_id, fv), data[MAC_BYTES]):
             return Verified(Verdict.AUTH_FAILED, fv, "sync frame's MAC: a wrong key, or forged")
         floor = self.last if self.last is not None else self.state.floor
         if fv <= floor:
@@ -277,17 +337,26 @@ class Verifier:
         self.state.save(fv)
         return Verified(Verdict.SYNCED, fv)
 
-    def _evidence(self, row: np.ndarray) -> str:
-        """What a failed frame says of its sender: a valid CRC means it was computed, not
-        corrupted on the wire; its counter against the genuine stream's."""
-        if self._crc(row, self.status_id) != row[0]:
-            return "MAC and CRC wrong: corrupted on the bus, or a careless sender"
-        counter = int(row[1] & 0x0F)
+    def _evidence(self, frame_id: int, data: bytes) -> str:
+        """What a failed frame says of its sender: a valid checksum means it was computed,
+        not corrupted on the wire; its E2E counter against the genuine stream's."""
+        if not self._checksum_ok(frame_id, data):
+            return "MAC and checksum wrong: corrupted on the bus, or a careless sender"
+        if not self.e2e_counter:
+            return "second sender or wrong key: valid checksum, MAC wrong"
+        counter = data[1] & 0x0F
         if counter == self.last_counter:
             return f"second sender: valid CRC, repeated counter {counter} with another payload"
         if self.last_counter >= 0 and counter != (self.last_counter + 1) % 15:
             return f"second sender: valid CRC, counter {counter} out of sequence (last {self.last_counter})"
         return "second sender or wrong key: valid CRC and counter, MAC wrong"
+
+
+def _p01_ok(frame_id: int, data: bytes) -> bool:
+    from sbw_can.bus.wire import crc_p01
+
+    row = np.frombuffer(data, dtype=np.uint8)
+    return bool(crc_p01(row, frame_id) == row[0])
 
 
 def _ids(layout: Layout, link: str) -> tuple[int, int]:

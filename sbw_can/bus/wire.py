@@ -28,7 +28,7 @@ import numpy as np
 from firmware_model.kernel_cache import flush_stale
 from sbw_can._jit import KERNEL_SOURCES, kernel
 from sbw_can.bus.crc import ID_BOTH, crc_p01, crc_p01_mode, crc_p02, toyota_sum
-from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE
+from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE, F_UNAUTH
 
 if TYPE_CHECKING:
     import cantools.database
@@ -44,9 +44,10 @@ MAX_DELTA_COUNTER = 1
 TIMEOUT_CYCLES = 10  # a message is NO_NEW_DATA after 10 of its cycle times
 
 # Status codes, in the order of codec.E2EStatus; NOT_VALID is a quantity's, not a
-# frame's: its message's quality signal says the sender does not stand by the value.
-OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE, NOT_VALID = range(8)
-N_STATUS = 8
+# frame's: its message's quality signal says the sender does not stand by the value;
+# AUTH_FAILED: a secured input whose MAC or freshness failed (a profile's [auth]).
+OK, REPEATED, WRONG_SEQUENCE, WRONG_CRC, NO_NEW_DATA, WRONG_DLC, STALE, NOT_VALID, AUTH_FAILED = range(9)
+N_STATUS = 9
 # Frames that are not checked at all, counted by kind
 UNKNOWN_ID, OTHER_CONTRACT_ID, ERROR_FRAME, REMOTE_FRAME, FD_FRAME = range(5)
 N_OTHER = 5
@@ -331,8 +332,9 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
 
     Error, remote and FD frames, unknown identifiers and messages this receiver does
     not want are counted in `other` and get status -1. A wanted message gets OK,
-    REPEATED, WRONG_SEQUENCE, WRONG_CRC or WRONG_DLC; an OK frame's values replace the
-    held ones. A failing frame (not a repeat) marks the message bad until the next OK."""
+    REPEATED, WRONG_SEQUENCE, WRONG_CRC, WRONG_DLC or (flagged F_UNAUTH by the input
+    verifier) AUTH_FAILED; an OK frame's values replace the held ones. A failing frame
+    (not a repeat) marks the message bad until the next OK."""
     if flags & (F_ERROR | F_REMOTE | F_FD):
         other[ERROR_FRAME if flags & F_ERROR else REMOTE_FRAME if flags & F_REMOTE else FD_FRAME] += 1
         return -1, -1
@@ -347,6 +349,10 @@ def rx_check(msg_i, sig_i, sig_f, id_map, rx_i, rx_f, other, ts, arbitration_id,
         rx_i[m, RX_COUNTS + WRONG_DLC] += 1
         rx_i[m, RX_BAD] = WRONG_DLC
         return m, WRONG_DLC
+    if flags & F_UNAUTH:  # not authentic or not fresh: neither its values nor its counter count
+        rx_i[m, RX_COUNTS + AUTH_FAILED] += 1
+        rx_i[m, RX_BAD] = AUTH_FAILED
+        return m, AUTH_FAILED
     if msg_i[m, M_PROT] == P_E2E_P01 and msg_i[m, M_ID_MODE] == ID_BOTH and dlen == 8:
         good = crc_p01(data, msg_i[m, M_DATA_ID]) == data[0]  # today's contract: the short way
     else:

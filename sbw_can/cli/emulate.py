@@ -18,6 +18,7 @@ from sbw_can.cli import (
     setup_logging,
     stop_on_signals,
 )
+from sbw_can.cli.keygen import add_auth, input_sealer
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -41,6 +42,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="send in this vehicle profile's messages, rates and protections (default: today's contract)",
     )
     p.add_argument("--info", action="store_true", help="print the bus load computed from the DBC and exit")
+    add_auth(p)
     p.set_defaults(func=run)
 
 
@@ -64,6 +66,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--dbc and --profile: give one (a profile names its DBC)")
         profile = load_profile(args.profile)
         layout = profile.layout()
+    sealer = input_sealer(args, profile, live=not args.output)  # the profile's [auth], if any
     # the profile's vehicle file: one with a steering column runs the EPS truth plant
     nominal = None if profile is None or profile.is_default else _vehicle(profile)
     with Outputs(inputs=(args.dbc,)) as outs:
@@ -82,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
             try:
                 channel = getattr(args, "channel", None) or (profile and profile.channel) or "vcan0"
                 pieces = emulator.run_pieces(sc, T_s, cache=True, nominal=nominal)
-                n = emulator.write_log(pieces, layout, T_s, output, channel=channel, profile=profile)
+                n = emulator.write_log(pieces, layout, T_s, output, channel=channel, profile=profile,
+                                       sealer=sealer)  # fmt: skip
             except OSError as exc:
                 raise ValueError(f"cannot write {args.output}: {exc.strerror or exc}") from exc
     if args.output:
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     stop = stop_on_signals()
     # Encoded ahead by a thread: while sending, each cycle costs a send and nothing else.
     pieces = emulator.run_pieces(sc, T_s, cache=True, nominal=nominal)
-    frames = emulator.frames_ahead(pieces, layout, T_s, stop, profile=profile)
+    frames = emulator.frames_ahead(pieces, layout, T_s, stop, profile=profile, sealer=sealer)
     first = next(frames, None)  # the first piece before the bus opens: its frames go out on time
     bus = open_bus(args, receive=())
     # As the daemons do: the loaded heap (two parses of the DBC, the run's frames) frozen, so

@@ -34,6 +34,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.add_argument("--onset", type=finite, required=True, help="s after the log's first frame")
     p.add_argument("--output", type=Path, default=None, help="the faulty log (default: standard output)")
     p.add_argument("--json", action="store_true", help="the report as JSON")
+    p.add_argument(
+        "--key-dir", type=Path, default=None, metavar="DIR",
+        help="re-authenticate a message the profile secures ([auth]) with DIR/KEY.key; without it "
+        "its changed frames keep a MAC that no longer holds (a forgery, to the monitor)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -47,6 +52,11 @@ def run(args: argparse.Namespace) -> int:
     from sbw_can.cli import Outputs
 
     prof = load_profile(args.profile)
+    key = None
+    if args.key_dir is not None and prof.auth is not None:
+        from sbw_can.bus.keys import load_key
+
+        key = load_key(args.key_dir, prof.auth.key)
     stdin = str(args.log) == "-"
     if not stdin and not args.log.is_file():
         raise ValueError(f"cannot read {args.log}: no such file")
@@ -57,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             out = sys.stdout.buffer if out_path is None else open(out_path, "wb")
             try:
-                report = inject(src, out, prof, args.fault, args.magnitude, args.onset)
+                report = inject(src, out, prof, args.fault, args.magnitude, args.onset, key)
             except (OSError, EOFError) as exc:
                 raise ValueError(f"cannot read {args.log}: {exc}") from exc
             finally:
@@ -76,6 +86,13 @@ def run(args: argparse.Namespace) -> int:
             f"{s['frames_clipped']} clipped at the signal's range, {s['lines_not_frames']} lines not frames",
             file=sys.stderr,
         )
+    if report.secured == "MAC broken":
+        print(f"sbw-can inject: warning: {s['message']} is secured ([auth]) and no --key-dir: its changed "
+              "frames fail authentication at the monitor (AUTH_FAILED)", file=sys.stderr)  # fmt: skip
+    elif report.unverified:
+        print(f"sbw-can inject: warning: {report.unverified} changed {s['message']} frames did not verify "
+              "as recorded (before the first sync, or not authentic): their MAC is not renewed",
+              file=sys.stderr)  # fmt: skip
     if report.changed == 0:
         print(
             f"sbw-can inject: no {s['message']} frame after the onset: nothing was injected", file=sys.stderr

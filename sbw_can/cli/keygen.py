@@ -14,16 +14,29 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from sbw_can.bus.profile import Profile
     from sbw_can.bus.secoc import Sealer, Verifier
+    from sbw_can.bus.secured_inputs import InputGuard, InputSealer
     from sbw_can.bus.wire import Layout
 
 LINKS = ("diag", "sup")
 
 
+def link_name(text: str) -> str:
+    from sbw_can.bus.secured_inputs import KEY_NAME
+
+    if not KEY_NAME.fullmatch(text):
+        raise argparse.ArgumentTypeError(f"{text!r}: a key's name is a-z, 0-9, _ and - (diag, sup, vehicle)")
+    return text
+
+
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
-    p = sub.add_parser("keygen", help="new keys for the authenticated status links (one file per link)")
+    p = sub.add_parser("keygen", help="new keys for the authenticated links (one file per link)")
     p.add_argument("directory", type=Path, help="where to write diag.key and sup.key (created 0700)")
-    p.add_argument("--link", choices=LINKS, action="append", help="only this link's key (repeatable)")
+    p.add_argument(
+        "--link", type=link_name, action="append",
+        help="only this key (diag, sup, or the key a profile's [auth] names; repeatable)",
+    )  # fmt: skip
     p.add_argument("--force", action="store_true", help="replace existing keys (key rotation)")
     p.set_defaults(func=run)
 
@@ -48,8 +61,9 @@ def add_auth(p: argparse.ArgumentParser) -> None:
     """The daemons' --key-dir and --state-dir."""
     p.add_argument(
         "--key-dir", type=Path, default=None, metavar="DIR",
-        help="authenticate the status links with the keys DIR/diag.key, DIR/sup.key (sbw-can keygen); "
-        "default $CREDENTIALS_DIRECTORY (systemd's LoadCredential=); without either, frames go "
+        help="authenticate the status links with the keys DIR/diag.key, DIR/sup.key (sbw-can keygen), "
+        "and a --profile's secured inputs with the key its [auth] names; default "
+        "$CREDENTIALS_DIRECTORY (systemd's LoadCredential=); without either, frames go "
         "unauthenticated (a warning says so)",
     )  # fmt: skip
     p.add_argument(
@@ -97,3 +111,48 @@ def auth_links(
     log.info("authenticated (SecOC profile 1: 8-bit freshness, 24-bit CMAC) %s; keys in %s, state in %s",
              links, where, state)  # fmt: skip
     return sealer, verifier
+
+
+def _input_key(args: argparse.Namespace, profile: Profile | None):
+    """The key of the profile's secured inputs, or None when it secures none. ValueError
+    when it does and no key is given: the inputs are never read unverified."""
+    from sbw_can.bus.keys import key_dir, load_key
+
+    if profile is None or profile.auth is None:
+        return None
+    where, name = key_dir(getattr(args, "key_dir", None)), profile.auth.key
+    if where is None:
+        secured = ", ".join(s.message for s in profile.auth.inputs)
+        raise ValueError(
+            f"the profile {profile.name!r} authenticates {secured} with the key {name!r}: give "
+            f"--key-dir DIR holding {name}.key (or the credential {name}.key)"
+        )
+    return load_key(where, name)
+
+
+def input_guard(
+    args: argparse.Namespace, profile: Profile | None, log: logging.Logger, live: bool
+) -> InputGuard | None:
+    """The verifier of the profile's secured inputs ([auth]); its floors in the state
+    directory live, none in a replay (a log is judged on its own)."""
+    from sbw_can.bus.secured_inputs import InputGuard
+
+    key = _input_key(args, profile)
+    if key is None:
+        return None
+    state = _state_dir(args.state_dir) if live else None
+    log.info("verifying the inputs %s (key %s)", ", ".join(s.message for s in profile.auth.inputs), key.link)
+    return InputGuard(profile.auth, key, state)
+
+
+def input_sealer(args: argparse.Namespace, profile: Profile | None, live: bool) -> InputSealer | None:
+    """The emulator's sealer of the profile's secured inputs; live, its freshness persists
+    in the state directory (a log written to a file starts at 0: reproducible)."""
+    from sbw_can.bus.keys import TxFreshness
+    from sbw_can.bus.secured_inputs import InputSealer
+
+    key = _input_key(args, profile)
+    if key is None:
+        return None
+    fresh = TxFreshness(_state_dir(args.state_dir) / f"input-{key.link}.tx") if live else None
+    return InputSealer(profile.auth, key, fresh)

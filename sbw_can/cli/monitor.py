@@ -16,8 +16,8 @@ from types import FrameType
 from typing import TYPE_CHECKING, NoReturn
 
 from sbw_can.cli import add_bus, add_variant, exit_now, open_bus, prom_file, setup_logging, tcp_port
-from sbw_can.cli.keygen import add_auth, auth_links
-from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup
+from sbw_can.cli.keygen import add_auth, auth_links, input_guard
+from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup, profile_of
 from sbw_can.diag.episodes import freeze_heap
 
 if TYPE_CHECKING:
@@ -161,11 +161,13 @@ def run(args: argparse.Namespace) -> int:
         from sbw_can.diag.engine import MonitorEngine
         from sbw_can.diag.metrics import MonitorMetrics
 
-        cal, layout, spec = engine_setup(args)
-        engine = MonitorEngine(cal, layout, spec=spec)
+        profile = profile_of(args)
+        cal, layout, spec = engine_setup(args, profile)
+        engine = MonitorEngine(cal, layout, spec=spec, guard=input_guard(args, profile, log, live=True))
         sealer, _ = auth_links(args, layout, send="diag", receive=None, log=log)
         metrics = start_metrics(args, lambda: MonitorMetrics(engine, sealer))
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in engine.inputs.streams))
+        syncs = engine.guard.sync_ids if engine.guard is not None else ()  # secured inputs' sync frames
+        bus = open_bus(args, receive=(*(layout.frame_id(n) for n in engine.inputs.streams), *syncs))
         notifier = SystemdNotifier()
         frozen = freeze_heap()
         stop = signals.started()
@@ -207,4 +209,6 @@ def run(args: argparse.Namespace) -> int:
         if textfile is not None:
             metrics.write_textfile(textfile, force=True)
     log.info("stopped after %d steps; receiver %s", engine.stats.steps, dict(engine.rx.counts))
+    if engine.guard is not None:
+        log.info("secured inputs: %s", engine.guard.counts())
     exit_now(0)

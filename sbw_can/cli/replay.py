@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 from collections import Counter
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sbw_can.cli import Outputs, add_variant
+from sbw_can.cli.keygen import input_guard
 from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup, not_diagnosed_reason, profile_of
 
 if TYPE_CHECKING:
@@ -40,8 +42,8 @@ EXIT_OK, EXIT_AUTH_FAILED, EXIT_UNREADABLE, EXIT_NOT_DIAGNOSED = 0, 1, 2, 3
 EPILOG = """\
 exit codes:
   0  the log was read through and the monitor diagnosed over it (whatever the diagnosis)
-  1  --key-dir: recorded frames of an authenticated link failed verification (forged,
-     replayed or under another key); the counts are in the output
+  1  --key-dir: recorded frames of an authenticated link or secured input failed
+     verification (forged, replayed or under another key); the counts are in the output
   2  the log cannot be read at all (missing, not a log), or an option is wrong (an output
      that is the input, in a missing directory or a directory)
   3  the log was read but the monitor never ran: no step (none of the contract's input
@@ -84,23 +86,26 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "--key-dir", type=Path, default=None, metavar="DIR",
         help="with the links' keys (DIR/diag.key, DIR/sup.key if there): seal the --output status "
         "frames as the live monitor does, and verify the recorded status and sync frames of each "
-        "link in the log (forged, replayed frames counted; exit 1 if any)",
+        "link in the log, and a --profile's secured inputs with its [auth] key (forged, replayed "
+        "frames counted; exit 1 if any)",
     )  # fmt: skip
     p.set_defaults(func=run)
 
 
-def auth_of(args: argparse.Namespace, layout):  # -> (Sealer | None, dict[str, Verifier])
-    """The sealer of the diag link and a verifier per link with a key in --key-dir."""
+def auth_of(args: argparse.Namespace, layout, profile):  # -> (Sealer | None, dict[str, Verifier])
+    """The sealer of the diag link and a verifier per link with a key in --key-dir. A
+    --key-dir with no key for anything this run authenticates is an error."""
     if args.key_dir is None:
         return None, {}
     from sbw_can.bus.keys import load_key
     from sbw_can.bus.secoc import LINK_MESSAGES, sealer_for, verifier_for
 
-    diag = load_key(args.key_dir, "diag")
-    audit = {LINK_MESSAGES["diag"][0]: verifier_for(layout, "diag", diag, None)}
-    if (args.key_dir / "sup.key").exists():
-        audit[LINK_MESSAGES["sup"][0]] = verifier_for(layout, "sup", load_key(args.key_dir, "sup"), None)
-    return sealer_for(layout, "diag", diag, None), audit
+    there = [link for link in ("diag", "sup") if (args.key_dir / f"{link}.key").exists()]
+    keys = {link: load_key(args.key_dir, link) for link in there}
+    if not keys and (profile is None or profile.auth is None):
+        raise ValueError(f"--key-dir {args.key_dir}: no diag.key or sup.key there (sbw-can keygen)")
+    audit = {LINK_MESSAGES[link][0]: verifier_for(layout, link, k, None) for link, k in keys.items()}
+    return (sealer_for(layout, "diag", keys["diag"], None) if "diag" in keys else None), audit
 
 
 def run(args: argparse.Namespace) -> int:
@@ -116,17 +121,19 @@ def run(args: argparse.Namespace) -> int:
     with Outputs(inputs=(Path("/dev/stdin") if stdin else args.input, args.dbc)) as outs:
         output = outs.add(args.output, "--output")
         plot = outs.add(args.plot, "--plot", plot=True)
-        sealer, audit = auth_of(args, layout)
+        sealer, audit = auth_of(args, layout, profile)
+        guard = input_guard(args, profile, logging.getLogger("sbw_can.replay"), live=False)
         try:
             engine, report, trace = replay(
                 args.input, cal, layout, output, args.channel, not args.json, bool(plot), spec,
-                sealer, tuple(audit.values()),
+                sealer, tuple(audit.values()), guard,
             )  # fmt: skip
         except LogError as exc:
             raise ValueError(str(exc)) from exc
         s = summary(engine, report)
-        if audit:
+        if audit or guard is not None:  # the status links' recorded frames, the secured inputs
             s["authentication"] = {n: {k.value: c for k, c in v.counts.items()} for n, v in audit.items()}
+            s["authentication"].update(guard.counts() if guard is not None else {})
         if profile is not None:
             s = {"profile": profile.name, **s}
         if plot:

@@ -8,7 +8,7 @@ import signal
 import time
 
 from sbw_can.cli import add_bus, exit_now, open_bus, positive, setup_logging
-from sbw_can.cli.keygen import add_auth, auth_links
+from sbw_can.cli.keygen import add_auth, auth_links, input_guard
 from sbw_can.cli.monitor import DaemonSignals, add_metrics, start_metrics, stopped_in_startup
 from sbw_can.cli.vehicle import add_profile, bus_layout, profile_of
 from sbw_can.diag.episodes import freeze_heap
@@ -55,12 +55,17 @@ def run(args: argparse.Namespace) -> int:
         layout = bus_layout(args, profile)
         speed = SPEED_SIGNAL if profile is None else profile.speed_signal
         sealer, verifier = auth_links(args, layout, send="sup", receive="diag", log=log)
-        bus = open_bus(args, receive=tuple(layout.frame_id(n) for n in reads(speed, verifier is not None)))
+        secured = profile is not None and profile.auth is not None and speed[0] in profile.auth.messages
+        guard = input_guard(args, profile, log, live=True) if secured else None  # the speed's, if secured
+        speed_verifier = guard.verifiers[speed[0]] if guard is not None else None
+        ids = [layout.frame_id(n) for n in reads(speed, verifier is not None)]
+        ids += [speed_verifier.sync_id] if speed_verifier is not None else []
+        bus = open_bus(args, receive=tuple(ids))
         frozen = freeze_heap()  # before the grace starts: a full collection takes ~20 ms
         # The grace runs from here: the bus is open, the monitor's frames can be seen.
         supervisor = Supervisor(
             layout, grace_s=args.startup_grace, budget_s=args.coverage_budget, speed=speed,
-            verifier=verifier, sealer=sealer,
+            verifier=verifier, sealer=sealer, speed_verifier=speed_verifier,
         )  # fmt: skip
         from sbw_can.diag.metrics import SupervisorMetrics
 

@@ -25,6 +25,7 @@ import math
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -78,6 +79,9 @@ from sbw_can.diag.feed import (
 from sbw_can.diag.inputs import InputSpec, default_spec, engine_inputs
 from sbw_can.diag.sampling import CLOCK, new_lattice, new_ring
 
+if TYPE_CHECKING:
+    from sbw_can.bus.secured_inputs import InputGuard
+
 
 @dataclass(frozen=True, slots=True)
 class StatusFrame:
@@ -126,14 +130,16 @@ class MonitorEngine:
         capacity: int = 4096,
         sessions: bool = False,
         spec: InputSpec | None = None,
+        guard: InputGuard | None = None,
     ) -> None:
         """`spec`: what the engine reads of the bus (a vehicle profile's; default today's
         contract, profiles/sbw.toml), on `layout`, which holds its messages.
         `sessions` (replay): a jump of the frames' clock, back by more than any input's
         timeout or ahead by more than MAX_GAP_S, starts a new session with the core reset,
         so that each recording of a log of several is diagnosed; live (False), a stepped
-        clock re-anchors the grid but keeps a latched diagnosis."""
-        self.cal = cal
+        clock re-anchors the grid but keeps a latched diagnosis. `guard`: the profile's
+        secured inputs, verified in each block before the compiled receiver takes it."""
+        self.cal, self.guard = cal, guard
         self.layout = lay = layout
         self.spec = spec = spec or default_spec()
         self.inputs = inp = engine_inputs(spec, layout)
@@ -351,6 +357,8 @@ class MonitorEngine:
     def feed_block(self, fr: Frames, stop: int, t_until: float = math.nan) -> Iterator[int]:
         """Frames 0..stop-1 of a block (replay), then the steps before t_until: yields
         the number of rows written by each call; they are in `self.out` until the next."""
+        if self.guard is not None and stop:
+            self.guard.screen(fr, stop)
         j, done = 0, False
         while not done:
             j, n, done = self._call(fr, j, stop, t_until)

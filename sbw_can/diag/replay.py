@@ -24,6 +24,7 @@ from firmware_model.batch import less_allowance
 from sbw_can.bus.frames import Frames
 from sbw_can.bus.logs import BLOCK_FRAMES, CandumpWriter, LogError, LogReport, is_candump, open_log
 from sbw_can.bus.secoc import SYNC_CYCLE_S, Sealer, Verifier
+from sbw_can.bus.secured_inputs import InputGuard
 from sbw_can.bus.wire import Layout
 from sbw_can.diag.engine import MonitorEngine
 from sbw_can.diag.feed import (
@@ -188,14 +189,16 @@ def replay(
     spec: InputSpec | None = None,
     sealer: Sealer | None = None,
     audit: tuple[Verifier, ...] = (),
+    guard: InputGuard | None = None,
 ) -> tuple[MonitorEngine, ReplayReport, StatusTrace | None]:
     """Feed every frame of the log to a fresh engine (reading the bus as `spec` says, a
     vehicle profile's; default today's contract); write its status frames as a candump
     log (sealed by `sealer`, as live). With `keep`, the status frames come back as arrays
     (for a plot). `audit`: verifiers of the links whose recorded frames are checked
-    (their `counts`). Raises LogError when the log cannot be read at all."""
+    (their `counts`); `guard`: the profile's secured inputs, verified before the engine
+    reads them. Raises LogError when the log cannot be read at all."""
     path = Path(path)
-    engine = MonitorEngine(cal, layout, sessions=True, spec=spec)
+    engine = MonitorEngine(cal, layout, sessions=True, spec=spec, guard=guard)
     reader = open_log(path, channel)
     sink = _Sink(engine, output, keep, sealer)
     bar = _Progress(path, progress)

@@ -275,14 +275,16 @@ class Supervisor:
         speed: tuple[str, str, float] = SPEED_SIGNAL,
         verifier: Verifier | None = None,
         sealer: Sealer | None = None,
+        speed_verifier: Verifier | None = None,
     ) -> None:
         """`speed`: where the vehicle's speed is (message, signal, factor to m/s);
         `verifier`: of the monitor's link (None: its frames are taken unauthenticated);
-        `sealer`: of our own link, SUP_State's (None: sent unauthenticated)."""
+        `sealer`: of our own link, SUP_State's (None: sent unauthenticated);
+        `speed_verifier`: of the speed message where a profile secures it ([auth])."""
         self.layout = layout
         self.speed = speed
         self.rx = Receiver(layout, reads(speed))
-        self.verifier, self.sealer = verifier, sealer
+        self.verifier, self.sealer, self.speed_verifier = verifier, sealer, speed_verifier
         self._unreported, self._next_report_s = 0, -math.inf
         self.tx = Transmitter(layout)
         self.logic = SupervisorLogic(
@@ -309,7 +311,16 @@ class Supervisor:
     def _authentic(self, frame_id: int, data: bytes, t: float) -> bool:
         """Whether a frame goes on to the E2E check: any frame but the monitor link's,
         and those of its frames that verify. Verified first, so that a forged frame never
-        reaches the E2E receiver's counter state."""
+        reaches the E2E receiver's counter state. A secured speed frame that fails is not
+        read (the speed then goes stale: the supervisor takes the car for moving)."""
+        sv = self.speed_verifier
+        if sv is not None and frame_id in (sv.status_id, sv.sync_id):
+            got = sv.check(frame_id, data)
+            if got.verdict in FAILED:
+                self._report_failure(t, f"{self.speed[0]} {got.verdict.value}: {got.cause}")
+            if got.verdict is not Verdict.OK:
+                self.logic.tick(t)
+            return got.verdict is Verdict.OK
         v = self.verifier
         if v is None or frame_id not in (v.status_id, v.sync_id):
             return True
@@ -317,7 +328,7 @@ class Supervisor:
         if got.verdict is Verdict.OK:
             return True
         if got.verdict in FAILED:
-            self._report_failure(t, f"{got.verdict.value}: {got.cause}")
+            self._report_failure(t, f"DIAG link {got.verdict.value}: {got.cause}")
             if frame_id == v.status_id:
                 self.logic.on_auth_failure(t, f"{got.verdict.value}, {got.cause}")
                 return False
@@ -341,7 +352,7 @@ class Supervisor:
         count since: a rogue beside the genuine stream must not flood the journal."""
         self._unreported += 1
         if t >= self._next_report_s:
-            log.warning("DIAG link: %d frame(s) failed authentication since the last report; last %s",
+            log.warning("%d frame(s) failed authentication since the last report; last %s",
                         self._unreported, what)  # fmt: skip
             self._unreported, self._next_report_s = 0, t + AUTH_REPORT_S
 

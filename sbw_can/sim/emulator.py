@@ -29,6 +29,7 @@ from sbw_can.bus.frames import frame_io
 from sbw_can.bus.inject import Field, split_sum
 from sbw_can.bus.logs import write_frames
 from sbw_can.bus.profile import Profile, load_profile
+from sbw_can.bus.secured_inputs import InputSealer
 from sbw_can.bus.wire import Layout
 from sbw_can.sim.params import VehicleParams, load_vehicle
 from sbw_can.sim.scenario import Measurements, Scenario
@@ -113,7 +114,12 @@ def _message_values(prof: Profile, lay: Layout, name: str, q: dict[str, np.ndarr
 
 
 def frame_arrays(
-    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0, profile: Profile | None = None
+    meas: Measurements,
+    layout: Layout,
+    T_s: float,
+    t0: float = 0.0,
+    profile: Profile | None = None,
+    sealer: InputSealer | None = None,
 ) -> FrameArrays:
     """The emulated ECUs' frames in time order, within one instant by identifier
     (priority): each message of the profile (default: today's contract) every cycle, its
@@ -123,7 +129,8 @@ def frame_arrays(
 
     `layout` holds the profile's messages; `meas` may be a piece of a run (PlantStream):
     its steps are numbered from the time of its first, so that the pieces' frames are the
-    frames of the run whole."""
+    frames of the run whole. `sealer`: the profile's secured messages authenticated, with
+    their sync frames (sbw_can.bus.secured_inputs)."""
     prof = profile or _default_profile()
     lay = layout
     n_samples = meas.t_s.shape[0]
@@ -151,10 +158,14 @@ def frame_arrays(
         wire.pack_rows(lay.sig_i, lay.sig_f, first, count, values, data)
         counters = ks % spec.protection.counter_modulo(None)
         spec.protection.seal_rows(frame_id, data[:, :length], counters)
-        parts.append((t, np.full(ks.shape[0], frame_id, dtype=np.int64), data, np.full(ks.shape[0], length)))
+        n = ks.shape[0]
+        parts.append((t, np.full(n, frame_id, dtype=np.int64), data, np.full(n, length), np.ones(n)))
+        syncs = sealer.seal(name, t, ks, data[:, :length], spec.cycle_s) if sealer is not None else None
+        if syncs is not None:  # a sync goes before the frames of its instant
+            parts.append((*syncs, np.full(len(syncs[0]), 8), np.zeros(len(syncs[0]))))
     t = np.concatenate([p[0] for p in parts])
     ids = np.concatenate([p[1] for p in parts])
-    order = np.lexsort((ids, t))
+    order = np.lexsort((ids, np.concatenate([p[4] for p in parts]), t))
     return FrameArrays(
         t0 + t[order], ids[order], np.concatenate([p[2] for p in parts])[order],
         np.concatenate([p[3] for p in parts])[order],
@@ -162,10 +173,15 @@ def frame_arrays(
 
 
 def frames_from(
-    meas: Measurements, layout: Layout, T_s: float, t0: float = 0.0, profile: Profile | None = None
+    meas: Measurements,
+    layout: Layout,
+    T_s: float,
+    t0: float = 0.0,
+    profile: Profile | None = None,
+    sealer: InputSealer | None = None,
 ) -> Iterator[Frame]:
     """Frames of the emulated ECUs in time order; within one instant by identifier (priority)."""
-    f = frame_arrays(meas, layout, T_s, t0, profile)
+    f = frame_arrays(meas, layout, T_s, t0, profile, sealer)
     for k in range(f.t.shape[0]):
         yield Frame(float(f.t[k]), int(f.ids[k]), f.data[k, : f.lens[k]].tobytes())
 
@@ -192,6 +208,7 @@ def frames_ahead(
     stop: threading.Event,
     depth: int = 3,
     profile: Profile | None = None,
+    sealer: InputSealer | None = None,
 ) -> Iterator[Frame]:
     """The pieces' frames, encoded by a thread up to `depth` pieces ahead of the consumer,
     so that a sender on deadlines never waits for the plant. An error in the producer is
@@ -210,7 +227,7 @@ def frames_ahead(
     def produce() -> None:
         try:
             for piece in pieces:
-                if not put(list(frames_from(piece, layout, T_s, profile=profile))):
+                if not put(list(frames_from(piece, layout, T_s, profile=profile, sealer=sealer))):
                     return
         except BaseException as exc:  # handed to the consumer, which raises it
             put(exc)
@@ -319,6 +336,7 @@ def write_log(
     channel: str = "vcan0",
     t0: float = 0.0,
     profile: Profile | None = None,
+    sealer: InputSealer | None = None,
 ) -> int:
     """The emulator's frames as a candump -l log at `path`, from a run's measurements or
     its pieces in order (written as they come); returns the frames written."""
@@ -326,6 +344,6 @@ def write_log(
     n = 0
     with open(path, "wb") as out:
         for p in pieces:
-            f = frame_arrays(p, layout, T_s, t0, profile)
+            f = frame_arrays(p, layout, T_s, t0, profile, sealer)
             n += write_frames(out, f.t, f.ids, f.data, channel, f.lens)
     return n
