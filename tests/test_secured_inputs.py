@@ -235,6 +235,13 @@ def test_live_a_rogue_on_the_virtual_bus_is_refused(tmp_path, cal, prof, key):
     assert all(f.diagnosis is fm.Diagnosis.NONE for f in out)
     assert any(f.status is fm.Status.ACTIVE for f in out[:380])
     assert (tmp_path / "input-ESC_Yaw.rx").read_text().strip() == "601"  # the 3 s sync's FV, persisted
+    from prometheus_client import generate_latest
+
+    from sbw_can.diag.metrics import MonitorMetrics
+
+    text = generate_latest(MonitorMetrics(engine).registry).decode()
+    assert 'sbw_can_input_auth_verdicts_total{message="ESC_Yaw",verdict="AUTH_FAILED"} 200.0' in text
+    assert 'sbw_can_frames_received_total{message="ESC_Yaw",status="AUTH_FAILED"} 200.0' in text
 
 
 def test_the_supervisor_reads_only_an_authentic_speed(prof, key):

@@ -172,6 +172,13 @@ class MonitorMetrics(Exporter):
         if self.sealer is not None:
             yield CounterMetricFamily("sbw_can_frames_sealed", "Status frames authenticated",
                                       value=self.sealer.sealed)  # fmt: skip
+        if eng.guard is not None:  # a profile's secured inputs ([auth])
+            verdicts = CounterMetricFamily("sbw_can_input_auth_verdicts", "Secured input frames by verdict",
+                                           labels=("message", "verdict"))  # fmt: skip
+            for message, counts in eng.guard.counts().items():
+                for verdict, k in counts.items():
+                    verdicts.add_metric((message, verdict), k)
+            yield verdicts
         moves = CounterMetricFamily("sbw_can_transitions", "Transitions of the monitor", labels=("what",))
         for what in ("status", "diagnosis", "timebase"):
             moves.add_metric((what,), sum(tr.what == what for tr in eng.transitions))
