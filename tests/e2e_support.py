@@ -24,10 +24,18 @@ def contiguous(frames: list[bytes]) -> bool:
     return all(((b[1] & 15) - (a[1] & 15)) % 15 == 1 for a, b in itertools.pairwise(frames))
 
 
+def _first_active(frames: list[bytes]) -> int:
+    """Index of the first frame out of INIT (MonitorState, byte 2's high nibble), or -1."""
+    return next((k for k, d in enumerate(frames) if d[2] >> 4), -1)
+
+
 def aligned(live: list[bytes], replayed: list[bytes], frame_id: int) -> tuple[list[bytes], list[bytes]]:
-    """Both with the counter set to 0, the live list from the frame the replay starts with
-    (an announcement may go out after the first input's timestamp, before it is read)."""
+    """Both with the counter set to 0, the live list from the frame the replay starts with:
+    an announcement may go out after the first input's timestamp, before it is read. The
+    frames of the warm-up are all alike (INIT, the residuals in a frame of their own), so
+    the two are lined up at the first frame out of INIT."""
     live = [counter_zero(d, frame_id) for d in live]
     replayed = [counter_zero(d, frame_id) for d in replayed]
-    start = next(k for k in range(3) if live[k : k + 3] == replayed[:3])
+    start = _first_active(live) - _first_active(replayed)
+    assert 0 <= start <= 3, f"live leaves INIT {start} frames after the replay"
     return live[start:], replayed

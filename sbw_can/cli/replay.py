@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sbw_can.cli import Outputs, add_variant
+from sbw_can.cli.fleet import add_fleet, is_fleet
 from sbw_can.cli.keygen import input_guard
 from sbw_can.cli.vehicle import add_calibration, add_profile, engine_setup, not_diagnosed_reason, profile_of
 
@@ -62,14 +63,17 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
-        "input",
-        type=Path,
+        "inputs",
+        type=str,
+        nargs="+",
         metavar="INPUT",
-        help="the log: candump -l (.log, .gz), or .asc/.blf/.trc; - for standard input",
+        help="the log: candump -l (.log, .gz), or .asc/.blf/.trc; - for standard input. Several, a "
+        "directory or a glob: a fleet run, one row per log (docs/fleet.md)",
     )
     p.add_argument(
-        "--output", type=Path, default=None, metavar="OUT.log", help="write the DIAG_FaultStatus frames"
-    )
+        "--output", type=Path, default=None, metavar="OUT.log",
+        help="write the DIAG_FaultStatus frames; of a fleet run, the table (FLEET.parquet and FLEET.csv)",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="print one JSON summary")
     p.add_argument(
         "--plot", type=Path, default=None, metavar="FILE.png", help="residuals and thresholds over time"
@@ -89,6 +93,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "link in the log, and a --profile's secured inputs with its [auth] key (forged, replayed "
         "frames counted; exit 1 if any)",
     )  # fmt: skip
+    add_fleet(p)
     p.set_defaults(func=run)
 
 
@@ -111,6 +116,12 @@ def auth_of(args: argparse.Namespace, layout, profile):  # -> (Sealer | None, di
 def run(args: argparse.Namespace) -> int:
     from sbw_can.bus.logs import STDIN, LogError
     from sbw_can.diag.replay import replay, summary
+
+    if is_fleet(args):
+        from sbw_can.cli.fleet import run_replay
+
+        return run_replay(args)
+    args.input = Path(args.inputs[0])
 
     profile = profile_of(args, diagnosing=False)
     if profile is not None and (why := not_diagnosed_reason(profile)) is not None:

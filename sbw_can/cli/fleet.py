@@ -1,0 +1,96 @@
+"""`sbw-can replay` over many logs: the fleet run's options and its table (docs/fleet.md)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+TABLE_EVERY_S = 30.0  # the table is rewritten this often during a run: a crash keeps the rows done
+EXIT_INTERRUPTED = 130
+PATH_OPTIONS = ("profile", "calibration", "dbc", "key_dir")  # as text in the settings: they travel
+
+
+def add_fleet(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--workers", type=int, default=None, metavar="N",
+        help="a fleet run on a local Dask cluster of N processes (default: the machine's cores); "
+        "0: serially in this process",
+    )  # fmt: skip
+    p.add_argument(
+        "--scheduler", default=None, metavar="tcp://HOST:PORT",
+        help="a fleet run on this Dask cluster (its workers need sbw-can and the profile's files)",
+    )  # fmt: skip
+    p.add_argument("--resume", action="store_true", help="a fleet run: skip the logs already in --output")
+
+
+def is_fleet(args: argparse.Namespace) -> bool:
+    """Whether the inputs or options ask for a fleet run: several inputs, a directory or
+    a glob, or a fleet option."""
+    many = len(args.inputs) > 1 or any(any(c in t for c in "*?[") or Path(t).is_dir() for t in args.inputs)
+    return many or args.workers is not None or args.scheduler is not None or args.resume
+
+
+def _check(args: argparse.Namespace) -> None:
+    if "-" in args.inputs:
+        raise ValueError("a fleet run reads files, not standard input (-)")
+    if args.plot is not None:
+        raise ValueError("--plot draws one log: give one")
+    if args.output is not None and args.output.suffix.lower() not in (".parquet", ".csv"):
+        raise ValueError(f"--output {args.output}: a fleet run writes its table, FLEET.parquet and FLEET.csv")
+    if args.resume and args.output is None:
+        raise ValueError("--resume needs the --output table whose logs it skips")
+    if args.workers is not None and args.workers < 0:
+        raise ValueError(f"--workers {args.workers}: a number of processes, or 0 for this one")
+    try:
+        import pyarrow  # noqa: F401
+    except ImportError:
+        from sbw_can.fleet.run import FLEET_EXTRA
+
+        raise ValueError(f"a fleet run writes its table with pyarrow, not installed: {FLEET_EXTRA}") from None
+
+
+def run_replay(args: argparse.Namespace) -> int:
+    from sbw_can.fleet import table
+    from sbw_can.fleet.inputs import expand
+    from sbw_can.fleet.run import RunInterruptedError, run
+    from sbw_can.fleet.task import ReplaySettings
+
+    _check(args)
+    paths = expand(args.inputs)
+    done = {r["path"]: r for r in table.read(args.output)} if args.resume else {}
+    kept = [done[str(p)] for p in paths if str(p) in done]
+    todo = [p for p in paths if str(p) not in done]
+    paths_of = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in PATH_OPTIONS}
+    settings = ReplaySettings(variant=args.variant, channel=args.channel, **paths_of)
+    rows: list[dict[str, Any]] = list(kept)
+    next_write = time.monotonic() + TABLE_EVERY_S
+
+    def on_row(row: dict[str, Any]) -> None:
+        nonlocal next_write
+        rows.append(row)
+        if args.output is not None and time.monotonic() >= next_write:
+            table.write(rows, args.output)
+            next_write = time.monotonic() + TABLE_EVERY_S
+
+    status = 0
+    bar = not args.json and sys.stderr.isatty()
+    try:
+        run(todo, settings, args.workers, args.scheduler, on_row, progress=bar)
+    except RunInterruptedError:
+        status = EXIT_INTERRUPTED
+    rows.sort(key=lambda r: r["path"])
+    written = table.write(rows, args.output) if args.output is not None else ()
+    s = {**table.summary(rows), "skipped_as_done": len(kept), "table": [str(p) for p in written]}
+    if args.json:
+        print(json.dumps({"summary": s, "rows": rows}))
+    else:
+        for key, value in s.items():
+            print(f"{key:>16s}: {value}")
+    if status:
+        print(f"sbw-can replay: interrupted: {len(rows)} of {len(paths)} logs in the table; "
+              "--resume goes on from there", file=sys.stderr)  # fmt: skip
+    return status

@@ -1,0 +1,91 @@
+"""One log's replay as one row of the fleet table: what a worker runs.
+
+A task gets a path and the run's settings and gives back a row (a dict of the table's
+columns, sbw_can.fleet.table): nothing else crosses between processes. A log that cannot
+be read, or that breaks off, is a row with its error: a fleet run never fails for one
+log. The engine's setup (calibration, the profile's layout and inputs) is made once per
+worker process and settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import time
+from dataclasses import asdict, dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+from sbw_can.fleet.table import AUTH_FAILED_VERDICTS, row_of_error
+
+
+@dataclass(frozen=True)
+class ReplaySettings:
+    """What every log of a run is replayed with (paths as text: they travel to workers)."""
+
+    profile: str | None = None
+    calibration: str | None = None
+    variant: str | None = None
+    channel: str | None = None
+    dbc: str | None = None
+    key_dir: str | None = None
+
+    def namespace(self) -> argparse.Namespace:
+        """As the CLI's options, for the shared set-up (sbw_can.cli.vehicle)."""
+        d = {
+            k: (Path(v) if v is not None and k != "variant" and k != "channel" else v)
+            for k, v in asdict(self).items()
+        }
+        return argparse.Namespace(command="replay", state_dir=None, **d)
+
+
+@lru_cache(maxsize=4)
+def setup(settings: ReplaySettings) -> tuple[Any, ...]:
+    """(calibration, layout, InputSpec or None, profile or None, needs a guard) of the
+    settings, made once per process. ValueError for settings that cannot run at all."""
+    from sbw_can.cli.vehicle import engine_setup, profile_of
+
+    args = settings.namespace()
+    profile = profile_of(args)
+    cal, layout, spec = engine_setup(args, profile)
+    return cal, layout, spec, profile
+
+
+def replay_row(path: str, settings: ReplaySettings) -> dict[str, Any]:
+    """The row of the log at `path`: its frames, steps, diagnosis and errors."""
+    from sbw_can.bus.logs import LogError
+    from sbw_can.cli.keygen import input_guard
+    from sbw_can.diag.replay import replay, summary
+
+    t0 = time.perf_counter()
+    cal, layout, spec, profile = setup(settings)
+    try:
+        guard = input_guard(settings.namespace(), profile, logging.getLogger("sbw_can.fleet"), live=False)
+        engine, report, _ = replay(Path(path), cal, layout, channel=settings.channel, spec=spec, guard=guard)
+    except (LogError, OSError, ValueError, EOFError) as exc:  # the log's fault: a row, not a failed run
+        return row_of_error(path, profile, exc, time.perf_counter() - t0)
+    s = summary(engine, report)
+    auth = guard.counts() if guard is not None else {}
+    return {
+        "path": path,
+        "profile": profile.name if profile is not None else "sbw",
+        "frames": s["frames"],
+        "steps": s["steps"],
+        "bus_s": round(s["steps"] * cal.T_s_s, 6),
+        "diagnosis": s["diagnosis"],
+        "detection_time_s": s["detection_time_s"],
+        "detection_step": s["detection_step"],
+        "sessions": len(s["sessions"]),
+        "transitions": len(s["transitions"]),
+        "e2e_errors": s["e2e_errors"],
+        "auth_failed": sum(c for v in auth.values() for k, c in v.items() if k in AUTH_FAILED_VERDICTS),
+        "timeouts": s["timeouts"],
+        "malformed_lines": s["malformed_lines"],
+        "other_bus_frames": s["other_bus_frames"],
+        "truncated": s["truncated"],
+        "time_backwards": s["time_backwards"],
+        "time_jumps": s["time_jumps"],
+        "error": "",
+        "wall_s": round(time.perf_counter() - t0, 4),
+    }

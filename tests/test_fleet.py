@@ -1,0 +1,154 @@
+"""Fleet runs (sbw_can.fleet): many logs, one a task, serially and on a real Dask
+LocalCluster; the table identical either way and to each log replayed alone, in path
+order, a log that cannot be read a row with its error, no row lost when a worker dies."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sbw_can.bus.contract import load_layout
+from sbw_can.diag.replay import replay, summary
+from sbw_can.fleet import table
+from sbw_can.fleet.inputs import expand
+from sbw_can.fleet.run import RunInterruptedError, run
+from sbw_can.fleet.task import ReplaySettings
+from sbw_can.sim.emulator import write_log
+from sbw_can.sim.scenario import Scenario
+from sbw_can.sim.simulate import measurements
+
+pytest.importorskip("dask.distributed")
+FAULTS = ("yaw-rate-bias", "steer-angle-bias", "none", "current-sensor-bias")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    """Eight emulated logs in two directories (faults, seeds, a .gz), a log that is not
+    one, and a .gz cut in the middle."""
+    d = tmp_path_factory.mktemp("fleet")
+    (d / "a").mkdir()
+    (d / "b").mkdir()
+    layout = load_layout()
+    for k in range(8):
+        sc = Scenario(
+            fault=FAULTS[k % 4], onset_s=2.0, duration_s=4.0, seed=50 + k, speed_m_s=(6.5, 15.0)[k % 2]
+        )
+        path = d / ("a" if k < 4 else "b") / f"run{k}.log"
+        write_log(measurements(sc, 0.005), layout, 0.005, path)
+    whole = (d / "b" / "run7.log").read_bytes()
+    with gzip.open(d / "b" / "run7.log.gz", "wb") as f:
+        f.write(whole)
+    (d / "b" / "run7.log").unlink()
+    (d / "a" / "notes.log").write_text("not a log\n")
+    cut = gzip.compress(whole)
+    (d / "b" / "cut.log.gz").write_bytes(cut[: len(cut) // 2])
+    return d
+
+
+def _diagnostic(rows):
+    return [{c: r[c] for c in table.DIAGNOSTIC} for r in rows]
+
+
+def test_inputs_expand_directories_globs_and_files(logs):
+    every = expand([str(logs)])
+    names = ["notes.log", "run0.log", "run1.log", "run2.log", "run3.log"]  # a/, then b/
+    names += ["cut.log.gz", "run4.log", "run5.log", "run6.log", "run7.log.gz"]
+    assert [p.name for p in every] == names
+    assert expand([str(logs / "a" / "run*.log"), str(logs / "a" / "run0.log")]) == every[1:5]
+    with pytest.raises(ValueError, match=re.escape("no log in 'nothing-here', '/no/such/*.log'")):
+        expand(["nothing-here", str(logs / "a"), "/no/such/*.log"])
+
+
+def test_serial_and_cluster_tables_are_identical_and_each_log_as_alone(logs, cal):
+    paths = expand([str(logs)])
+    settings = ReplaySettings()
+    serial = run(paths, settings, workers=0)
+    cluster = run(paths, settings, workers=2)
+    assert [r["path"] for r in serial] == [str(p) for p in paths]  # path order, whatever finished first
+    assert _diagnostic(serial) == _diagnostic(cluster)
+    by = {Path(r["path"]).name: r for r in serial}
+    assert by["notes.log"]["error"].startswith("LogError: ") and by["notes.log"]["frames"] == 0
+    assert by["cut.log.gz"]["truncated"] and not by["cut.log.gz"]["error"]
+    for p in paths[1:5] + paths[6:]:  # each log replayed alone gives its row
+        engine, report, _ = replay(p, cal, load_layout())
+        s, row = summary(engine, report), by[p.name]
+        assert (row["frames"], row["steps"], row["diagnosis"], row["detection_time_s"]) == (
+            s["frames"], s["steps"], s["diagnosis"], s["detection_time_s"],
+        )  # fmt: skip
+    named = {Path(r["path"]).name: r["diagnosis"] for r in serial}
+    assert named["run0.log"] == "YAW_RATE_SENSOR" and named["run1.log"] == "STEER_ANGLE_SENSOR"
+    assert named["run2.log"] == "NONE" and named["run6.log"] == "NONE"
+
+
+def test_a_worker_killed_mid_run_loses_no_row(logs):
+    """20 tasks on a local cluster of 2 worker processes, one killed (SIGKILL) when the
+    third row comes: Dask runs its tasks on the other and the one restarted; every path
+    comes back exactly once, with the serial run's row."""
+    import psutil
+
+    paths = sorted(expand([str(logs)]) * 2)  # each log twice: 20 tasks
+    killed = []
+
+    def kill_a_worker(row, seen=[]):  # noqa: B006 (the count across calls)
+        seen.append(row)
+        if len(seen) == 3:
+            workers = [c for c in psutil.Process().children() if "spawn_main" in " ".join(c.cmdline())]
+            workers[0].kill()
+            killed.append(workers[0].pid)
+
+    rows = run(paths, ReplaySettings(), workers=2, on_row=kill_a_worker)
+    assert killed and len(rows) == 20 and [r["path"] for r in rows] == [str(p) for p in paths]
+    serial = {r["path"]: r for r in run(sorted(set(paths)), ReplaySettings(), workers=0)}
+    assert _diagnostic(rows) == _diagnostic([serial[r["path"]] for r in rows])
+
+
+def test_ctrl_c_keeps_the_rows_done(logs):
+    paths = expand([str(logs)])
+
+    def stop_after_two(row, seen=[]):  # noqa: B006 (the count across calls)
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterruptedError) as got:
+        run(paths, ReplaySettings(), workers=0, on_row=stop_after_two)
+    assert [r["path"] for r in got.value.rows] == [str(p) for p in paths[:2]]
+
+
+def test_the_command_writes_parquet_and_csv_and_resumes(logs, tmp_path):
+    import pyarrow.parquet as pq
+
+    out = tmp_path / "fleet.parquet"
+    sbw = [sys.executable, "-m", "sbw_can", "replay"]
+    first = subprocess.run([*sbw, str(logs / "a"), "--workers", "0", "--output", str(out), "--json"],
+                           capture_output=True, text=True)  # fmt: skip
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["summary"]["logs"] == 5
+    again = subprocess.run([*sbw, str(logs), "--workers", "2", "--output", str(out), "--resume", "--json"],
+                           capture_output=True, text=True)  # fmt: skip
+    assert again.returncode == 0, again.stderr
+    s = json.loads(again.stdout)["summary"]
+    assert (s["logs"], s["skipped_as_done"], s["unreadable"]) == (10, 5, 1)
+    rows = pq.read_table(out).to_pylist()
+    assert [r["path"] for r in rows] == [str(p) for p in expand([str(logs)])]
+    assert _diagnostic(rows) == _diagnostic(run(expand([str(logs)]), ReplaySettings(), workers=0))
+    csv_lines = (tmp_path / "fleet.csv").read_text().splitlines()
+    assert csv_lines[0].split(",") == list(table.COLUMNS) and len(csv_lines) == 11
+    bad = subprocess.run(
+        [*sbw, str(logs), "--output", str(tmp_path / "x.log")], capture_output=True, text=True
+    )
+    assert bad.returncode == 2 and "FLEET.parquet" in bad.stderr
+
+
+def test_without_the_extra_a_clear_message(logs, monkeypatch):
+    from sbw_can.fleet.run import dask_client
+
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # as if the extra were not installed
+    with pytest.raises(ValueError, match=r"pip install 'sbw-can\[fleet\]'"):
+        dask_client(2, None)
