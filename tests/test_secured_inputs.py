@@ -87,6 +87,7 @@ def test_the_secured_profile_and_its_layouts(prof):
     [
         ('key = "vehicle"\nmessages = { SBW_Actuator = "ESC_YawSync" }', "needs the signals Freshness"),
         ('key = "Vehicle Key"\nmessages = { ESC_Yaw = "ESC_YawSync" }', "the key's name"),
+        ('key = "diag"\nmessages = { ESC_Yaw = "ESC_YawSync" }', "a status link's key"),
         ('key = "vehicle"\nmessages = { ESC_Yaw = "NO_SUCH" }', "sync message 'NO_SUCH' is not in the DBC"),
         ('key = "vehicle"\nmessages = { ESC_Yaw = "ESC_Speed" }', "needs 8 bytes, FreshnessValue"),
         ('key = "vehicle"\nmessages = { ESC_YawSync = "ESC_YawSync" }', "not a message the profile reads"),

@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sbw_can.bus.frames import F_ERROR, F_EXTENDED, F_FD, F_REMOTE, F_UNAUTH, Frames
-from sbw_can.bus.keys import Key, RxFreshness, TxFreshness
+from sbw_can.bus.keys import LINKS, Key, RxFreshness, TxFreshness
 from sbw_can.bus.secoc import SYNC_CYCLE_S, TAG_BYTES, Cmac, SecuredLayout, Verifier, mac_rows, sync_data
 
 if TYPE_CHECKING:
@@ -104,6 +104,8 @@ def input_auth(
     key, pairs = table.get("key"), table.get("messages")
     if not isinstance(key, str) or not KEY_NAME.fullmatch(key):
         problems.append(f"{where} key = {key!r}: the key's name (a-z, 0-9, _ and -), read from NAME.key")
+    elif key in LINKS:  # one key per link: the vehicle's ECUs never hold ours
+        problems.append(f"{where} key = {key!r}: that is a status link's key; name the vehicle's own")
     if not isinstance(pairs, dict) or not pairs or not all(isinstance(v, str) for v in pairs.values()):
         problems.append(f"{where} messages: a table of secured message = its sync message")
         return None
