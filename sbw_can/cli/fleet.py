@@ -11,7 +11,6 @@ from typing import Any
 
 TABLE_EVERY_S = 30.0  # the table is rewritten this often during a run: a crash keeps the rows done
 EXIT_INTERRUPTED = 130
-PATH_OPTIONS = ("profile", "calibration", "dbc", "key_dir")  # as text in the settings: they travel
 
 
 def add_fleet(p: argparse.ArgumentParser) -> None:
@@ -57,14 +56,14 @@ def run_replay(args: argparse.Namespace) -> int:
     from sbw_can.fleet import table
     from sbw_can.fleet.inputs import expand
     from sbw_can.fleet.run import RunInterruptedError, run
-    from sbw_can.fleet.task import ReplaySettings
+    from sbw_can.fleet.task import PATH_FIELDS, ReplaySettings
 
     _check(args)
     paths = expand(args.inputs)
     done = {r["path"]: r for r in table.read(args.output)} if args.resume else {}
     kept = [done[str(p)] for p in paths if str(p) in done]
     todo = [p for p in paths if str(p) not in done]
-    paths_of = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in PATH_OPTIONS}
+    paths_of = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in PATH_FIELDS}
     settings = ReplaySettings(variant=args.variant, channel=args.channel, **paths_of)
     rows: list[dict[str, Any]] = list(kept)
     next_write = time.monotonic() + TABLE_EVERY_S

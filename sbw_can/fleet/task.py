@@ -19,6 +19,8 @@ from typing import Any
 
 from sbw_can.fleet.table import AUTH_FAILED_VERDICTS, row_of_error
 
+PATH_FIELDS = ("profile", "calibration", "dbc", "key_dir")  # files the workers read, as text
+
 
 @dataclass(frozen=True)
 class ReplaySettings:
@@ -33,17 +35,15 @@ class ReplaySettings:
 
     def namespace(self) -> argparse.Namespace:
         """As the CLI's options, for the shared set-up (sbw_can.cli.vehicle)."""
-        d = {
-            k: (Path(v) if v is not None and k != "variant" and k != "channel" else v)
-            for k, v in asdict(self).items()
-        }
+        d = asdict(self)
+        d.update({k: Path(d[k]) for k in PATH_FIELDS if d[k] is not None})
         return argparse.Namespace(command="replay", state_dir=None, **d)
 
 
 @lru_cache(maxsize=4)
 def setup(settings: ReplaySettings) -> tuple[Any, ...]:
-    """(calibration, layout, InputSpec or None, profile or None, needs a guard) of the
-    settings, made once per process. ValueError for settings that cannot run at all."""
+    """(calibration, layout, InputSpec or None, profile or None) of the settings, made
+    once per process. ValueError for settings that cannot run at all."""
     from sbw_can.cli.vehicle import engine_setup, profile_of
 
     args = settings.namespace()
