@@ -102,10 +102,10 @@ def auth_of(args: argparse.Namespace, layout, profile):  # -> (Sealer | None, di
     --key-dir with no key for anything this run authenticates is an error."""
     if args.key_dir is None:
         return None, {}
-    from sbw_can.bus.keys import load_key
+    from sbw_can.bus.keys import LINKS, load_key
     from sbw_can.bus.secoc import LINK_MESSAGES, sealer_for, verifier_for
 
-    there = [link for link in ("diag", "sup") if (args.key_dir / f"{link}.key").exists()]
+    there = [link for link in LINKS if (args.key_dir / f"{link}.key").exists()]
     keys = {link: load_key(args.key_dir, link) for link in there}
     if not keys and (profile is None or profile.auth is None):
         raise ValueError(f"--key-dir {args.key_dir}: no diag.key or sup.key there (sbw-can keygen)")
