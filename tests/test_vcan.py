@@ -15,7 +15,6 @@ from __future__ import annotations
 import itertools
 import json
 import math
-import os
 import re
 import signal
 import subprocess
@@ -40,16 +39,12 @@ from tests.vcan_support import (
     start,
     start_monitor,
     stop,
-    vcan_reason,
+    vcan_marks,
     workdir,
 )
 
 SETTLE_MAX_STEPS = 10  # the longest wait after a gap ridden through (4 steps shipped)
-REASON = vcan_reason()
-if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
-    # CI runs these inside the VM and must not pass by skipping them.
-    raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
-pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+pytestmark = vcan_marks()
 
 
 def reinitialised_before(monitor_err: str, onset_step: int, steps: int) -> bool:

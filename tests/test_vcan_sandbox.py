@@ -19,8 +19,6 @@ import sys
 import threading
 from pathlib import Path
 
-import pytest
-
 from tests.unit_sandbox import prepare_cache
 from tests.vcan_scenarios import GUEST_SUPERVISOR, SANDBOX, emulate_args
 from tests.vcan_support import (
@@ -35,15 +33,12 @@ from tests.vcan_support import (
     record,
     start,
     stop,
-    vcan_reason,
+    vcan_marks,
     workdir,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-REASON = vcan_reason()
-if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
-    raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
-pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+pytestmark = vcan_marks()
 NO_CAPABILITY = "0000000000000000"
 
 

@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import can
-import pytest
 
 from tests.vcan_scenarios import SECURED, emulate_args
 from tests.vcan_support import (
@@ -29,14 +28,11 @@ from tests.vcan_support import (
     record,
     start,
     stop,
-    vcan_reason,
+    vcan_marks,
     workdir,
 )
 
-REASON = vcan_reason()
-if REASON is not None and os.environ.get("SBW_REQUIRE_VCAN"):
-    raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {REASON}")
-pytestmark = [pytest.mark.vcan, pytest.mark.skipif(REASON is not None, reason=REASON or "")]
+pytestmark = vcan_marks()
 PROFILE = Path(__file__).resolve().parent / "data" / "secured.toml"
 YAW, ROGUE_FROM_S = 0x0C0, 4.0
 

@@ -40,6 +40,18 @@ def vcan_reason() -> str | None:
     return None
 
 
+def vcan_marks() -> list:
+    """The marks of a SocketCAN test module: `vcan`, and skipped where vcan0 is not there;
+    with SBW_REQUIRE_VCAN set (CI, in the VM) a module that cannot run fails instead of
+    passing by skipping."""
+    import pytest
+
+    reason = vcan_reason()
+    if reason is not None and os.environ.get("SBW_REQUIRE_VCAN"):
+        raise RuntimeError(f"SBW_REQUIRE_VCAN is set but the SocketCAN tests cannot run: {reason}")
+    return [pytest.mark.vcan, pytest.mark.skipif(reason is not None, reason=reason or "")]
+
+
 def workdir() -> Path:
     """Recordings and logs go to a tmpfs where there is one: in the VM the root file system
     is 9p with dirsync, and candump writing there cannot keep up with the bus."""

@@ -179,9 +179,9 @@ class InputGuard:
     def __init__(self, auth: InputAuth, key: Key, state: Path | None) -> None:
         self.auth = auth
         self.verifiers = {s.message: self._verifier(s, key, state) for s in auth.inputs}
-        self._ids = np.array([i for s in auth.inputs for i in (s.frame_id, s.sync_id)], dtype=np.int64)
         self.sync_ids = tuple(s.sync_id for s in auth.inputs)
         self.frame_ids = tuple(s.frame_id for s in auth.inputs)
+        self._ids = np.array(self.frame_ids + self.sync_ids, dtype=np.int64)
         self.flagged = 0
 
     @staticmethod

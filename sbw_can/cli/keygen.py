@@ -19,8 +19,6 @@ if TYPE_CHECKING:
     from sbw_can.bus.secured_inputs import InputGuard, InputSealer
     from sbw_can.bus.wire import Layout
 
-LINKS = ("diag", "sup")
-
 
 def link_name(text: str) -> str:
     from sbw_can.bus.secured_inputs import KEY_NAME
@@ -42,7 +40,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sbw_can.bus.keys import write_key
+    from sbw_can.bus.keys import LINKS, write_key
 
     args.directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     for link in args.link or LINKS:
@@ -113,7 +111,7 @@ def auth_links(
     return sealer, verifier
 
 
-def _input_key(args: argparse.Namespace, profile: Profile | None):
+def input_key(args: argparse.Namespace, profile: Profile | None):
     """The key of the profile's secured inputs, or None when it secures none. ValueError
     when it does and no key is given: the inputs are never read unverified."""
     from sbw_can.bus.keys import key_dir, load_key
@@ -137,7 +135,7 @@ def input_guard(
     directory live, none in a replay (a log is judged on its own)."""
     from sbw_can.bus.secured_inputs import InputGuard
 
-    key = _input_key(args, profile)
+    key = input_key(args, profile)
     if key is None:
         return None
     state = _state_dir(args.state_dir) if live else None
@@ -151,7 +149,7 @@ def input_sealer(args: argparse.Namespace, profile: Profile | None, live: bool) 
     from sbw_can.bus.keys import TxFreshness
     from sbw_can.bus.secured_inputs import InputSealer
 
-    key = _input_key(args, profile)
+    key = input_key(args, profile)
     if key is None:
         return None
     fresh = TxFreshness(_state_dir(args.state_dir) / f"input-{key.link}.tx") if live else None

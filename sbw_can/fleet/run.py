@@ -107,7 +107,7 @@ def _on_cluster(todo: list[str], settings: ReplaySettings, client: Any, take) ->
             try:
                 row = fut.result()  # a row lost with its worker is made again: this waits for it
             except Exception as exc:  # raised on every try, or killed its workers (KilledWorker)
-                row = row_of_error(path_of[fut.key], setup(settings)[3], exc, 0.0)
+                row = row_of_error(path_of[fut.key], setup(settings).profile, exc, 0.0)
             take(row)
             fut.release()
     finally:

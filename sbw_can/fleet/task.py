@@ -10,12 +10,11 @@ worker process and settings.
 from __future__ import annotations
 
 import argparse
-import logging
 import time
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from sbw_can.fleet.table import AUTH_FAILED_VERDICTS, row_of_error
 
@@ -40,28 +39,36 @@ class ReplaySettings:
         return argparse.Namespace(command="replay", state_dir=None, **d)
 
 
+class Setup(NamedTuple):
+    cal: Any  # firmware_model.Calibration
+    layout: Any  # sbw_can.bus.wire.Layout
+    spec: Any  # InputSpec, None for today's contract
+    profile: Any  # Profile, None for today's contract
+    key: Any  # the profile's [auth] key, None where it secures nothing
+
+
 @lru_cache(maxsize=4)
-def setup(settings: ReplaySettings) -> tuple[Any, ...]:
-    """(calibration, layout, InputSpec or None, profile or None) of the settings, made
-    once per process. ValueError for settings that cannot run at all."""
+def setup(settings: ReplaySettings) -> Setup:
+    """The engine's set-up and the secured inputs' key of the settings, made once per
+    process. ValueError for settings that cannot run at all (a missing key among them)."""
+    from sbw_can.cli.keygen import input_key
     from sbw_can.cli.vehicle import engine_setup, profile_of
 
     args = settings.namespace()
     profile = profile_of(args)
-    cal, layout, spec = engine_setup(args, profile)
-    return cal, layout, spec, profile
+    return Setup(*engine_setup(args, profile), profile, input_key(args, profile))
 
 
 def replay_row(path: str, settings: ReplaySettings) -> dict[str, Any]:
     """The row of the log at `path`: its frames, steps, diagnosis and errors."""
     from sbw_can.bus.logs import LogError
-    from sbw_can.cli.keygen import input_guard
+    from sbw_can.bus.secured_inputs import InputGuard
     from sbw_can.diag.replay import replay, summary
 
     t0 = time.perf_counter()
-    cal, layout, spec, profile = setup(settings)
+    cal, layout, spec, profile, key = setup(settings)
+    guard = InputGuard(profile.auth, key, None) if key is not None else None  # fresh floors per log
     try:
-        guard = input_guard(settings.namespace(), profile, logging.getLogger("sbw_can.fleet"), live=False)
         engine, report, _ = replay(Path(path), cal, layout, channel=settings.channel, spec=spec, guard=guard)
     except (LogError, OSError, ValueError, EOFError) as exc:  # the log's fault: a row, not a failed run
         return row_of_error(path, profile, exc, time.perf_counter() - t0)
