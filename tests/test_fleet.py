@@ -108,6 +108,21 @@ def test_a_worker_killed_mid_run_loses_no_row(logs):
     assert _diagnostic(rows) == _diagnostic([serial[r["path"]] for r in rows])
 
 
+def test_a_worker_killed_at_random_once_per_50_tasks_loses_no_row(logs):
+    """150 tasks, a worker killed at a random row of each 50 (3 kills, seeded): every
+    task's row comes back once, none an error, each the serial run's."""
+    from tests.fleet_support import WorkerKiller
+
+    paths = sorted(expand([str(logs)]) * 15)
+    killer = WorkerKiller(every=50, seed=16)
+    rows = run(paths, ReplaySettings(), workers=2, on_row=killer)
+    assert len(killer.killed) == 3 and len(set(killer.killed)) == 3
+    assert [r["path"] for r in rows] == [str(p) for p in paths]
+    assert not [r for r in rows if r["error"].startswith("KilledWorker")]
+    serial = {r["path"]: r for r in run(sorted(set(paths)), ReplaySettings(), workers=0)}
+    assert _diagnostic(rows) == _diagnostic([serial[r["path"]] for r in rows])
+
+
 def test_ctrl_c_keeps_the_rows_done(logs):
     paths = expand([str(logs)])
 

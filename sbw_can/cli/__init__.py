@@ -395,6 +395,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         print(f"sbw-can {args.command}: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as exc:  # Ctrl-C: one line and 130 (128 + SIGINT), not a traceback
+        print(f"sbw-can {args.command}: {exc or 'interrupted'}; nothing more written", file=sys.stderr)
+        return 130
     except BrokenPipeError:
         # The reader of standard output went away (`sbw-can replay x.log | head`): end
         # quietly, as a tool killed by SIGPIPE would (Python's documented idiom: the

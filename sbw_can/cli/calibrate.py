@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 from sbw_can.cli import add_variant, check_variant, positive
+from sbw_can.cli.fleet import add_workers
 from sbw_can.cli.vehicle import add_profile
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
@@ -35,7 +37,10 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "set with no manoeuvre (too quiet), are refused. replay and monitor take the file with "
         "--calibration.",
     )
-    p.add_argument("logs", type=Path, nargs="+", metavar="LOG", help="fault-free candump logs of the vehicle")
+    p.add_argument(
+        "inputs", nargs="+", metavar="LOG",
+        help="fault-free candump logs of the vehicle: files (.gz too), directories, globs",
+    )  # fmt: skip
     add_profile(p)
     p.add_argument(
         "--output", type=Path, required=True, metavar="FILE.toml", help="the calibration file to write"
@@ -48,6 +53,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     )
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     add_variant(p)
+    add_workers(p)
     p.set_defaults(func=run)
 
 
@@ -55,16 +61,18 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from sbw_can.cli import Outputs
+    from sbw_can.cli.fleet import where
+    from sbw_can.fleet.inputs import expand
+    from sbw_can.fleet.run import session
 
     check_variant(args.variant)
-    for log in args.logs:
-        if not log.is_file():
-            raise ValueError(f"cannot read {log}: no such file")
+    args.logs = expand(args.inputs)
     if len(args.logs) < 2:
         raise ValueError("give at least two logs: one or more are held out to test the fit")
     with Outputs(inputs=tuple(args.logs)) as outs:
         out = outs.add(args.output, "--output")
-        report = calibrate(args, out)
+        with session(*where(args, len(args.logs))) as client:
+            report = calibrate(args, out, client)
     if args.json:
         print(json.dumps(report))
     else:
@@ -72,20 +80,25 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def calibrate(args: argparse.Namespace, out: Path) -> dict:
-    """Fit, test on the held-out logs, write the file; the report as a dict."""
+def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
+    """Fit, test on the held-out logs, write the file; the report as a dict. Each pass over
+    the logs runs on `client`'s Dask cluster, or (None) in this process."""
     import dataclasses
+    import functools
     import json
     import math
+    import operator
 
     import numpy as np
 
-    import firmware_model as fm
-    from sbw_can.bus.logs import signal_series, white_noise_rms
+    from sbw_can.bus.logs import LogError
     from sbw_can.bus.profile import load_profile
     from sbw_can.cli.vehicle import spec_of
     from sbw_can.diag.inputs import NotDiagnosableError
-    from sbw_can.diag.replay import replay
+    from sbw_can.fleet.calibrate import cusum_peak, cusum_sums, held_out
+    from sbw_can.fleet.calibrate import noise as log_noise
+    from sbw_can.fleet.calibrate import probe as probe_log
+    from sbw_can.fleet.run import map_logs
     from sbw_can.sim.calibration import settings_path
     from sbw_can.sim.campaign import (
         MARGIN,
@@ -96,19 +109,16 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         with_slow,
         with_thresholds,
     )  # fmt: skip
-    from sbw_can.sim.cusum import RESIDUAL_NAMES as CUSUM_RESIDUALS
-    from sbw_can.sim.cusum import CusumFit, fit_on_series, render_section
+    from sbw_can.sim.cusum import CUSUM_K, HORIZON_H, CusumFit, finish, fit_ar2, render_section
     from sbw_can.sim.design import DesignChoice, choice_from_settings, design, filtered_noise_gain
     from sbw_can.sim.params import load_settings, load_vehicle
     from sbw_can.sim.thresholds import (
         MIN_BIN_S,
         MIN_LOG_ACTIVE_S,
         QUIET_EXCITATION_DEG,
-        LogSamples,
         bin_edges,
         log_stats,
         render_slow_section,
-        row_speeds,
         slow_staircase,
         staircase,
         write_section,
@@ -116,7 +126,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
 
     profile = load_profile(args.profile)
     try:
-        spec = spec_of(profile)
+        spec_of(profile)  # here first: a profile the monitor cannot diagnose with is one error
     except NotDiagnosableError as exc:
         raise ValueError(
             f"{exc}; without residuals there are "
@@ -134,15 +144,28 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     # a variant's change detection is whitened on these logs too, after their thresholds
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
-    layout = profile.layout()
+    logs = [str(p) for p in args.logs]
+    profile_path = None if args.profile is None else str(args.profile)
+
+    def each(fn, *settings, only: list[int] | None = None) -> list:
+        """fn's result for every log (or those at `only`), here or on the cluster; a log
+        that cannot be read is a line of one error naming every such log."""
+        chosen = [logs[k] for k in (range(len(logs)) if only is None else only)]
+        results = map_logs(client, fn, chosen, profile_path, *settings)
+        bad = [f"{log}: {r}" for log, r in zip(chosen, results, strict=True) if isinstance(r, BaseException)]
+        for r in results:
+            if isinstance(r, BaseException) and not isinstance(r, (LogError, OSError, ValueError, EOFError)):
+                raise r  # not the log's fault: a defect, shown whole
+        if bad:
+            raise ValueError("cannot calibrate:\n  " + "\n  ".join(bad))
+        return results
+
+    noises = each(log_noise)
 
     def noise_rms(quantity: str) -> tuple[float, float]:
         """(white noise rms, quantisation rms q / sqrt(12)) of a quantity on these logs, SI."""
         mapped = profile.quantities[quantity]
-        noise = []
-        for log in args.logs:  # signals summed (coarse + fine) come in the same frames
-            values = sum(signal_series(log, layout, mapped.message, s)[1] for s in mapped.signals)
-            noise.append((white_noise_rms(values * mapped.to_si), values.size))
+        noise = [r[quantity] for r in noises]
         n = sum(k for _, k in noise)
         if n < 3:
             raise ValueError(f"cannot calibrate: no {mapped.message} frames in the logs to measure noise on")
@@ -175,24 +198,14 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     rule = ("rho1", "rho3", "rhob") if choice.isolation == "signature" else ("rho1", "rho2")
     used = [RESIDUALS.index(name) for name in rule]
     T_s = probe.T_s_s
-    samples, problems, e_max = [], [], 0.0
-    for log in args.logs:
-        _, rep, trace = replay(log, probe, layout, keep=True, spec=spec)
-        act = trace.status == fm.Status.ACTIVE
-        active_s = float(act.sum()) * T_s
-        e_max = max(e_max, float(trace.excitation_deg[act].max()) if act.any() else 0.0)
-        if active_s < MIN_LOG_ACTIVE_S:
-            problems.append(
-                f"{log}: diagnosed (ACTIVE) for {active_s:.1f} s of {trace.t_s.size * T_s:.1f} s, fewer than "
-                f"{MIN_LOG_ACTIVE_S:g} s: too short to calibrate on ({rep.frames} frames read)"
-            )
-        rows = row_speeds(probe.speed_grid_m_s(), trace.speed_m_s[act])
-        rho = np.radians(trace.uncovered_rho_deg(margin)[act])
-        slow = np.radians(np.abs(trace.slow_deg[act])) if with_slow_channel else None
-        samples.append(LogSamples(
-            str(log), rows, rho, np.radians(trace.excitation_deg[act]),
-            None if slow is None else slow[:, :3], None if slow is None else slow[:, 3],
-        ))  # fmt: skip
+    probed = each(probe_log, probe, margin, with_slow_channel, edges)
+    problems = [
+        f"{log}: diagnosed (ACTIVE) for {r.active_s:.1f} s of {r.steps * T_s:.1f} s, fewer than "
+        f"{MIN_LOG_ACTIVE_S:g} s: too short to calibrate on ({r.frames} frames read)"
+        for log, r in zip(logs, probed, strict=True)
+        if r.active_s < MIN_LOG_ACTIVE_S
+    ]
+    e_max = max(r.excitation_max_deg for r in probed)
     if not problems and e_max < QUIET_EXCITATION_DEG:
         problems.append(
             f"the driver's filtered steering activity never exceeds {e_max:.3f} deg in these logs "
@@ -212,15 +225,16 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     for name, sigma in (("rho1", steer_noise), ("rho2", steer_noise), ("rhob", yaw_noise)):
         floor[RESIDUALS.index(name)] = NOISE_SIGMAS * sigma * filtered_noise_gain(T_s)
 
-    def fit(chosen: list[LogSamples]):
-        stats, seconds = log_stats(chosen, speeds, edges, T_s)
+    def fit(chosen: list[int]):
+        sums = functools.reduce(operator.add, (probed[k].bins for k in chosen))  # in path order
+        stats, seconds = log_stats(sums, speeds, T_s)
         covered = seconds >= MIN_BIN_S
         thr = staircase(fit_thresholds(stats, adaptive, margin, floor), edges, covered)
         slow = slow_staircase(fit_slow(stats), edges, covered) if with_slow_channel else None
         return (thr, slow), covered, seconds, stats
 
-    held = [k for k in range(len(samples)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(samples) - 1]
-    kept = [s for k, s in enumerate(samples) if k not in held]
+    held = [k for k in range(len(logs)) if k % HOLDOUT_EVERY == HOLDOUT_EVERY - 1] or [len(logs) - 1]
+    kept = [k for k in range(len(logs)) if k not in held]
 
     def with_fit(chosen: list[int], fitted) -> tuple[DesignChoice, CusumFit | None]:
         """The variant on these thresholds (and slow schedule); its change detection fitted
@@ -230,29 +244,18 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         on = on if slow is None else with_slow(on, slow)
         if not with_cusum:
             return on, None
-        series = []
-        for k in chosen:
-            _, _, tr = replay(args.logs[k], design(vehicle, on), layout, keep=True, spec=spec)
-            z = tr.rho_deg / tr.threshold_deg
-            series.append(z[tr.status == fm.Status.ACTIVE][:, [RESIDUALS.index(r) for r in CUSUM_RESIDUALS]])
-        got = fit_on_series(series, profile.step_s, margin=margin)
+        cal = design(vehicle, on)
+        sums = functools.reduce(operator.add, each(cusum_sums, cal, only=chosen))
+        ar = fit_ar2(sums)
+        peaks = np.max(each(cusum_peak, cal, CUSUM_K, ar, only=chosen), axis=0)
+        got = finish(sums, ar, peaks, CUSUM_K, HORIZON_H, profile.step_s, margin)
         return dataclasses.replace(on, cusum_k=got.k, cusum_ar=got.ar, cusum_h=got.h), got
 
     thr_kept, _, _, _ = fit(kept)
-    cal_kept = design(vehicle, with_fit([k for k in range(len(samples)) if k not in held], thr_kept)[0])
-    holdout = []
-    for k in held:
-        engine, _, trace = replay(args.logs[k], cal_kept, layout, keep=True, spec=spec)
-        act = trace.status == fm.Status.ACTIVE
-        over = np.abs(trace.rho_deg[act][:, used]) > trace.threshold_deg[act][:, used]
-        holdout.append({
-            "log": str(args.logs[k]),
-            "diagnosis": engine.state.diagnosis.name,
-            "active_s": float(act.sum()) * T_s,
-            "steps_over_threshold": int(over.any(axis=1).sum()),
-        })  # fmt: skip
-    (thr, slow), covered, seconds, stats = fit(samples)
-    _, cusum = with_fit(list(range(len(samples))), (thr, slow))
+    cal_kept = design(vehicle, with_fit(kept, thr_kept)[0])
+    holdout = each(held_out, cal_kept, tuple(used), only=held)
+    (thr, slow), covered, seconds, stats = fit(list(range(len(logs))))
+    _, cusum = with_fit(list(range(len(logs))), (thr, slow))
     deg = math.degrees
     bins = [
         {
@@ -283,7 +286,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
         f"yaw_quantisation_deg_s = {math.degrees(quantisation):.4g}",
         f"step_s = {profile.step_s:g}",
         f"noise_ratio_scale = {scale:.4g}",
-        f"logs = {quote([str(p) for p in args.logs])}",
+        f"logs = {quote(logs)}",
         f"held_out = {quote([h['log'] for h in holdout])}",
         f"held_out_false_diagnoses = {false}",
         f"bins_m_s = [{', '.join(f'{v:g}' for v in speeds)}]",
@@ -298,7 +301,7 @@ def calibrate(args: argparse.Namespace, out: Path) -> dict:
     )  # fmt: skip
     return {
         "profile": profile.name, "variant": variant, "margin": margin, "adaptive": adaptive,
-        "logs": len(samples), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
+        "logs": len(logs), "bins": bins, "yaw_noise_deg_s": math.degrees(yaw_noise),
         "yaw_quantisation_deg_s": math.degrees(quantisation), "step_s": profile.step_s,
         "yaw_noise_reference_deg_s": math.degrees(ref), "ratio1": choice.ratio1, "ratio2": choice.ratio2,
         "ratio3": choice.ratio3, "isolation": choice.isolation,

@@ -13,16 +13,35 @@ TABLE_EVERY_S = 30.0  # the table is rewritten this often during a run: a crash 
 EXIT_INTERRUPTED = 130
 
 
-def add_fleet(p: argparse.ArgumentParser) -> None:
+FEW_LOGS = 8  # this many logs or fewer run in this process unless --workers or --scheduler says
+
+
+def add_workers(p: argparse.ArgumentParser) -> None:
+    """--workers and --scheduler: where a command's logs run, one log a task."""
     p.add_argument(
         "--workers", type=int, default=None, metavar="N",
-        help="a fleet run on a local Dask cluster of N processes (default: the machine's cores); "
-        "0: serially in this process",
+        help=f"the logs on a local Dask cluster of N processes (default: the machine's cores for more "
+        f"than {FEW_LOGS} logs, else this process); 0: serially in this process",
     )  # fmt: skip
     p.add_argument(
         "--scheduler", default=None, metavar="tcp://HOST:PORT",
-        help="a fleet run on this Dask cluster (its workers need sbw-can and the profile's files)",
+        help="the logs on this Dask cluster (its workers need sbw-can and the profile's files)",
     )  # fmt: skip
+
+
+def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None]:
+    """(workers, scheduler) for sbw_can.fleet.run.session: a cluster when asked for, or
+    for more than FEW_LOGS logs (a local cluster's start, ~1 s, and its workers' engine
+    load outweigh a few logs); 0 (this process) otherwise."""
+    if args.workers is not None and args.workers < 0:
+        raise ValueError(f"--workers {args.workers}: a number of processes, or 0 for this one")
+    if args.workers is None and args.scheduler is None and n_logs <= FEW_LOGS:
+        return 0, None
+    return args.workers, args.scheduler
+
+
+def add_fleet(p: argparse.ArgumentParser) -> None:
+    add_workers(p)
     p.add_argument("--resume", action="store_true", help="a fleet run: skip the logs already in --output")
 
 
@@ -30,7 +49,7 @@ def is_fleet(args: argparse.Namespace) -> bool:
     """Whether the inputs or options ask for a fleet run: several inputs, a directory or
     a glob, or a fleet option."""
     many = len(args.inputs) > 1 or any(any(c in t for c in "*?[") or Path(t).is_dir() for t in args.inputs)
-    return many or args.workers is not None or args.scheduler is not None or args.resume
+    return many or args.workers is not None or args.scheduler is not None or getattr(args, "resume", False)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -42,8 +61,6 @@ def _check(args: argparse.Namespace) -> None:
         raise ValueError(f"--output {args.output}: a fleet run writes its table, FLEET.parquet and FLEET.csv")
     if args.resume and args.output is None:
         raise ValueError("--resume needs the --output table whose logs it skips")
-    if args.workers is not None and args.workers < 0:
-        raise ValueError(f"--workers {args.workers}: a number of processes, or 0 for this one")
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -78,7 +95,7 @@ def run_replay(args: argparse.Namespace) -> int:
     status = 0
     bar = not args.json and sys.stderr.isatty()
     try:
-        run(todo, settings, args.workers, args.scheduler, on_row, progress=bar)
+        run(todo, settings, *where(args, len(todo)), on_row, progress=bar)
     except RunInterruptedError:
         status = EXIT_INTERRUPTED
     rows.sort(key=lambda r: r["path"])

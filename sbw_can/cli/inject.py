@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from sbw_can.cli import finite
+from sbw_can.cli.fleet import add_workers
 
 
 def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
@@ -20,7 +21,11 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         "terms (road-wheel deg, deg/s, A or N m; per second for a drift), converted through the "
         "profile's mapping. A report goes to standard error.",
     )
-    p.add_argument("log", type=Path, help="candump -l log (.gz too; - for standard input)")
+    p.add_argument(
+        "inputs", nargs="+", metavar="LOG",
+        help="candump -l log (.gz too; - for standard input); several, a directory or a glob: each "
+        "log's faulty copy under --output DIR, one log a task (--workers)",
+    )  # fmt: skip
     p.add_argument(
         "--profile", type=Path, default=None, help="vehicle profile (default: the bundled sbw profile)"
     )
@@ -32,17 +37,30 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
         help="; ".join(f"{name}: {unit}" for name, (_, unit, _, _) in FAULTS.items()),
     )
     p.add_argument("--onset", type=finite, required=True, help="s after the log's first frame")
-    p.add_argument("--output", type=Path, default=None, help="the faulty log (default: standard output)")
+    p.add_argument(
+        "--output", type=Path, default=None,
+        help="the faulty log (default: standard output); for many logs the directory of their copies",
+    )  # fmt: skip
     p.add_argument("--json", action="store_true", help="the report as JSON")
     p.add_argument(
         "--key-dir", type=Path, default=None, metavar="DIR",
         help="re-authenticate a message the profile secures ([auth]) with DIR/KEY.key; without it "
         "its changed frames keep a MAC that no longer holds (a forgery, to the monitor)",
     )  # fmt: skip
+    add_workers(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from sbw_can.cli.fleet import is_fleet
+
+    if is_fleet(args):
+        return run_many(args)
+    args.log = Path(args.inputs[0])
+    return run_one(args)
+
+
+def run_one(args: argparse.Namespace) -> int:
     import gzip
     import json
     import sys
@@ -99,3 +117,48 @@ def run(args: argparse.Namespace) -> int:
         )
         return 3
     return 0
+
+
+def run_many(args: argparse.Namespace) -> int:
+    """Each log's faulty copy under --output DIR, the copies' reports as rows (--json) or
+    a line each; 3 when a log got no fault (unreadable, or no frame after the onset)."""
+    import json
+    import os
+    import sys
+
+    from sbw_can.cli.fleet import where
+    from sbw_can.fleet.inject import InjectSettings, check, inject_row
+    from sbw_can.fleet.inputs import expand
+    from sbw_can.fleet.run import map_logs, session
+
+    if "-" in args.inputs:
+        raise ValueError("many logs are read from files, not standard input (-)")
+    if args.output is None or args.output.is_file():
+        raise ValueError("many logs: --output DIR, the directory their faulty copies go to")
+    paths = [str(p) for p in expand(args.inputs)]
+    root = os.path.commonpath([os.path.dirname(p) for p in paths])
+    out_dir = args.output.resolve()
+    if out_dir == Path(root) or Path(root) in out_dir.parents:
+        raise ValueError(f"--output {args.output} is in the logs' folder {root}: the copies would be read "
+                         "as logs by the next run, or overwrite them")  # fmt: skip
+    opt = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in ("profile", "key_dir")}
+    s = InjectSettings(args.fault, args.magnitude, args.onset, root, str(out_dir), **opt)
+    check(s)
+    with session(*where(args, len(paths))) as client:
+        results = map_logs(client, inject_row, paths, s)
+    rows = [  # a task that raised on every try, or killed its workers: a row with its error
+        {"path": p, "output": "", "error": f"{type(r).__name__}: {r}"} if isinstance(r, BaseException) else r
+        for p, r in zip(paths, results, strict=True)
+    ]
+    missed = [r for r in rows if r["error"] or r["frames_changed"] == 0]
+    if args.json:
+        print(json.dumps({"logs": len(rows), "injected": len(rows) - len(missed), "rows": rows}))
+    else:
+        for r in rows:
+            what = r["error"] or f"{r['frames_changed']} frames changed, {r['frames_clipped']} clipped"
+            print(f"{r['path']}: {what}")
+        print(f"{len(rows) - len(missed)} of {len(rows)} logs injected into {out_dir}")
+    for r in missed:
+        why = r["error"] or f"no {r['message']} frame after the onset"
+        print(f"sbw-can inject: {r['path']}: nothing injected: {why}", file=sys.stderr)
+    return 3 if missed else 0

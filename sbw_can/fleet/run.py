@@ -1,11 +1,12 @@
-"""A fleet's rows: serially in this process (`workers=0`), on a local Dask cluster
+"""A fleet's tasks: serially in this process (`workers=0`), on a local Dask cluster
 (`workers=N` processes, one thread each: the engine holds the GIL), or on an existing
 cluster (`scheduler="tcp://HOST:PORT"`, whose workers have sbw-can and the profile).
 
-One log is one task; its row comes back, nothing else. Dask reschedules the tasks of a
-worker that dies on another; a task that kills its workers over and over
-(`KilledWorker`), or raises, is a row with its error. Ctrl-C cancels what is left and
-raises RunInterruptedError with the rows done. Rows come back in path order.
+One log is one task; its result comes back, nothing else. Dask reschedules the tasks of
+a worker that dies on another; a task that kills its workers over and over
+(`KilledWorker`), or raises on every try, gives its exception as its result. Ctrl-C
+cancels what is left and raises RunInterruptedError with the results done. Results come
+back in the order of the logs given (path order: `sbw_can.fleet.inputs.expand`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,8 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -21,13 +23,14 @@ from sbw_can.fleet.table import row_of_error
 from sbw_can.fleet.task import ReplaySettings, replay_row, setup
 
 FLEET_EXTRA = "pip install 'sbw-can[fleet]'"
-RETRIES = 2  # a task's exceptions retried on another worker before it is an error row
+RETRIES = 2  # a task's exceptions retried on another worker before they are its result
 
 
-class RunInterruptedError(Exception):
-    """Ctrl-C during a run: the rows done so far."""
+class RunInterruptedError(KeyboardInterrupt):
+    """Ctrl-C during a run, with the results done so far (replay: the rows, in path order).
+    A KeyboardInterrupt still: a command that does not keep them ends as Ctrl-C ends it."""
 
-    def __init__(self, rows: list[dict[str, Any]]) -> None:
+    def __init__(self, rows: list[Any]) -> None:
         super().__init__(f"interrupted after {len(rows)} logs")
         self.rows = rows
 
@@ -51,6 +54,75 @@ def dask_client(workers: int | None, scheduler: str | None):
     return Client(cluster), cluster
 
 
+@contextmanager
+def session(workers: int | None, scheduler: str | None) -> Iterator[Any]:
+    """A Dask client for several passes over the logs (closed, with its local cluster, at
+    the end), or None for `workers=0` without a scheduler: this process."""
+    if workers == 0 and scheduler is None:
+        yield None
+        return
+    client, cluster = dask_client(workers, scheduler)
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def map_logs(
+    client: Any,
+    fn: Callable[..., Any],
+    paths: list[str],
+    *args: Any,
+    take: Callable[[int, Any], None] | None = None,
+) -> list[Any]:
+    """[fn(path, *args) for path in paths], on `client`'s cluster or (None) here; a task
+    that raised on every try gives its exception. `take(i, result)` sees each as it
+    comes. Ctrl-C: RunInterruptedError with the results done (in the order of paths)."""
+    done: dict[int, Any] = {}
+
+    def got(i: int, result: Any) -> None:
+        done[i] = result
+        if take is not None:
+            take(i, result)
+
+    try:
+        if client is None:
+            for i, path in enumerate(paths):
+                try:
+                    result = fn(path, *args)
+                except Exception as exc:  # as a cluster gives it: the log's result
+                    result = exc
+                got(i, result)
+        else:
+            _on_cluster(client, fn, paths, args, got)
+    except KeyboardInterrupt:
+        raise RunInterruptedError([done[i] for i in sorted(done)]) from None
+    return [done[i] for i in range(len(paths))]
+
+
+def _on_cluster(client: Any, fn: Callable[..., Any], paths: list[str], args: tuple, got) -> None:
+    from dask.distributed import as_completed
+
+    futures = []
+    try:
+        # The settings travel with each task (a calibration's kilobytes), not scattered once:
+        # scattered data lost with the workers that held it cannot be made again, and every
+        # task still needing it is cancelled (seen with a worker killed once per 50 tasks).
+        futures = client.map(fn, paths, *[[a] * len(paths) for a in args], pure=False, retries=RETRIES)
+        index = {f.key: i for i, f in enumerate(futures)}
+        for fut in as_completed(futures):
+            try:
+                result = fut.result()  # a result lost with its worker is made again: this waits for it
+            except Exception as exc:  # raised on every try, or killed its workers (KilledWorker)
+                result = exc
+            got(index[fut.key], result)
+            fut.release()
+    finally:
+        client.cancel(futures)  # what is left after Ctrl-C
+
+
 def run(
     paths: Iterable[Path],
     settings: ReplaySettings,
@@ -60,61 +132,41 @@ def run(
     progress: bool = False,
     client: Any = None,
 ) -> list[dict[str, Any]]:
-    """The rows of `paths` (sorted by path). `on_row` gets each as it comes (in completion
-    order); `client`: a Dask client of the caller's to run on (it stays open). Raises
-    RunInterruptedError on Ctrl-C, ValueError for settings no log can run with."""
-    todo = [str(p) for p in paths]
+    """The replay rows of `paths` (sorted by path). `on_row` gets each as it comes (in
+    completion order); `client`: a Dask client of the caller's to run on (it stays open).
+    Raises RunInterruptedError on Ctrl-C, ValueError for settings no log can run with."""
+    todo = sorted(str(p) for p in paths)
     setup(settings)  # here first: bad settings are one clear error, not a row per log
-    rows: list[dict[str, Any]] = []
-    bar = _bar(len(todo), progress)
+    bar = progress_bar(len(todo), progress)
+    frames = 0
 
-    def take(row: dict[str, Any]) -> None:
+    def take(i: int, row: Any) -> None:
+        nonlocal frames
+        if isinstance(row, BaseException):  # raised on every try, or killed its workers
+            row = row_of_error(todo[i], setup(settings).profile, row, 0.0)
         rows.append(row)
+        frames += row["frames"]
         bar.update(1)
-        bar.set_postfix(frames=f"{sum(r['frames'] for r in rows) / 1e6:.1f}M", refresh=False)
+        bar.set_postfix(frames=f"{frames / 1e6:.1f}M", refresh=False)
         if on_row is not None:
             on_row(row)
 
+    rows: list[dict[str, Any]] = []
     try:
-        if workers == 0 and client is None:
-            for path in todo:
-                take(replay_row(path, settings))
-        elif client is not None:
-            _on_cluster(todo, settings, client, take)
+        if client is not None:
+            map_logs(client, replay_row, todo, settings, take=take)
         else:
-            client, cluster = dask_client(workers, scheduler)
-            try:
-                _on_cluster(todo, settings, client, take)
-            finally:
-                client.close()
-                if cluster is not None:
-                    cluster.close()
-    except KeyboardInterrupt:
+            with session(workers, scheduler) as own:
+                map_logs(own, replay_row, todo, settings, take=take)
+    except RunInterruptedError:
         raise RunInterruptedError(sorted(rows, key=lambda r: r["path"])) from None
     finally:
         bar.close()
     return sorted(rows, key=lambda r: r["path"])
 
 
-def _on_cluster(todo: list[str], settings: ReplaySettings, client: Any, take) -> None:
-    from dask.distributed import as_completed
-
-    futures = []
-    try:
-        futures = client.map(replay_row, todo, settings=settings, pure=False, retries=RETRIES)
-        path_of = {f.key: p for f, p in zip(futures, todo, strict=True)}
-        for fut in as_completed(futures):
-            try:
-                row = fut.result()  # a row lost with its worker is made again: this waits for it
-            except Exception as exc:  # raised on every try, or killed its workers (KilledWorker)
-                row = row_of_error(path_of[fut.key], setup(settings).profile, exc, 0.0)
-            take(row)
-            fut.release()
-    finally:
-        client.cancel(futures)  # what is left after Ctrl-C
-
-
-def _bar(total: int, enabled: bool):
+def progress_bar(total: int, enabled: bool, unit: str = "log"):
+    """A tqdm bar on standard error over `total` logs (a silent one when not enabled)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, unit="log", disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+    return tqdm(total=total, unit=unit, disable=not enabled, file=sys.stderr, dynamic_ncols=True)

@@ -270,39 +270,69 @@ def row_speeds(grid_m_s: tuple[float, ...], speed_m_s: np.ndarray) -> np.ndarray
     return grid[np.clip(k, 0, grid.size - 1)]
 
 
-def log_stats(
-    samples: list[LogSamples], speeds: tuple[float, ...], edges: np.ndarray, T_s: float
-) -> tuple[NoFaultStats, np.ndarray]:
-    """The campaign's statistics (NaN where a bin has no sample) from logs' samples, and
-    the ACTIVE seconds per bin."""
-    nb = len(speeds)
-    peak = np.full((nb, N_RES + 2), np.nan)
-    bound = np.full((nb, N_RES, GAIN_GRID.shape[1]), np.nan)
-    mean_e = np.zeros(nb)
-    seconds = np.zeros(nb)
-    v = np.concatenate([s.row_speed_m_s for s in samples]) if samples else np.zeros(0)
-    rho = np.concatenate([s.rho_abs_rad for s in samples]) if samples else np.zeros((0, N_RES))
-    e = np.concatenate([s.excitation_rad for s in samples]) if samples else np.zeros(0)
-    which = np.searchsorted(edges[1:-1], v)
-    slow = bool(samples) and all(s.slow_abs_rad is not None for s in samples)
-    if slow:
-        sl = np.concatenate([s.slow_abs_rad for s in samples])
-        level = np.concatenate([s.slow_level_rad for s in samples])
-    slow_bound = np.full((nb, len(SLOW_RESIDUALS), SLOW_GAIN_GRID.shape[1]), np.nan) if slow else None
-    slow_level = np.zeros(nb) if slow else None
+@dataclass(frozen=True)
+class BinSums:
+    """Logs' samples reduced per speed bin to maxima and sums, so that logs reduce one
+    at a time (a cluster's tasks, sbw_can.fleet.calibrate) to what `log_stats` needs.
+    Maxima are exact in any grouping; the sums are folded in path order, so that a
+    cluster and one process give the same bits. NaN: no sample in the bin."""
+
+    count: np.ndarray  # (bins,) ACTIVE steps
+    peak: np.ndarray  # (bins, N_RES) max |rho_j'|
+    bound: np.ndarray  # (bins, N_RES, candidates) max(|rho_j'| - g E), campaign.line_bound
+    sum_e: np.ndarray  # (bins,) sum of E
+    slow_bound: np.ndarray | None = None  # (bins, len(SLOW_RESIDUALS), candidates)
+    sum_level: np.ndarray | None = None  # (bins,) sum of the command's slow level
+
+    def __add__(self, other: BinSums) -> BinSums:
+        slow = self.slow_bound is not None and other.slow_bound is not None
+        return BinSums(
+            self.count + other.count, np.fmax(self.peak, other.peak), np.fmax(self.bound, other.bound),
+            self.sum_e + other.sum_e,
+            np.fmax(self.slow_bound, other.slow_bound) if slow else None,
+            self.sum_level + other.sum_level if slow else None,  # type: ignore[operator]
+        )  # fmt: skip
+
+
+def bin_sums(sample: LogSamples, edges: np.ndarray) -> BinSums:
+    """One log's samples reduced per bin of `edges`."""
+    nb = edges.size - 1
+    which = np.searchsorted(edges[1:-1], sample.row_speed_m_s)
+    slow = sample.slow_abs_rad is not None and sample.slow_level_rad is not None
+    out = BinSums(
+        np.zeros(nb, dtype=np.int64), np.full((nb, N_RES), np.nan),
+        np.full((nb, N_RES, GAIN_GRID.shape[1]), np.nan), np.zeros(nb),
+        np.full((nb, len(SLOW_RESIDUALS), SLOW_GAIN_GRID.shape[1]), np.nan) if slow else None,
+        np.zeros(nb) if slow else None,
+    )  # fmt: skip
     for b in range(nb):
         sel = which == b
         if not sel.any():
             continue
-        seconds[b] = sel.sum() * T_s
-        peak[b, :N_RES] = rho[sel].max(axis=0)
-        bound[b] = line_bound(rho[sel], e[sel], GAIN_GRID)
-        mean_e[b] = e[sel].mean()
-        if slow:
-            slow_bound[b] = line_bound(sl[sel], level[sel], SLOW_GAIN_GRID)
-            slow_level[b] = level[sel].mean()
-    stats = NoFaultStats(speeds, ("logs",), peak, bound, mean_e, peak[:, None, :], slow_bound, slow_level)
-    return stats, seconds
+        rho, e = sample.rho_abs_rad[sel], sample.excitation_rad[sel]
+        out.count[b] = sel.sum()
+        out.peak[b] = rho.max(axis=0)
+        out.bound[b] = line_bound(rho, e, GAIN_GRID)
+        out.sum_e[b] = e.sum()
+        if out.slow_bound is not None and out.sum_level is not None:
+            level = sample.slow_level_rad[sel]  # type: ignore[index]
+            out.slow_bound[b] = line_bound(sample.slow_abs_rad[sel], level, SLOW_GAIN_GRID)  # type: ignore[index]
+            out.sum_level[b] = level.sum()
+    return out
+
+
+def log_stats(sums: BinSums, speeds: tuple[float, ...], T_s: float) -> tuple[NoFaultStats, np.ndarray]:
+    """The campaign's statistics (NaN where a bin has no sample) from logs' reduced
+    samples, and the ACTIVE seconds per bin."""
+    n = np.maximum(sums.count, 1)
+    peak = np.full((len(speeds), N_RES + 2), np.nan)
+    peak[:, :N_RES] = sums.peak
+    mean_e = np.where(sums.count > 0, sums.sum_e / n, 0.0)
+    slow_level = None if sums.sum_level is None else np.where(sums.count > 0, sums.sum_level / n, 0.0)
+    stats = NoFaultStats(
+        speeds, ("logs",), peak, sums.bound, mean_e, peak[:, None, :], sums.slow_bound, slow_level
+    )
+    return stats, sums.count * T_s
 
 
 def staircase(thr: Thresholds, edges: np.ndarray, covered: np.ndarray) -> Thresholds:

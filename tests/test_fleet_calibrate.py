@@ -1,0 +1,94 @@
+"""`sbw-can calibrate` over many logs on a real Dask LocalCluster: each log's residuals
+reduced per speed bin in its task, folded in path order, give the file one process
+writes, bit for bit; the per-bin reduction equals the statistics of all samples pooled."""
+
+from __future__ import annotations
+
+import gzip
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sbw_can.bus.contract import load_layout
+from sbw_can.sim.campaign import GAIN_GRID, N_RES, line_bound
+from sbw_can.sim.emulator import run_pieces, write_log
+from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from sbw_can.sim.thresholds import LogSamples, bin_sums, log_stats
+
+pytest.importorskip("dask.distributed")
+
+
+def sbw(*args):
+    return subprocess.run([sys.executable, "-m", "sbw_can", *map(str, args)], capture_output=True, text=True)
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    """Ten fault-free 30 s logs at two speeds over the manoeuvre set, in two directories,
+    one of them gzipped."""
+    d = tmp_path_factory.mktemp("fleet-cal")
+    for k in range(10):
+        sc = Scenario(
+            duration_s=30.0, speed_m_s=(15.0, 25.0)[k % 2], maneuver=NO_FAULT_SET[k % 4], seed=400 + k
+        )
+        sub = d / ("a" if k < 5 else "b")
+        sub.mkdir(exist_ok=True)
+        write_log(run_pieces(sc, 0.005), load_layout(None), 0.005, sub / f"run{k}.log")
+    plain = d / "b" / "run9.log"
+    (d / "b" / "run9.log.gz").write_bytes(gzip.compress(plain.read_bytes()))
+    plain.unlink()
+    return d
+
+
+def test_the_cluster_writes_the_file_one_process_writes(fleet, tmp_path):
+    here, there = tmp_path / "here.toml", tmp_path / "there.toml"
+    a = sbw("calibrate", fleet, "--output", here, "--workers", "0", "--json")
+    assert a.returncode == 0, a.stderr
+    b = sbw("calibrate", fleet / "a", f"{fleet}/b/*", "--output", there, "--workers", "2", "--json")
+    assert b.returncode == 0, b.stderr
+    ra, rb = json.loads(a.stdout), json.loads(b.stdout)
+    assert ra["logs"] == rb["logs"] == 10
+    assert here.read_text() == there.read_text()  # thresholds, CUSUM and provenance, bit for bit
+    assert {k: v for k, v in ra.items() if k != "output"} == {k: v for k, v in rb.items() if k != "output"}
+    covered = [(b["from_m_s"], b["to_m_s"]) for b in ra["bins"] if b["calibrated"]]
+    assert len(covered) == 2 and all(lo < v < hi for v, (lo, hi) in zip((15, 25), covered, strict=True))
+    assert ra["held_out"][0]["log"].endswith("run4.log") and ra["held_out"][1]["log"].endswith("run9.log.gz")
+
+
+def test_a_log_that_cannot_be_read_is_named(fleet, tmp_path):
+    bad = tmp_path / "logs"
+    bad.mkdir()
+    for p in sorted((fleet / "a").iterdir())[:3]:
+        (bad / p.name).write_bytes(p.read_bytes())
+    (bad / "broken.log").write_text("(1.0) can0 nonsense\n" * 3)
+    r = sbw("calibrate", bad, "--output", tmp_path / "x.toml", "--workers", "2")
+    assert r.returncode != 0 and "broken.log" in r.stderr, r.stderr
+    assert not (tmp_path / "x.toml").exists()
+
+
+def test_bins_reduced_log_by_log_equal_the_pooled_statistics():
+    """Random samples split over logs at random: the folded maxima equal the pooled ones
+    exactly, the mean excitation within rounding, whatever the split."""
+    rng = np.random.default_rng(7)
+    speeds, edges = (10.0, 20.0, 30.0), np.array([5.0, 14.0, 24.5, 40.0])
+    n = 5000
+    v = rng.choice([10.0, 20.0, 30.0], n, p=[0.5, 0.5, 0.0])  # the 30 m/s bin stays empty
+    rho, e = np.abs(rng.normal(size=(n, N_RES))), np.abs(rng.normal(size=n))
+    cuts = np.sort(rng.choice(np.arange(1, n), 9, replace=False))
+    parts = [bin_sums(LogSamples("x", v[s], rho[s], e[s]), edges) for s in np.split(np.arange(n), cuts)]
+    total = parts[0]
+    for p in parts[1:]:
+        total = total + p
+    stats, seconds = log_stats(total, speeds, 0.005)
+    for b, speed in enumerate(speeds):
+        sel = v == speed
+        assert seconds[b] == pytest.approx(sel.sum() * 0.005)
+        if not sel.any():
+            assert np.isnan(stats.peak[b]).all() and stats.mean_excitation[b] == 0.0
+            continue
+        assert np.array_equal(stats.peak[b, :N_RES], rho[sel].max(axis=0))
+        assert np.array_equal(stats.bound[b], line_bound(rho[sel], e[sel], GAIN_GRID))
+        assert stats.mean_excitation[b] == pytest.approx(e[sel].mean(), rel=1e-12)
