@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from sbw_can.cli import add_variant, check_variant, positive
-from sbw_can.cli.fleet import add_workers
+from sbw_can.cli.fleet import add_workers, path_options
 from sbw_can.cli.vehicle import add_profile
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
@@ -145,7 +145,7 @@ def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     logs = [str(p) for p in args.logs]
-    profile_path = None if args.profile is None else str(args.profile)
+    profile_path = path_options(args, "profile")["profile"]
 
     def each(fn, *settings, only: list[int] | None = None) -> list:
         """fn's result for every log (or those at `only`), here or on the cluster; a log

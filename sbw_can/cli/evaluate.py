@@ -137,7 +137,7 @@ def run_logs(args: argparse.Namespace) -> int:
     report.json in --output; the summary on stdout."""
     import json
 
-    from sbw_can.cli.fleet import where
+    from sbw_can.cli.fleet import path_options, where
     from sbw_can.fleet.evaluate import PAPER_FAULTS, EvaluateSettings, evaluate_log, summary
     from sbw_can.fleet.inputs import expand
     from sbw_can.fleet.run import map_logs, session
@@ -149,8 +149,8 @@ def run_logs(args: argparse.Namespace) -> int:
     variants = [v for v in args.variants.split(",") if v]
     if args.variants != "shipped,paper-rule,paper" and len(variants) != 1:
         raise ValueError("with LOGs, --variants names one variant (default: the calibration's)")
-    cal = None if args.calibration in (None, "shipped") else str(Path(args.calibration))
-    opt = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in ("profile", "key_dir")}
+    cal = None if args.calibration in (None, "shipped") else str(Path(args.calibration).resolve())
+    opt = path_options(args, "profile", "key_dir")
     variant = variants[0] if args.variants != "shipped,paper-rule,paper" else None
     s = EvaluateSettings(ReplaySettings(calibration=cal, variant=variant, **opt), args.faults or PAPER_FAULTS,
                          args.onset)  # fmt: skip

@@ -40,6 +40,12 @@ def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None
     return args.workers, args.scheduler
 
 
+def path_options(args: argparse.Namespace, *names: str) -> dict[str, str | None]:
+    """The named file options as absolute paths in text: they travel to workers, whose
+    working directory (on another machine's cluster) need not be this one."""
+    return {k: None if getattr(args, k) is None else str(Path(getattr(args, k)).resolve()) for k in names}
+
+
 def add_fleet(p: argparse.ArgumentParser) -> None:
     add_workers(p)
     p.add_argument("--resume", action="store_true", help="a fleet run: skip the logs already in --output")
@@ -80,7 +86,7 @@ def run_replay(args: argparse.Namespace) -> int:
     done = {r["path"]: r for r in table.read(args.output)} if args.resume else {}
     kept = [done[str(p)] for p in paths if str(p) in done]
     todo = [p for p in paths if str(p) not in done]
-    paths_of = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in PATH_FIELDS}
+    paths_of = path_options(args, *PATH_FIELDS)
     settings = ReplaySettings(variant=args.variant, channel=args.channel, **paths_of)
     rows: list[dict[str, Any]] = list(kept)
     next_write = time.monotonic() + TABLE_EVERY_S

@@ -126,7 +126,7 @@ def run_many(args: argparse.Namespace) -> int:
     import os
     import sys
 
-    from sbw_can.cli.fleet import where
+    from sbw_can.cli.fleet import path_options, where
     from sbw_can.fleet.inject import InjectSettings, check, inject_row
     from sbw_can.fleet.inputs import expand
     from sbw_can.fleet.run import map_logs, session
@@ -141,7 +141,7 @@ def run_many(args: argparse.Namespace) -> int:
     if out_dir == Path(root) or Path(root) in out_dir.parents:
         raise ValueError(f"--output {args.output} is in the logs' folder {root}: the copies would be read "
                          "as logs by the next run, or overwrite them")  # fmt: skip
-    opt = {k: None if getattr(args, k) is None else str(getattr(args, k)) for k in ("profile", "key_dir")}
+    opt = path_options(args, "profile", "key_dir")
     s = InjectSettings(args.fault, args.magnitude, args.onset, root, str(out_dir), **opt)
     check(s)
     with session(*where(args, len(paths))) as client:
