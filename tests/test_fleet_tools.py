@@ -128,6 +128,18 @@ def test_the_paper_faults_are_named_within_the_transient_and_nothing_else(evalua
     assert {r["diagnosis"] for r in runs} <= {EXPECTED["current-sensor-bias"], "FAULT_UNISOLATED", "NONE"}
 
 
+def test_a_fault_the_log_cannot_take_is_an_error_not_a_miss(drives, tmp_path):
+    """An onset after the log's end changes no frame: replaying the log as recorded again
+    would count a miss the monitor never had."""
+    done = sbw("evaluate", drives / "b", "--onset", "100", "--output", tmp_path, "--workers", "0", "--json")
+    assert done.returncode == 0, done.stderr
+    rows = json.loads((tmp_path / "report.json").read_text())["rows"]
+    faulty = [r for r in rows if r["fault"] != "none"]
+    assert len(faulty) == 9 and {r["verdict"] for r in faulty} == {"error"}
+    assert all("frame after 100 s" in r["error"] and r["diagnosis"] == "" for r in faulty)
+    assert all(g["missed"] == 0 and g["error"] == 3 for g in json.loads(done.stdout)["faults"].values())
+
+
 @pytest.mark.parametrize(
     ("fault", "diagnosis", "detection_s", "onset_s", "expected"),
     [

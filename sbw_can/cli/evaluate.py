@@ -174,8 +174,10 @@ def run_logs(args: argparse.Namespace) -> int:
           + ("" if out["unreadable"] == 0 else f"; {out['unreadable']} logs unreadable"))  # fmt: skip
     for name, g in out["faults"].items():
         delay = "" if g["delay_median_s"] is None else f", delay median {g['delay_median_s']:.3f} s"
+        errors = f", {g['error']} not run (see runs.csv)" if g["error"] else ""
         print(f"{name}: {g['runs']} runs, {g['named']} named, {g['unisolated']} unisolated, {g['missed']} "
-              f"missed, {g['wrong_component']} wrong component, {g['early']} early{delay}")  # fmt: skip
+              f"missed, {g['wrong_component']} wrong component, {g['early']} early"
+              f"{errors}{delay}")  # fmt: skip
     print(f"wrote {args.output / 'runs.csv'}, runs.parquet and report.json")
     return 0
 

@@ -62,6 +62,13 @@ def _run(base: dict[str, Any], fault: str, magnitude: float, row: dict[str, Any]
             "bus_s": row["bus_s"], "e2e_errors": row["e2e_errors"], "error": row["error"]}  # fmt: skip
 
 
+def _not_run(clean: dict[str, Any], fault: str, magnitude: float, error: str) -> dict[str, Any]:
+    """The row of a fault that could not be injected into the log: an error, no verdict."""
+    return {**clean, "fault": fault, "magnitude": magnitude, "expected": EXPECTED.get(fault, "NONE"),
+            "diagnosis": "", "verdict": "error", "detection_time_s": None, "delay_s": None,
+            "error": error}  # fmt: skip
+
+
 def evaluate_log(path: str, s: EvaluateSettings) -> list[dict[str, Any]]:
     """The log's rows: as recorded, then each fault of the plan injected."""
     from sbw_can.bus.inject import inject
@@ -83,10 +90,13 @@ def evaluate_log(path: str, s: EvaluateSettings) -> list[dict[str, Any]]:
                 with opener(path, "rb") as src, open(faulty, "wb") as dst:
                     report = inject(src, dst, prof, fault, magnitude, onset, key)
             except (LogError, OSError, ValueError, EOFError) as exc:
-                rows.append({**rows[0], "fault": fault, "magnitude": magnitude, "verdict": "error",
-                             "error": f"{type(exc).__name__}: {exc}"})  # fmt: skip
+                rows.append(_not_run(rows[0], fault, magnitude, f"{type(exc).__name__}: {exc}"))
                 continue
             base["log_start_s"] = report.t0_s or 0.0
+            if report.changed == 0:  # the log as recorded again: not a run of this fault
+                why = f"no {report.message} frame after {onset:g} s"
+                rows.append(_not_run(rows[0], fault, magnitude, why))
+                continue
             row = replay_row(str(faulty), s.replay)
             rows.append(_run(base, fault, magnitude, row, (report.t0_s or 0.0) + onset))
     rows[0]["log_start_s"] = base["log_start_s"]
