@@ -123,7 +123,7 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
 
     # The drive is simulated first: on a cold numba cache its compilation takes longer than
     # the supervisor's start-up window, which would run from the Supervisor's construction.
-    sc = Scenario(fault="yaw-rate-bias", onset_s=ONSET_S, duration_s=4.0)
+    sc = Scenario(fault="yaw-rate-bias", onset_s=ONSET_S, duration_s=5.0)
     frames = list(frames_from(measurements(sc, cal.T_s_s), layout, cal.T_s_s))
     channel = f"cov-{uuid.uuid4().hex[:6]}"
     emu, mon, sup_bus, rogue = (can.Bus(interface="virtual", channel=channel) for _ in range(4))
@@ -137,11 +137,20 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
     ]
     for th in threads:
         th.start()
-    due = [round(1.2 + 0.9 * k, 3) for k in range(4)]
+    # The rogue starts 0.2 s after the monitor is first ACTIVE (at 1.2 s offline), not at a
+    # fixed 1.2 s: a monitor thread started late would get its first bad frame inside the
+    # warm-up, stay in INIT and never arm the supervisor (a start-up, not this test's case).
+    plan = {"due": None, "left": 4}
 
     def rogue_yaw(frame, sent_at):
-        if frame.arbitration_id == ids.yaw and due and frame.t_s >= due[0]:
-            due.pop(0)
+        if frame.arbitration_id != ids.yaw or plan["left"] == 0:
+            return
+        if plan["due"] is None:
+            if any(tr.what == "status" and tr.new == "ACTIVE" for tr in engine.transitions):
+                plan["due"] = frame.t_s + 0.2
+        elif frame.t_s >= plan["due"]:
+            plan["due"] += 0.9
+            plan["left"] -= 1
             rogue.send(can.Message(arbitration_id=ids.yaw, data=b"\xff" + bytes(7), is_extended_id=False))
 
     try:
@@ -153,7 +162,10 @@ def test_live_a_bad_yaw_frame_every_900ms_the_supervisor_does_not_stay_normal_an
             th.join()
         for b in (emu, mon, sup_bus, rogue):
             b.shutdown()
-    assert engine.rx.counts["ESC_Yaw.WRONG_CRC"] == 4
+    assert engine.rx.counts["ESC_Yaw.WRONG_CRC"] == 4, (plan, engine.transitions[:4])
     assert supervisor.logic.mode in (Mode.MONITOR_DEGRADED, Mode.REDUNDANT_YAW_RATE_SENSOR), (
-        supervisor.logic.changes
+        supervisor.logic.changes,
+        supervisor.logic.armed,
+        supervisor.logic.last_ok_s,
+        engine.transitions[:6],
     )
