@@ -9,6 +9,8 @@ from sbw_can.cli import finite
 from sbw_can.cli.fleet import add_workers
 from sbw_can.cli.vehicle import add_profile
 
+CAMPAIGN_VARIANTS = "shipped,paper-rule,paper"  # the simulated campaign's; with LOGs, one or the file's
+
 
 def _faults(text: str) -> tuple[tuple[str, float], ...]:
     """An argparse type: FAULT:MAGNITUDE,... of the bus's faults (sbw_can.bus.inject)."""
@@ -55,7 +57,7 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
     p.add_argument("--output", type=Path, default=Path("report"), metavar="DIR", help="(default: report/)")
     p.add_argument(
         "--variants",
-        default="shipped,paper-rule,paper",
+        default=CAMPAIGN_VARIANTS,
         help="calibration variants, side by side (default shipped,paper-rule,paper)",
     )
     p.add_argument(
@@ -147,11 +149,11 @@ def run_logs(args: argparse.Namespace) -> int:
         raise ValueError("with LOGs, --calibration is the file `sbw-can calibrate` wrote from the vehicle's "
                          "fault-free logs (or shipped), and --quick is the simulated campaign's")  # fmt: skip
     variants = [v for v in args.variants.split(",") if v]
-    if args.variants != "shipped,paper-rule,paper" and len(variants) != 1:
+    if args.variants != CAMPAIGN_VARIANTS and len(variants) != 1:
         raise ValueError("with LOGs, --variants names one variant (default: the calibration's)")
     cal = None if args.calibration in (None, "shipped") else str(Path(args.calibration).resolve())
     opt = path_options(args, "profile", "key_dir")
-    variant = variants[0] if args.variants != "shipped,paper-rule,paper" else None
+    variant = variants[0] if args.variants != CAMPAIGN_VARIANTS else None
     s = EvaluateSettings(ReplaySettings(calibration=cal, variant=variant, **opt), args.faults or PAPER_FAULTS,
                          args.onset)  # fmt: skip
     setup(s.replay)  # here first: bad settings are one error, not a row per log
