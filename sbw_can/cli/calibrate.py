@@ -88,6 +88,7 @@ def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
     import json
     import math
     import operator
+    import sys
 
     import numpy as np
 
@@ -145,13 +146,14 @@ def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     logs = [str(p) for p in args.logs]
+    bar = not args.json and sys.stderr.isatty()  # a bar per pass over the logs, on a terminal
     profile_path = path_options(args, "profile")["profile"]
 
     def each(fn, *settings, only: list[int] | None = None) -> list:
         """fn's result for every log (or those at `only`), here or on the cluster; a log
         that cannot be read is a line of one error naming every such log."""
         chosen = [logs[k] for k in (range(len(logs)) if only is None else only)]
-        results = map_logs(client, fn, chosen, profile_path, *settings)
+        results = map_logs(client, fn, chosen, profile_path, *settings, progress=fn.__name__ if bar else None)
         bad = [f"{log}: {r}" for log, r in zip(chosen, results, strict=True) if isinstance(r, BaseException)]
         for r in results:
             if isinstance(r, BaseException) and not isinstance(r, (LogError, OSError, ValueError, EOFError)):

@@ -145,7 +145,8 @@ def run_many(args: argparse.Namespace) -> int:
     s = InjectSettings(args.fault, args.magnitude, args.onset, root, str(out_dir), **opt)
     check(s)
     with session(*where(args, len(paths))) as client:
-        results = map_logs(client, inject_row, paths, s)
+        bar = None if args.json or not sys.stderr.isatty() else "inject"
+        results = map_logs(client, inject_row, paths, s, progress=bar)
     rows = [  # a task that raised on every try, or killed its workers: a row with its error
         {"path": p, "output": "", "error": f"{type(r).__name__}: {r}"} if isinstance(r, BaseException) else r
         for p, r in zip(paths, results, strict=True)

@@ -76,14 +76,18 @@ def map_logs(
     paths: list[str],
     *args: Any,
     take: Callable[[int, Any], None] | None = None,
+    progress: str | None = None,
 ) -> list[Any]:
     """[fn(path, *args) for path in paths], on `client`'s cluster or (None) here; a task
     that raised on every try gives its exception. `take(i, result)` sees each as it
-    comes. Ctrl-C: RunInterruptedError with the results done (in the order of paths)."""
+    comes; `progress`: a bar over the logs on standard error with this label. Ctrl-C:
+    RunInterruptedError with the results done (in the order of paths)."""
     done: dict[int, Any] = {}
+    bar = progress_bar(len(paths), progress is not None, desc=progress)
 
     def got(i: int, result: Any) -> None:
         done[i] = result
+        bar.update(1)
         if take is not None:
             take(i, result)
 
@@ -99,6 +103,8 @@ def map_logs(
             _on_cluster(client, fn, paths, args, got)
     except KeyboardInterrupt:
         raise RunInterruptedError([done[i] for i in sorted(done)]) from None
+    finally:
+        bar.close()
     return [done[i] for i in range(len(paths))]
 
 
@@ -165,8 +171,8 @@ def run(
     return sorted(rows, key=lambda r: r["path"])
 
 
-def progress_bar(total: int, enabled: bool, unit: str = "log"):
+def progress_bar(total: int, enabled: bool, unit: str = "log", desc: str | None = None):
     """A tqdm bar on standard error over `total` logs (a silent one when not enabled)."""
     from tqdm import tqdm
 
-    return tqdm(total=total, unit=unit, disable=not enabled, file=sys.stderr, dynamic_ncols=True)
+    return tqdm(total=total, unit=unit, desc=desc, disable=not enabled, file=sys.stderr, dynamic_ncols=True)
