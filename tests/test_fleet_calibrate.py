@@ -92,3 +92,26 @@ def test_bins_reduced_log_by_log_equal_the_pooled_statistics():
         assert np.array_equal(stats.peak[b, :N_RES], rho[sel].max(axis=0))
         assert np.array_equal(stats.bound[b], line_bound(rho[sel], e[sel], GAIN_GRID))
         assert stats.mean_excitation[b] == pytest.approx(e[sel].mean(), rel=1e-12)
+
+
+# Dask made unimportable in the command's process: `import dask` raises ImportError there
+NO_DASK = (
+    "import sys; sys.modules['dask'] = sys.modules['distributed'] = None; "
+    "from sbw_can.cli import main; sys.exit(main(sys.argv[1:]))"
+)
+
+
+def without_dask(*args):
+    return subprocess.run([sys.executable, "-c", NO_DASK, *map(str, args)], capture_output=True, text=True)
+
+
+def test_without_the_fleet_extra_many_logs_run_here_and_a_cluster_asked_for_names_it(fleet, tmp_path):
+    here, ref = tmp_path / "here.toml", tmp_path / "ref.toml"
+    r = without_dask("calibrate", fleet, "--output", here)
+    assert r.returncode == 0 and "10 logs in this process" in r.stderr and "sbw-can[fleet]" in r.stderr
+    assert sbw("calibrate", fleet, "--output", ref, "--workers", "0").returncode == 0
+    assert here.read_text() == ref.read_text()
+    r = without_dask("calibrate", fleet, "--output", tmp_path / "x.toml", "--workers", "2")
+    assert r.returncode == 2 and "sbw-can[fleet]" in r.stderr and not (tmp_path / "x.toml").exists()
+    one = without_dask("replay", fleet / "a" / "run0.log", "--json")  # one log needs no Dask
+    assert one.returncode == 0 and json.loads(one.stdout)["frames"] > 0, one.stderr

@@ -32,12 +32,23 @@ def add_workers(p: argparse.ArgumentParser) -> None:
 def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None]:
     """(workers, scheduler) for sbw_can.fleet.run.session: a cluster when asked for, or
     for more than FEW_LOGS logs (a local cluster's start, ~1 s, and its workers' engine
-    load outweigh a few logs); 0 (this process) otherwise."""
+    load outweigh a few logs); 0 (this process) otherwise, and without Dask unless asked
+    for (a note names the extra: a command that ran before the fleet extra still runs)."""
     if args.workers is not None and args.workers < 0:
         raise ValueError(f"--workers {args.workers}: a number of processes, or 0 for this one")
-    if args.workers is None and args.scheduler is None and n_logs <= FEW_LOGS:
+    if args.workers is not None or args.scheduler is not None:
+        return args.workers, args.scheduler
+    if n_logs <= FEW_LOGS:
         return 0, None
-    return args.workers, args.scheduler
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        from sbw_can.fleet.run import FLEET_EXTRA
+
+        print(f"sbw-can {args.command}: {n_logs} logs in this process, one after the other; for a "
+              f"local cluster: {FLEET_EXTRA}", file=sys.stderr)  # fmt: skip
+        return 0, None
+    return None, None
 
 
 def path_options(args: argparse.Namespace, *names: str) -> dict[str, str | None]:
