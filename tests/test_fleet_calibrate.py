@@ -4,7 +4,6 @@ writes, bit for bit; the per-bin reduction equals the statistics of all samples 
 
 from __future__ import annotations
 
-import gzip
 import json
 import subprocess
 import sys
@@ -12,11 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from sbw_can.bus.contract import load_layout
 from sbw_can.sim.campaign import GAIN_GRID, N_RES, line_bound
-from sbw_can.sim.emulator import run_pieces, write_log
-from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
 from sbw_can.sim.thresholds import LogSamples, bin_sums, log_stats
+from tests.fleet_support import fault_free_logs
 
 pytest.importorskip("dask.distributed")
 
@@ -29,18 +26,7 @@ def sbw(*args):
 def fleet(tmp_path_factory):
     """Ten fault-free 30 s logs at two speeds over the manoeuvre set, in two directories,
     one of them gzipped."""
-    d = tmp_path_factory.mktemp("fleet-cal")
-    for k in range(10):
-        sc = Scenario(
-            duration_s=30.0, speed_m_s=(15.0, 25.0)[k % 2], maneuver=NO_FAULT_SET[k % 4], seed=400 + k
-        )
-        sub = d / ("a" if k < 5 else "b")
-        sub.mkdir(exist_ok=True)
-        write_log(run_pieces(sc, 0.005), load_layout(None), 0.005, sub / f"run{k}.log")
-    plain = d / "b" / "run9.log"
-    (d / "b" / "run9.log.gz").write_bytes(gzip.compress(plain.read_bytes()))
-    plain.unlink()
-    return d
+    return fault_free_logs(tmp_path_factory.mktemp("fleet-cal"), 10, 30.0, (15.0, 25.0), 400, "run")
 
 
 def test_the_cluster_writes_the_file_one_process_writes(fleet, tmp_path):

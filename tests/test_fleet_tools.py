@@ -15,10 +15,8 @@ import sys
 import pyarrow.parquet as pq
 import pytest
 
-from sbw_can.bus.contract import load_layout
 from sbw_can.fleet.evaluate import EXPECTED, verdict
-from sbw_can.sim.emulator import run_pieces, write_log
-from sbw_can.sim.scenario import NO_FAULT_SET, Scenario
+from tests.fleet_support import fault_free_logs
 
 pytest.importorskip("dask.distributed")
 # H(s) = s^2/(s^2+20s+100): a double pole at 10 rad/s; the paper's filtered residuals
@@ -35,17 +33,7 @@ def sbw(*args):
 def drives(tmp_path_factory):
     """Six fault-free 12 s logs (speeds 6.5 to 25 m/s, the fault-free manoeuvres, distinct
     seeds) in two directories, one gzipped, and a file that is not a log."""
-    d = tmp_path_factory.mktemp("drives")
-    for k in range(6):
-        sc = Scenario(
-            duration_s=12.0, speed_m_s=(6.5, 15.0, 25.0)[k % 3], maneuver=NO_FAULT_SET[k % 4], seed=700 + k
-        )
-        sub = d / ("a" if k < 3 else "b")
-        sub.mkdir(exist_ok=True)
-        write_log(run_pieces(sc, 0.005), load_layout(None), 0.005, sub / f"drive{k}.log")
-    plain = d / "b" / "drive5.log"
-    (d / "b" / "drive5.log.gz").write_bytes(gzip.compress(plain.read_bytes()))
-    plain.unlink()
+    d = fault_free_logs(tmp_path_factory.mktemp("drives"), 6, 12.0, (6.5, 15.0, 25.0), 700, "drive")
     (d / "a" / "notes.log").write_text("this is not a candump log\n")
     return d
 
