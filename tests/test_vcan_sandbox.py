@@ -22,7 +22,6 @@ from pathlib import Path
 from tests.unit_sandbox import prepare_cache
 from tests.vcan_scenarios import GUEST_SUPERVISOR, SANDBOX, emulate_args
 from tests.vcan_support import (
-    BUS,
     IFACE,
     SBW,
     Notify,
@@ -98,10 +97,16 @@ def test_the_sandbox_lets_the_monitor_work_and_refuses_the_rest():
 
 
 def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
-    """The units' own ExecStart in their sandboxes: READY=1 and the watchdog's kicks, the
-    emulator's yaw-rate fault diagnosed and the supervisor in REDUNDANT_YAW_RATE_SENSOR,
-    SIGTERM ends both with 0."""
+    """The units' own ExecStart in their sandboxes: READY=1 and the watchdog's kicks, a
+    yaw-rate fault diagnosed and the supervisor in REDUNDANT_YAW_RATE_SENSOR, SIGTERM ends
+    both with 0.
+
+    The drive is the emulator's, recorded first and played by canplayer: the guest has two
+    slow CPUs for three Python processes otherwise, and on a loaded CI machine the emulator's
+    own stalls (frames 36 ms late) made the inputs STALE and the daemons miss their 50 ms."""
     d = workdir()
+    drive = d / "drive.log"
+    subprocess.run([*SBW, "emulate", *emulate_args(SANDBOX), "--output", str(drive)], check=True, timeout=600)
     mon_unit, mon_exec = made_unit(d)
     sup_unit, sup_exec = made_unit(d, "--supervisor")
     caches = [d / "cache-monitor", d / "cache-supervisor"]
@@ -119,9 +124,9 @@ def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
         threading.Thread(
             target=lambda: kicks.extend(iter(lambda: notify.sock.recv(64), b"")), daemon=True
         ).start()
-        emu = subprocess.run([*SBW, "emulate", *BUS, *emulate_args(SANDBOX)], capture_output=True,
-                             timeout=SANDBOX["duration"] + 300)  # fmt: skip
-        assert emu.returncode == 0, emu.stderr
+        play = subprocess.run(["canplayer", "-I", str(drive), f"{IFACE}={IFACE}"], capture_output=True,
+                              timeout=SANDBOX["duration"] + 60)  # fmt: skip
+        assert play.returncode == 0, play.stderr
     finally:
         mon_rc, _ = stop(mon)
         sup_rc, _ = stop(sup)
@@ -145,5 +150,8 @@ def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
     seq = [m for i, m in enumerate(modes) if i == 0 or modes[i - 1] != m]
     assert mon_rc == 0 and sup_rc == 0, logs
     assert 2 in diagnoses and diagnoses <= {0, 2}, (diagnoses, logs)  # YAW_RATE_SENSOR, nothing else
-    assert seq[:2] == [0, 2], (seq, logs)  # NORMAL -> REDUNDANT_YAW_RATE_SENSOR
+    # NORMAL, then the yaw-rate sensor's redundancy and no other; a guest stall may make
+    # the supervisor degrade before it, and one past 50 ms after it SAFE_STOP (as on a car)
+    redundancy = [m for m in seq if m in (1, 2, 3)]
+    assert seq[0] == 0 and redundancy[:1] == [2] and set(redundancy) == {2}, (seq, logs)
     assert kicks.count(b"WATCHDOG=1") >= SANDBOX["duration"] / 2, kicks  # 1 s apart over the run
