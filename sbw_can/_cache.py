@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import threading
 from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
@@ -40,7 +41,8 @@ def store(path: Path, write: Callable[[Path], None]) -> None:
     """Write a cache entry atomically (a temporary file renamed into place); never raises."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{os.getpid()}.{path.name}")
+        # the writer's own name: processes and a local cluster's threads may write one entry at once
+        tmp = path.with_name(f".{os.getpid()}.{threading.get_ident()}.{path.name}")
         write(tmp)
         tmp.replace(path)
     except OSError as exc:

@@ -2,14 +2,15 @@
 
 N logs of about F frames each (emulated fault-free and faulty drives, distinct seeds,
 written once into --dir) are replayed by the command a user runs, start-up included:
-`sbw-can replay LOGS --workers 0` (serially, one process) and `--workers W` (a local
-cluster), alternated --rounds times, since this shared machine's speed drifts by ±15 %
-within a minute; each round's ratio and their median are the target's figure. Then, in
-this process, on one running cluster: the overhead per task (tasks of one-frame logs:
-wall per task times the workers), each worker's peak memory after half the logs and after
-all (flat: nothing accumulates per log), the logs again with a worker process killed at a
-random row of every 50 (rows lost, duplicated, equal to serial), and the model of 100
-workers over 10,000 hours of logs.
+`sbw-can replay LOGS --workers 0` (serially, one process), `--workers W` (a local cluster
+of W threads, the default) and `--workers W --processes`, alternated --rounds times, since
+this shared machine's speed drifts by ±15 % within a minute; each round's ratios and their
+medians are the target's figures. Then, in this process, on one running cluster of each
+shape: the overhead per task (tasks of one-frame logs: wall per task times the workers),
+the memory after half the logs and after all (flat: nothing accumulates per log; each
+worker process's peak, or for threads this process's resident set), for processes the
+logs again with a worker process killed at a random row of every 50 (rows lost,
+duplicated, equal to serial), and the model of 100 workers over 10,000 hours of logs.
 
 Usage: python scripts/bench_fleet.py [--logs 200] [--frames 100000] [--workers 2] [--rounds 3] [--dir DIR]
 """
@@ -56,35 +57,44 @@ def make_logs(d: Path, n: int, frames: int) -> list[Path]:
     return paths
 
 
-def command(work: Path, workers: int, out: Path) -> tuple[float, list[dict]]:
+def command(work: Path, workers: int, out: Path, *shape: str) -> tuple[float, list[dict]]:
     """`sbw-can replay` of the logs with --workers, its wall time (start-up included) and rows."""
     t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "sbw_can", "replay", str(work / "drive*.log"), "--workers", str(workers),
-           "--output", str(out), "--json"]  # fmt: skip
+           *shape, "--output", str(out), "--json"]  # fmt: skip
     done = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return time.perf_counter() - t0, json.loads(done.stdout)["rows"]
 
 
-def commands(work: Path, workers: int, rounds: int) -> tuple[list[tuple[float, float]], bool, int]:
-    """Serial and cluster command times, alternated; whether every run's rows are equal."""
+def commands(work: Path, workers: int, rounds: int) -> tuple[list[tuple[float, float, float]], bool, int]:
+    """Serial, thread-cluster and process-cluster command times, alternated; whether every
+    run's rows are equal."""
     from sbw_can.fleet.table import DIAGNOSTIC
 
     times, tables = [], []
     for k in range(rounds):
         serial_s, a = command(work, 0, work / f"serial{k}.parquet")
-        cluster_s, b = command(work, workers, work / f"cluster{k}.parquet")
-        times.append((serial_s, cluster_s))
-        tables += [[{c: r[c] for c in DIAGNOSTIC} for r in rows] for rows in (a, b)]
-        print(f"round {k + 1}: serial {serial_s:.1f} s, cluster {cluster_s:.1f} s: "
-              f"{serial_s / cluster_s:.2f}x", flush=True)  # fmt: skip
+        threads_s, b = command(work, workers, work / f"threads{k}.parquet")
+        procs_s, c = command(work, workers, work / f"processes{k}.parquet", "--processes")
+        times.append((serial_s, threads_s, procs_s))
+        tables += [[{c: r[c] for c in DIAGNOSTIC} for r in rows] for rows in (a, b, c)]
+        print(f"round {k + 1}: serial {serial_s:.1f} s, {workers} threads {threads_s:.1f} s "
+              f"({serial_s / threads_s:.2f}x), {workers} processes {procs_s:.1f} s "
+              f"({serial_s / procs_s:.2f}x)", flush=True)  # fmt: skip
     return times, all(t == tables[0] for t in tables), sum(r["frames"] for r in a)
 
 
-def on_one_cluster(work: Path, paths: list[Path], workers: int) -> dict:
-    """Start-up, overhead per task, peak memory per worker, and the run with workers killed."""
-    from dask.distributed import Client, LocalCluster
+def rss_mib() -> float:
+    import psutil
 
-    from sbw_can.fleet.run import run
+    return psutil.Process().memory_info().rss / 2**20
+
+
+def on_one_cluster(work: Path, paths: list[Path], workers: int, processes: bool) -> dict:
+    """Start-up, overhead per task, memory (each worker process's peak; for threads, this
+    process's resident set) after half and after all the logs, and, for processes, the
+    run with workers killed."""
+    from sbw_can.fleet.run import dask_client, run
     from sbw_can.fleet.table import DIAGNOSTIC
     from sbw_can.fleet.task import ReplaySettings
     from tests.fleet_support import WorkerKiller
@@ -92,14 +102,15 @@ def on_one_cluster(work: Path, paths: list[Path], workers: int) -> dict:
     settings = ReplaySettings()
     serial = run(paths, settings, workers=0)
     t0 = time.perf_counter()
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None)
-    client = Client(cluster)
+    client, cluster = dask_client(workers, None, processes)
     start_s = time.perf_counter() - t0
+    memory = (lambda: list(client.run(peak_rss_mib).values())) if processes else (lambda: [rss_mib()])
+    killed_rows, killer = None, WorkerKiller(every=50, seed=16)  # the resilience target: SIGKILL per 50 rows
     try:
         half = run(paths[: len(paths) // 2], settings, client=client)
-        mem_half = client.run(peak_rss_mib)
+        mem_half = memory()
         rest = run(paths[len(paths) // 2 :], settings, client=client)
-        mem_all = client.run(peak_rss_mib)
+        mem_all = memory()
         tiny = work / "tiny"
         tiny.mkdir(exist_ok=True)
         one = []
@@ -111,8 +122,8 @@ def on_one_cluster(work: Path, paths: list[Path], workers: int) -> dict:
         t1 = time.perf_counter()
         run(one, settings, client=client)
         overhead_ms = (time.perf_counter() - t1) / len(one) * workers * 1e3
-        killer = WorkerKiller(every=50, seed=16)  # the resilience target: SIGKILL once per 50 rows
-        killed_rows = run(paths, settings, client=client, on_row=killer)
+        if processes:
+            killed_rows = run(paths, settings, client=client, on_row=killer)
     finally:
         client.close()
         cluster.close()
@@ -122,14 +133,18 @@ def on_one_cluster(work: Path, paths: list[Path], workers: int) -> dict:
             {c: r[c] for c in DIAGNOSTIC} for r in serial
         ]
 
-    seen = [r["path"] for r in killed_rows]
-    return {
+    f = {
         "start_s": round(start_s, 2), "overhead_ms_per_task": round(overhead_ms, 2),
-        "peak_mib_half": list(mem_half.values()), "peak_mib_all": list(mem_all.values()),
-        "identical_in_process": same(half + rest), "killed": len(killer.killed),
-        "killed_lost": len(set(map(str, paths)) - set(seen)), "killed_duplicated": len(seen) - len(set(seen)),
-        "killed_identical": same(killed_rows),
+        "mib_half": [round(m) for m in mem_half], "mib_all": [round(m) for m in mem_all],
+        "identical_in_process": same(half + rest),
     }  # fmt: skip
+    if killed_rows is not None:
+        seen = [r["path"] for r in killed_rows]
+        f |= {
+            "killed": len(killer.killed), "killed_lost": len(set(map(str, paths)) - set(seen)),
+            "killed_duplicated": len(seen) - len(set(seen)), "killed_identical": same(killed_rows),
+        }  # fmt: skip
+    return f
 
 
 def main() -> None:
@@ -145,28 +160,31 @@ def main() -> None:
     paths = make_logs(work, args.logs, args.frames)
     print(f"{len(paths)} logs in {work} ({time.perf_counter() - t0:.0f} s to make or find)", flush=True)
     times, identical, frames = commands(work, args.workers, args.rounds)
-    ratios = [s / c for s, c in times]
-    serial_rate = statistics.median(frames / s for s, _ in times) / 1e6
-    cluster_rate = statistics.median(frames / c for _, c in times) / 1e6
+    rates = [statistics.median(frames / t[k] for t in times) / 1e6 for k in range(3)]
+    ratios = {shape: [t[0] / t[k] for t in times] for k, shape in ((1, "threads"), (2, "processes"))}
     print(f"sbw-can replay of {len(paths)} logs ({frames} frames), start-up included, median of "
-          f"{args.rounds}: serial {serial_rate:.2f} M frames/s, local cluster of {args.workers} "
-          f"{cluster_rate:.2f} M frames/s; ratio {statistics.median(ratios):.2f}x (rounds: "
-          f"{', '.join(f'{r:.2f}' for r in ratios)}); tables identical: {identical}", flush=True)  # fmt: skip
-    f = on_one_cluster(work, paths, args.workers)
-    print(f"local cluster start-up {f['start_s']:.2f} s; overhead per task "
-          f"{f['overhead_ms_per_task']:.1f} ms (one-frame logs, wall per task x workers)")  # fmt: skip
-    print(
-        "peak memory per worker, MiB, after half / all the logs: "
-        + ", ".join(f"{a:.0f} / {b:.0f}" for a, b in zip(f["peak_mib_half"], f["peak_mib_all"], strict=True))
-    )
-    print(f"{f['killed']} workers killed in a run of {len(paths)} logs: {f['killed_lost']} rows lost, "
-          f"{f['killed_duplicated']} duplicated, rows identical to serial: "
+          f"{args.rounds}: serial {rates[0]:.2f} M frames/s; local cluster of {args.workers} threads "
+          f"{rates[1]:.2f} M frames/s, {statistics.median(ratios['threads']):.2f}x; of {args.workers} "
+          f"processes {rates[2]:.2f} M frames/s, {statistics.median(ratios['processes']):.2f}x; tables "
+          f"identical: {identical}", flush=True)  # fmt: skip
+    clusters = {shape: on_one_cluster(work, paths, args.workers, shape == "processes") for shape in ratios}
+    for shape, f in clusters.items():
+        memory = "this process's resident set" if shape == "threads" else "peak per worker process"
+        print(f"{args.workers} {shape}: start-up {f['start_s']:.2f} s; overhead per task "
+              f"{f['overhead_ms_per_task']:.1f} ms (one-frame logs, wall per task x workers); "
+              f"{memory}, MiB, after half / all the logs: "
+              + ", ".join(f"{a} / {b}" for a, b in zip(f["mib_half"], f["mib_all"], strict=True))
+              )  # fmt: skip
+    f = clusters["processes"]
+    print(f"{f['killed']} worker processes killed in a run of {len(paths)} logs: {f['killed_lost']} rows "
+          f"lost, {f['killed_duplicated']} duplicated, rows identical to serial: "
           f"{f['killed_identical']}")  # fmt: skip
     # The model: 100 workers, 10,000 h of a loaded bus in 1 h logs; each worker at this
     # machine's per-worker rate on the cluster; tasks spread evenly; I/O keeps up (about
     # 0.75 GB of candump text per hour of log: 100 workers read ~2 GB/s at this rate).
-    per_worker = cluster_rate * 1e6 / args.workers
+    per_worker = rates[1] * 1e6 / args.workers
     total = 10_000 * LOADED_BUS_FRAMES_PER_H
+    f = clusters["threads"]
     model_h = (
         total / (100 * per_worker) + 10_000 * f["overhead_ms_per_task"] / 1e3 / 100 + f["start_s"]
     ) / 3600
@@ -174,9 +192,9 @@ def main() -> None:
           f"({total:.2e} frames, 10,000 tasks): {model_h:.1f} h")  # fmt: skip
     figures = {
         "logs": len(paths), "frames": frames, "rounds_s": times,
-        "ratio_median": round(statistics.median(ratios), 2),
-        "serial_M_frames_s": round(serial_rate, 3), "cluster_M_frames_s": round(cluster_rate, 3),
-        "identical": identical, **f, "model_hours": round(model_h, 2),
+        "ratio_median": {k: round(statistics.median(v), 2) for k, v in ratios.items()},
+        "M_frames_s": dict(zip(("serial", "threads", "processes"), map(round, rates, [3] * 3), strict=True)),
+        "identical": identical, "clusters": clusters, "model_hours": round(model_h, 2),
     }  # fmt: skip
     print(json.dumps(figures))
 

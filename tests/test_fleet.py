@@ -69,9 +69,10 @@ def test_serial_and_cluster_tables_are_identical_and_each_log_as_alone(logs, cal
     paths = expand([str(logs)])
     settings = ReplaySettings()
     serial = run(paths, settings, workers=0)
-    cluster = run(paths, settings, workers=2)
+    threads = run(paths, settings, workers=2)
+    processes = run(paths, settings, workers=2, processes=True)
     assert [r["path"] for r in serial] == [str(p) for p in paths]  # path order, whatever finished first
-    assert _diagnostic(serial) == _diagnostic(cluster)
+    assert _diagnostic(serial) == _diagnostic(threads) == _diagnostic(processes)
     by = {Path(r["path"]).name: r for r in serial}
     assert by["notes.log"]["error"].startswith("LogError: ") and by["notes.log"]["frames"] == 0
     assert by["cut.log.gz"]["truncated"] and not by["cut.log.gz"]["error"]
@@ -90,7 +91,7 @@ def test_a_worker_killed_mid_run_loses_no_row(logs):
     """20 tasks on a local cluster of 2 worker processes, one killed (SIGKILL) when the
     third row comes: Dask runs its tasks on the other and the one restarted; every path
     comes back exactly once, with the serial run's row."""
-    import psutil
+    from tests.fleet_support import worker_processes
 
     paths = sorted(expand([str(logs)]) * 2)  # each log twice: 20 tasks
     killed = []
@@ -98,11 +99,11 @@ def test_a_worker_killed_mid_run_loses_no_row(logs):
     def kill_a_worker(row, seen=[]):  # noqa: B006 (the count across calls)
         seen.append(row)
         if len(seen) == 3:
-            workers = [c for c in psutil.Process().children() if "spawn_main" in " ".join(c.cmdline())]
+            workers = worker_processes()
             workers[0].kill()
             killed.append(workers[0].pid)
 
-    rows = run(paths, ReplaySettings(), workers=2, on_row=kill_a_worker)
+    rows = run(paths, ReplaySettings(), workers=2, processes=True, on_row=kill_a_worker)
     assert killed and len(rows) == 20 and [r["path"] for r in rows] == [str(p) for p in paths]
     serial = {r["path"]: r for r in run(sorted(set(paths)), ReplaySettings(), workers=0)}
     assert _diagnostic(rows) == _diagnostic([serial[r["path"]] for r in rows])
@@ -115,7 +116,7 @@ def test_a_worker_killed_at_random_once_per_50_tasks_loses_no_row(logs):
 
     paths = sorted(expand([str(logs)]) * 15)
     killer = WorkerKiller(every=50, seed=16)
-    rows = run(paths, ReplaySettings(), workers=2, on_row=killer)
+    rows = run(paths, ReplaySettings(), workers=2, processes=True, on_row=killer)
     assert len(killer.killed) == 3 and len(set(killer.killed)) == 3
     assert [r["path"] for r in rows] == [str(p) for p in paths]
     assert not [r for r in rows if r["error"].startswith("KilledWorker")]
@@ -159,6 +160,9 @@ def test_the_command_writes_parquet_and_csv_and_resumes(logs, tmp_path):
         [*sbw, str(logs), "--output", str(tmp_path / "x.log")], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "FLEET.parquet" in bad.stderr
+    for shape in (["--processes", "--workers", "0"], ["--processes", "--scheduler", "tcp://127.0.0.1:1"]):
+        bad = subprocess.run([*sbw, str(logs), *shape], capture_output=True, text=True)
+        assert bad.returncode == 2 and "--processes shapes a local cluster" in bad.stderr, bad.stderr
 
 
 def test_without_the_extra_a_clear_message(logs, monkeypatch):

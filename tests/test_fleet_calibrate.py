@@ -33,7 +33,8 @@ def test_the_cluster_writes_the_file_one_process_writes(fleet, tmp_path):
     here, there = tmp_path / "here.toml", tmp_path / "there.toml"
     a = sbw("calibrate", fleet, "--output", here, "--workers", "0", "--json")
     assert a.returncode == 0, a.stderr
-    b = sbw("calibrate", fleet / "a", f"{fleet}/b/*", "--output", there, "--workers", "2", "--json")
+    b = sbw("calibrate", fleet / "a", f"{fleet}/b/*", "--output", there, "--workers", "2", "--processes",
+            "--json")  # fmt: skip
     assert b.returncode == 0, b.stderr
     ra, rb = json.loads(a.stdout), json.loads(b.stdout)
     assert ra["logs"] == rb["logs"] == 10

@@ -88,8 +88,8 @@ def add_subparser(sub: argparse._SubParsersAction, with_bus: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.inputs:
         return run_logs(args)
-    for option in ("scheduler", "faults", "onset", "key_dir", "profile"):
-        if getattr(args, option) is not None:
+    for option in ("scheduler", "faults", "onset", "key_dir", "profile", "processes"):
+        if getattr(args, option) not in (None, False):
             raise ValueError(f"--{option.replace('_', '-')} is for LOGs: give the logs to evaluate on")
     if args.workers is not None and args.workers < 1:
         raise ValueError(f"--workers {args.workers}: the campaign's processes, at least 1")

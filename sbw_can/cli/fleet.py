@@ -20,8 +20,13 @@ def add_workers(p: argparse.ArgumentParser) -> None:
     """--workers and --scheduler: where a command's logs run, one log a task."""
     p.add_argument(
         "--workers", type=int, default=None, metavar="N",
-        help=f"the logs on a local Dask cluster of N processes (default: the machine's cores for more "
+        help=f"the logs on a local Dask cluster of N threads (default: the machine's cores for more "
         f"than {FEW_LOGS} logs, else this process); 0: serially in this process",
+    )  # fmt: skip
+    p.add_argument(
+        "--processes", action="store_true",
+        help="the local cluster's workers as processes, not threads: a log that crashes the engine "
+        "or exhausts memory takes down its worker only, and its task runs again on another",
     )  # fmt: skip
     p.add_argument(
         "--scheduler", default=None, metavar="tcp://HOST:PORT",
@@ -29,17 +34,20 @@ def add_workers(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
-def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None]:
-    """(workers, scheduler) for sbw_can.fleet.run.session: a cluster when asked for, or
-    for more than FEW_LOGS logs (a local cluster's start, ~1 s, and its workers' engine
-    load outweigh a few logs); 0 (this process) otherwise, and without Dask unless asked
-    for (a note names the extra: a command that ran before the fleet extra still runs)."""
+def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None, bool]:
+    """(workers, scheduler, processes) for sbw_can.fleet.run.session: a cluster when asked
+    for, or for more than FEW_LOGS logs (Dask's import and the cluster's start, 0.5 s in
+    threads, 1.5 s in processes, outweigh a few logs); 0 (this process) otherwise, and
+    without Dask unless asked for (a note names the extra: a command that ran before the
+    fleet extra still runs)."""
     if args.workers is not None and args.workers < 0:
-        raise ValueError(f"--workers {args.workers}: a number of processes, or 0 for this one")
-    if args.workers is not None or args.scheduler is not None:
-        return args.workers, args.scheduler
+        raise ValueError(f"--workers {args.workers}: a number of workers, or 0 for this process")
+    if args.processes and (args.scheduler is not None or args.workers == 0):
+        raise ValueError("--processes shapes a local cluster: not with --scheduler or --workers 0")
+    if args.workers is not None or args.scheduler is not None or args.processes:
+        return args.workers, args.scheduler, args.processes
     if n_logs <= FEW_LOGS:
-        return 0, None
+        return 0, None, False
     try:
         import distributed  # noqa: F401
     except ImportError:
@@ -47,8 +55,8 @@ def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None
 
         print(f"sbw-can {args.command}: {n_logs} logs in this process, one after the other; for a "
               f"local cluster: {FLEET_EXTRA}", file=sys.stderr)  # fmt: skip
-        return 0, None
-    return None, None
+        return 0, None, False
+    return None, None, False
 
 
 def path_options(args: argparse.Namespace, *names: str) -> dict[str, str | None]:
@@ -66,7 +74,8 @@ def is_fleet(args: argparse.Namespace) -> bool:
     """Whether the inputs or options ask for a fleet run: several inputs, a directory or
     a glob, or a fleet option."""
     many = len(args.inputs) > 1 or any(any(c in t for c in "*?[") or Path(t).is_dir() for t in args.inputs)
-    return many or args.workers is not None or args.scheduler is not None or getattr(args, "resume", False)
+    asked = args.workers is not None or args.scheduler is not None or args.processes
+    return many or asked or getattr(args, "resume", False)
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -112,7 +121,7 @@ def run_replay(args: argparse.Namespace) -> int:
     status = 0
     bar = not args.json and sys.stderr.isatty()
     try:
-        run(todo, settings, *where(args, len(todo)), on_row, progress=bar)
+        run(todo, settings, *where(args, len(todo)), on_row=on_row, progress=bar)
     except RunInterruptedError:
         status = EXIT_INTERRUPTED
     rows.sort(key=lambda r: r["path"])

@@ -1,6 +1,13 @@
 """A fleet's tasks: serially in this process (`workers=0`), on a local Dask cluster
-(`workers=N` processes, one thread each: the engine holds the GIL), or on an existing
-cluster (`scheduler="tcp://HOST:PORT"`, whose workers have sbw-can and the profile).
+(`workers=N` threads in this process, or N worker processes), or on an existing cluster
+(`scheduler="tcp://HOST:PORT"`, whose workers have sbw-can and the profile).
+
+The local cluster is threads by default: a task spends ~93 % of its time in the engine's
+and the log parser's compiled code, which releases the GIL, so two threads replay 1.6-1.8x
+as fast as one, as two processes do, without the processes' start (Dask and the engine
+imported and loaded in each, ~1.5 s) and with nothing pickled between them. Processes
+(`processes=True`) isolate: a log that crashes the engine or exhausts memory takes down
+its worker only, and its task runs again on another.
 
 One log is one task; its result comes back, nothing else. Dask reschedules the tasks of
 a worker that dies on another; a task that kills its workers over and over
@@ -35,9 +42,10 @@ class RunInterruptedError(KeyboardInterrupt):
         self.rows = rows
 
 
-def dask_client(workers: int | None, scheduler: str | None):
-    """(client, cluster or None): a local cluster of `workers` processes (default: the
-    machine's cores), or a client of the cluster at `scheduler`. ValueError without Dask."""
+def dask_client(workers: int | None, scheduler: str | None, processes: bool = False):
+    """(client, cluster or None): a local cluster of `workers` threads in this process, or
+    of as many worker processes with `processes` (default: the machine's cores), or a
+    client of the cluster at `scheduler`. ValueError without Dask."""
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
@@ -48,20 +56,23 @@ def dask_client(workers: int | None, scheduler: str | None):
         except OSError as exc:
             raise ValueError(f"--scheduler {scheduler}: {exc}") from exc
     n = workers or os.cpu_count() or 1
+    # one worker of n threads, or n workers of one thread in processes of their own
+    workers_threads = (n, 1) if processes else (1, n)
     cluster = LocalCluster(
-        n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None, silence_logs=logging.ERROR
-    )
+        n_workers=workers_threads[0], threads_per_worker=workers_threads[1], processes=processes,
+        dashboard_address=None, silence_logs=logging.ERROR,
+    )  # fmt: skip
     return Client(cluster), cluster
 
 
 @contextmanager
-def session(workers: int | None, scheduler: str | None) -> Iterator[Any]:
+def session(workers: int | None, scheduler: str | None, processes: bool = False) -> Iterator[Any]:
     """A Dask client for several passes over the logs (closed, with its local cluster, at
     the end), or None for `workers=0` without a scheduler: this process."""
     if workers == 0 and scheduler is None:
         yield None
         return
-    client, cluster = dask_client(workers, scheduler)
+    client, cluster = dask_client(workers, scheduler, processes)
     try:
         yield client
     finally:
@@ -134,6 +145,7 @@ def run(
     settings: ReplaySettings,
     workers: int | None = None,
     scheduler: str | None = None,
+    processes: bool = False,
     on_row: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = False,
     client: Any = None,
@@ -162,7 +174,7 @@ def run(
         if client is not None:
             map_logs(client, replay_row, todo, settings, take=take)
         else:
-            with session(workers, scheduler) as own:
+            with session(workers, scheduler, processes) as own:
                 map_logs(own, replay_row, todo, settings, take=take)
     except RunInterruptedError:
         raise RunInterruptedError(sorted(rows, key=lambda r: r["path"])) from None
