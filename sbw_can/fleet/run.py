@@ -3,8 +3,8 @@
 (`scheduler="tcp://HOST:PORT"`, whose workers have sbw-can and the profile).
 
 The local cluster is threads by default: a task spends ~93 % of its time in the engine's
-and the log parser's compiled code, which releases the GIL, so two threads replay 1.6-1.8x
-as fast as one, as two processes do, without the processes' start (Dask and the engine
+and the log parser's compiled code, which releases the GIL, so two threads replay ~1.8x
+as fast as one (docs/fleet.md), without worker processes' start (Dask and the engine
 imported and loaded in each, ~1.5 s) and with nothing pickled between them. Processes
 (`processes=True`) isolate: a log that crashes the engine or exhausts memory takes down
 its worker only, and its task runs again on another.
