@@ -70,20 +70,24 @@ class Move(NamedTuple):
     explained: str  # what on the bus called for a move other than the redundancy ("": nothing)
 
 
-def first_move(status: list, sup_state: list, layout) -> Move:
-    """The supervisor's first mode after NORMAL, and, for any but the yaw-rate sensor's
-    redundancy, the cause the recording shows before it: a gap in the good status frames
-    near the silence limit (SAFE_STOP; the supervisor dates a frame up to one of its
-    cycles late, taking the queued frames each cycle), or the monitor not ACTIVE in most
-    of the second before (MONITOR_DEGRADED; the guest's budget is 0.5 s of 1 s)."""
-    t, mode = next((t, Mode(sig["Mode"])) for t, _, sig in sup_state if sig["Mode"] != Mode.NORMAL)
+def first_move(status: list, sup_state: list, layout) -> Move | None:
+    """The supervisor's first mode after NORMAL (None: it never left it), and, for any but
+    the yaw-rate sensor's redundancy, the cause the recording shows before it: a gap in
+    the good status frames near the silence limit (SAFE_STOP; the supervisor dates a frame
+    up to one of its cycles late, taking the queued frames each cycle), the monitor
+    INPUT_INVALID for the 500 ms its rule allows (SAFE_STOP), or not ACTIVE in most of the
+    second before (MONITOR_DEGRADED; the guest's budget is 0.5 s of 1 s)."""
+    left = next(((t, Mode(sig["Mode"])) for t, _, sig in sup_state if sig["Mode"] != Mode.NORMAL), None)
+    if left is None:
+        return None
+    t, mode = left
     before = [(ts, sig) for ts, _, sig in status if ts <= t]
     gaps = [b[0] - a[0] for a, b in itertools.pairwise(before)] + [t - before[-1][0]]
     near_limit = layout.timeout_s("DIAG_FaultStatus") - layout.cycle_s("SUP_State")
     step_s = layout.cycle_s("DIAG_FaultStatus")
-    last_s = [sig["MonitorState"] for ts, sig in before if ts > t - 1.0]
-    blind = sum(state != fm.Status.ACTIVE for state in last_s)
-    invalid = len(list(itertools.takewhile(lambda st: st == fm.Status.INPUT_INVALID, reversed(last_s))))
+    last_second = [sig["MonitorState"] for ts, sig in before if ts > t - 1.0]
+    blind = sum(state != fm.Status.ACTIVE for state in last_second)
+    invalid = len(list(itertools.takewhile(lambda st: st == fm.Status.INPUT_INVALID, reversed(last_second))))
     if mode == Mode.SAFE_STOP and max(gaps) >= near_limit:
         return Move(mode, f"status frames {1000 * max(gaps):.0f} ms apart")
     if mode == Mode.SAFE_STOP and invalid * step_s >= 0.45:  # the 500 ms INPUT_INVALID rule
@@ -195,5 +199,5 @@ def test_the_monitor_and_the_supervisor_run_in_their_sandboxes(contract, ids):
     assert seq[0] == 0 and set(redundancy) <= {2}, (seq, logs)
     move = first_move(status, sup_state, contract.layout)
     print(f"supervisor: NORMAL -> {move}")
-    assert move.mode == Mode.REDUNDANT_YAW_RATE_SENSOR or move.explained, (move, seq, logs)
+    assert move is not None and (move.mode == Mode.REDUNDANT_YAW_RATE_SENSOR or move.explained), (seq, logs)
     assert kicks.count(b"WATCHDOG=1") >= SANDBOX["duration"] / 2, kicks  # 1 s apart over the run
