@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from sbw_can.cli import add_variant, check_variant, positive
-from sbw_can.cli.fleet import add_workers, path_options
+from sbw_can.cli.fleet import add_workers, on_terminal, path_options
 from sbw_can.cli.vehicle import add_profile
 
 HOLDOUT_EVERY = 5  # every 5th log is held out to test the fit (at least one)
@@ -88,7 +88,6 @@ def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
     import json
     import math
     import operator
-    import sys
 
     import numpy as np
 
@@ -146,7 +145,7 @@ def calibrate(args: argparse.Namespace, out: Path, client: Any = None) -> dict:
     with_cusum = settings["variant"][variant].get("evaluation", "threshold") == "cusum"
     choice = dataclasses.replace(choice, cusum_ar=(), cusum_h=())
     logs = [str(p) for p in args.logs]
-    bar = not args.json and sys.stderr.isatty()  # a bar per pass over the logs, on a terminal
+    bar = on_terminal(args)  # a bar per pass over the logs
     profile_path = path_options(args, "profile")["profile"]
 
     def each(fn, *settings, only: list[int] | None = None) -> list:

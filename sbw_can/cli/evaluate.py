@@ -138,9 +138,8 @@ def run_logs(args: argparse.Namespace) -> int:
     """The plan's faults injected into each log and replayed: runs.csv, runs.parquet and
     report.json in --output; the summary on stdout."""
     import json
-    import sys
 
-    from sbw_can.cli.fleet import path_options, where
+    from sbw_can.cli.fleet import on_terminal, path_options, where
     from sbw_can.fleet.evaluate import PAPER_FAULTS, EvaluateSettings, evaluate_log, summary
     from sbw_can.fleet.inputs import expand
     from sbw_can.fleet.run import map_logs, session
@@ -160,7 +159,7 @@ def run_logs(args: argparse.Namespace) -> int:
     setup(s.replay)  # here first: bad settings are one error, not a row per log
     paths = [str(p) for p in expand(args.inputs)]
     with session(*where(args, len(paths))) as client:
-        bar = None if args.json or not sys.stderr.isatty() else "evaluate"
+        bar = "evaluate" if on_terminal(args) else None
         results = map_logs(client, evaluate_log, paths, s, progress=bar)
     rows = []
     for p, r in zip(paths, results, strict=True):

@@ -59,6 +59,11 @@ def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None
     return None, None, False
 
 
+def on_terminal(args: argparse.Namespace) -> bool:
+    """Whether a command's progress bars show: standard error a terminal, and no --json."""
+    return not args.json and sys.stderr.isatty()
+
+
 def path_options(args: argparse.Namespace, *names: str) -> dict[str, str | None]:
     """The named file options as absolute paths in text: they travel to workers, whose
     working directory (on another machine's cluster) need not be this one."""
@@ -119,7 +124,7 @@ def run_replay(args: argparse.Namespace) -> int:
             next_write = time.monotonic() + TABLE_EVERY_S
 
     status = 0
-    bar = not args.json and sys.stderr.isatty()
+    bar = on_terminal(args)
     try:
         run(todo, settings, *where(args, len(todo)), on_row=on_row, progress=bar)
     except RunInterruptedError:

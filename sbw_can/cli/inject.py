@@ -126,7 +126,7 @@ def run_many(args: argparse.Namespace) -> int:
     import os
     import sys
 
-    from sbw_can.cli.fleet import path_options, where
+    from sbw_can.cli.fleet import on_terminal, path_options, where
     from sbw_can.fleet.inject import InjectSettings, check, inject_row
     from sbw_can.fleet.inputs import expand
     from sbw_can.fleet.run import map_logs, session
@@ -145,7 +145,7 @@ def run_many(args: argparse.Namespace) -> int:
     s = InjectSettings(args.fault, args.magnitude, args.onset, root, str(out_dir), **opt)
     check(s)
     with session(*where(args, len(paths))) as client:
-        bar = None if args.json or not sys.stderr.isatty() else "inject"
+        bar = "inject" if on_terminal(args) else None
         results = map_logs(client, inject_row, paths, s, progress=bar)
     rows = [  # a task that raised on every try, or killed its workers: a row with its error
         {"path": p, "output": "", "error": f"{type(r).__name__}: {r}"} if isinstance(r, BaseException) else r

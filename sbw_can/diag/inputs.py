@@ -25,6 +25,7 @@ profile's is kept in the disk cache, so that a daemon starts without parsing a D
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import tomllib
@@ -158,8 +159,11 @@ def input_spec(
     return InputSpec(profile.name, profile.step_s, _clock(profile), tuple(out))
 
 
+@functools.cache
 def default_spec() -> InputSpec:
-    """The bundled profile's InputSpec, from the disk cache when its files were read before."""
+    """The bundled profile's InputSpec, from the disk cache when its files were read before;
+    made once per process: reading and hashing its files takes 1.3 ms, and a fleet's or a
+    calibration's replays make an engine per log (a local cluster's threads share the GIL)."""
     from sbw_can.bus.profile import _resolve, bundled_profile
 
     path = bundled_profile()

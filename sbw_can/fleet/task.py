@@ -42,7 +42,7 @@ class ReplaySettings:
 class Setup(NamedTuple):
     cal: Any  # firmware_model.Calibration
     layout: Any  # sbw_can.bus.wire.Layout
-    spec: Any  # InputSpec (today's contract's too)
+    spec: Any  # InputSpec, None for today's contract
     profile: Any  # Profile, None for today's contract
     key: Any  # the profile's [auth] key, None where it secures nothing
 
@@ -53,15 +53,10 @@ def setup(settings: ReplaySettings) -> Setup:
     process. ValueError for settings that cannot run at all (a missing key among them)."""
     from sbw_can.cli.keygen import input_key
     from sbw_can.cli.vehicle import engine_setup, profile_of
-    from sbw_can.diag.inputs import default_spec
 
     args = settings.namespace()
     profile = profile_of(args)
-    cal, layout, spec = engine_setup(args, profile)
-    # today's contract's spec made once here, not by each log's engine: its files read and
-    # hashed are 1.3 ms a log, held under the GIL, which a local cluster's threads share
-    spec = default_spec() if spec is None else spec
-    return Setup(cal, layout, spec, profile, input_key(args, profile))
+    return Setup(*engine_setup(args, profile), profile, input_key(args, profile))
 
 
 def replay_row(path: str, settings: ReplaySettings) -> dict[str, Any]:
