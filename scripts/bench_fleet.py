@@ -2,15 +2,16 @@
 
 N logs of about F frames each (emulated fault-free and faulty drives, distinct seeds,
 written once into --dir) are replayed by the command a user runs, start-up included:
-`sbw-can replay LOGS --workers 0` (serially, one process), `--workers W` (a local cluster
-of W threads, the default) and `--workers W --processes`, alternated --rounds times, since
-this shared machine's speed drifts by ±15 % within a minute; each round's ratios and their
-medians are the target's figures. Then, in this process, on one running cluster of each
-shape: the overhead per task (tasks of one-frame logs: wall per task times the workers),
-the memory after half the logs and after all (flat: nothing accumulates per log; each
-worker process's peak, or for threads this process's resident set), for processes the
-logs again with a worker process killed at a random row of every 50 (rows lost,
-duplicated, equal to serial), and the model of 100 workers over 10,000 hours of logs.
+`sbw-can replay LOGS --workers 0` (serially, one process), `--workers W` (a local
+cluster of W threads on Dask's threaded scheduler, the default) and `--workers W
+--processes`, alternated --rounds times, since this shared machine's speed drifts by
+±15 % within a minute; each round's ratios and their medians are the target's figures. Then,
+in this process, on one running cluster of each shape: the overhead per task (tasks of
+one-frame logs: wall per task times the workers), the memory after half the logs and
+after all (flat: nothing accumulates per log; each worker process's peak, or for threads
+this process's resident set), for processes the logs again with a worker process killed
+at a random row of every 50 (rows lost, duplicated, equal to serial), and the model of
+100 workers over 10,000 hours of logs.
 
 Usage: python scripts/bench_fleet.py [--logs 200] [--frames 100000] [--workers 2] [--rounds 3] [--dir DIR]
 """
@@ -94,19 +95,18 @@ def on_one_cluster(work: Path, paths: list[Path], workers: int, processes: bool)
     """Start-up, overhead per task, memory (each worker process's peak; for threads, this
     process's resident set) after half and after all the logs, and, for processes, the
     run with workers killed."""
-    from sbw_can.fleet.run import dask_client, run
+    from sbw_can.fleet.run import run, session
     from sbw_can.fleet.table import DIAGNOSTIC
     from sbw_can.fleet.task import ReplaySettings
     from tests.fleet_support import WorkerKiller
 
     settings = ReplaySettings()
     serial = run(paths, settings, workers=0)
-    t0 = time.perf_counter()
-    client, cluster = dask_client(workers, None, processes)
-    start_s = time.perf_counter() - t0
-    memory = (lambda: list(client.run(peak_rss_mib).values())) if processes else (lambda: [rss_mib()])
     killed_rows, killer = None, WorkerKiller(every=50, seed=16)  # the resilience target: SIGKILL per 50 rows
-    try:
+    t0 = time.perf_counter()
+    with session(workers, None, processes) as client:
+        start_s = time.perf_counter() - t0
+        memory = (lambda: list(client.run(peak_rss_mib).values())) if processes else (lambda: [rss_mib()])
         half = run(paths[: len(paths) // 2], settings, client=client)
         mem_half = memory()
         rest = run(paths[len(paths) // 2 :], settings, client=client)
@@ -124,9 +124,6 @@ def on_one_cluster(work: Path, paths: list[Path], workers: int, processes: bool)
         overhead_ms = (time.perf_counter() - t1) / len(one) * workers * 1e3
         if processes:
             killed_rows = run(paths, settings, client=client, on_row=killer)
-    finally:
-        client.close()
-        cluster.close()
 
     def same(rows: list[dict]) -> bool:
         return [{c: r[c] for c in DIAGNOSTIC} for r in rows] == [
@@ -180,11 +177,11 @@ def main() -> None:
           f"lost, {f['killed_duplicated']} duplicated, rows identical to serial: "
           f"{f['killed_identical']}")  # fmt: skip
     # The model: 100 workers, 10,000 h of a loaded bus in 1 h logs; each worker at this
-    # machine's per-worker rate on the cluster; tasks spread evenly; I/O keeps up (about
+    # machine's per-thread rate on the local cluster; tasks spread evenly; I/O keeps up (about
     # 0.75 GB of candump text per hour of log: 100 workers read ~2 GB/s at this rate).
     per_worker = rates[1] * 1e6 / args.workers
     total = 10_000 * LOADED_BUS_FRAMES_PER_H
-    f = clusters["threads"]
+    f = clusters["processes"]  # a cluster of machines is a distributed one: its overhead and start
     model_h = (
         total / (100 * per_worker) + 10_000 * f["overhead_ms_per_task"] / 1e3 / 100 + f["start_s"]
     ) / 3600

@@ -165,9 +165,57 @@ def test_the_command_writes_parquet_and_csv_and_resumes(logs, tmp_path):
         assert bad.returncode == 2 and "--processes shapes a local cluster" in bad.stderr, bad.stderr
 
 
+def test_ctrl_c_on_threads_keeps_the_rows_done_and_starts_no_more(logs):
+    """Ctrl-C (here: raised where the second result is taken, in the calling thread) on
+    the threaded scheduler: the two rows done come back; at most the logs then under way
+    (one a thread) were started beyond them."""
+    from sbw_can.fleet.run import LocalThreads, map_logs
+    from sbw_can.fleet.task import replay_row
+
+    paths = [str(p) for p in expand([str(logs)])] * 3  # 30 tasks
+    started = []
+
+    def replay_noted(path, settings):
+        started.append(path)
+        return replay_row(path, settings)
+
+    def stop_after_two(i, row, seen=[]):  # noqa: B006 (the count across calls)
+        seen.append(row)
+        if len(seen) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(RunInterruptedError) as got:
+        map_logs(LocalThreads(2), replay_noted, paths, ReplaySettings(), take=stop_after_two)
+    assert len(got.value.rows) == 2 and all(r["path"] in paths for r in got.value.rows)
+    assert len(started) <= 2 + 2
+
+
+def test_an_existing_cluster_by_its_address(logs):
+    """`--scheduler tcp://...`: a cluster listening on TCP in this process, the command in
+    another; its table is the serial one."""
+    from dask.distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp",
+                      host="127.0.0.1", dashboard_address=None) as cluster:  # fmt: skip
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        done = subprocess.run(
+            [sys.executable, "-m", "sbw_can", "replay", str(logs), "--scheduler", cluster.scheduler_address,
+             "--json"], capture_output=True, text=True, timeout=300,
+        )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    rows = json.loads(done.stdout)["rows"]
+    assert _diagnostic(rows) == _diagnostic(run(expand([str(logs)]), ReplaySettings(), workers=0))
+    refused = subprocess.run([sys.executable, "-m", "sbw_can", "replay", str(logs), "--scheduler",
+                              "tcp://127.0.0.1:1"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert refused.returncode == 2 and "--scheduler tcp://127.0.0.1:1" in refused.stderr
+
+
 def test_without_the_extra_a_clear_message(logs, monkeypatch):
-    from sbw_can.fleet.run import dask_client
+    from sbw_can.fleet.run import dask_client, session
 
     monkeypatch.setitem(sys.modules, "dask.distributed", None)  # as if the extra were not installed
     with pytest.raises(ValueError, match=r"pip install 'sbw-can\[fleet\]'"):
         dask_client(2, None)
+    monkeypatch.setitem(sys.modules, "dask.threaded", None)
+    with pytest.raises(ValueError, match=r"pip install 'sbw-can\[fleet\]'"), session(2, None):
+        pass

@@ -36,8 +36,8 @@ def add_workers(p: argparse.ArgumentParser) -> None:
 
 def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None, bool]:
     """(workers, scheduler, processes) for sbw_can.fleet.run.session: a cluster when asked
-    for, or for more than FEW_LOGS logs (Dask's import and the cluster's start, 0.5 s in
-    threads, 1.5 s in processes, outweigh a few logs); 0 (this process) otherwise, and
+    for, or for more than FEW_LOGS logs (Dask's import, 0.1 s for threads, and for
+    processes their start, 1.5 s, outweigh a few logs); 0 (this process) otherwise, and
     without Dask unless asked for (a note names the extra: a command that ran before the
     fleet extra still runs)."""
     if args.workers is not None and args.workers < 0:
@@ -49,7 +49,7 @@ def where(args: argparse.Namespace, n_logs: int) -> tuple[int | None, str | None
     if n_logs <= FEW_LOGS:
         return 0, None, False
     try:
-        import distributed  # noqa: F401
+        import dask.threaded  # noqa: F401
     except ImportError:
         from sbw_can.fleet.run import FLEET_EXTRA
 

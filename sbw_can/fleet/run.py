@@ -2,18 +2,20 @@
 (`workers=N` threads in this process, or N worker processes), or on an existing cluster
 (`scheduler="tcp://HOST:PORT"`, whose workers have sbw-can and the profile).
 
-The local cluster is threads by default: a task spends ~93 % of its time in the engine's
-and the log parser's compiled code, which releases the GIL, so two threads replay ~1.8x
-as fast as one (docs/fleet.md), without worker processes' start (Dask and the engine
-imported and loaded in each, ~1.5 s) and with nothing pickled between them. Processes
-(`processes=True`) isolate: a log that crashes the engine or exhausts memory takes down
-its worker only, and its task runs again on another.
+The local cluster is threads by default, on Dask's threaded scheduler: a task spends
+~93 % of its time in the engine's and the log parser's compiled code, which releases the
+GIL, so two threads replay ~1.8x as fast as one (docs/fleet.md). The threaded scheduler
+costs 0.04 ms of the GIL a task and 0.1 s to import; dask.distributed's, in process,
+1.5 ms a task and 0.3 s, which two cores feel. Processes (`processes=True`, a
+distributed LocalCluster) isolate: a log that crashes the engine or exhausts memory
+takes down its worker only, and its task runs again on another.
 
-One log is one task; its result comes back, nothing else. Dask reschedules the tasks of
-a worker that dies on another; a task that kills its workers over and over
-(`KilledWorker`), or raises on every try, gives its exception as its result. Ctrl-C
-cancels what is left and raises RunInterruptedError with the results done. Results come
-back in the order of the logs given (path order: `sbw_can.fleet.inputs.expand`).
+One log is one task; its result comes back, nothing else. A task that raises gives its
+exception as its result (on a distributed cluster after RETRIES tries elsewhere); Dask
+reschedules the tasks of a worker that dies on another, and a task that kills its
+workers over and over gives `KilledWorker`. Ctrl-C cancels what is left (threads end the
+log they are in) and raises RunInterruptedError with the results done. Results come back
+in the order of the logs given (path order: `sbw_can.fleet.inputs.expand`).
 """
 
 from __future__ import annotations
@@ -23,13 +25,15 @@ import os
 import sys
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 from sbw_can.fleet.table import row_of_error
 from sbw_can.fleet.task import ReplaySettings, replay_row, setup
 
 FLEET_EXTRA = "pip install 'sbw-can[fleet]'"
+NO_DASK = f"many logs at once run on Dask, which is not installed: {FLEET_EXTRA}"
 RETRIES = 2  # a task's exceptions retried on another worker before they are its result
 
 
@@ -42,14 +46,14 @@ class RunInterruptedError(KeyboardInterrupt):
         self.rows = rows
 
 
-def dask_client(workers: int | None, scheduler: str | None, processes: bool = False):
-    """(client, cluster or None): a local cluster of `workers` threads in this process, or
-    of as many worker processes with `processes` (default: the machine's cores), or a
-    client of the cluster at `scheduler`. ValueError without Dask."""
+def dask_client(workers: int | None, scheduler: str | None, processes: bool = True):
+    """(client, cluster or None): a distributed local cluster of `workers` worker
+    processes (default: the machine's cores; without `processes`, of as many threads in
+    this process), or a client of the cluster at `scheduler`. ValueError without Dask."""
     try:
         from dask.distributed import Client, LocalCluster
     except ImportError:
-        raise ValueError(f"many logs at once run on Dask, which is not installed: {FLEET_EXTRA}") from None
+        raise ValueError(NO_DASK) from None
     if scheduler is not None:
         try:
             return Client(scheduler, timeout="10s"), None
@@ -65,12 +69,26 @@ def dask_client(workers: int | None, scheduler: str | None, processes: bool = Fa
     return Client(cluster), cluster
 
 
+class LocalThreads(NamedTuple):
+    """Where a session's logs run on Dask's threaded scheduler, `threads` in this process."""
+
+    threads: int
+
+
 @contextmanager
 def session(workers: int | None, scheduler: str | None, processes: bool = False) -> Iterator[Any]:
-    """A Dask client for several passes over the logs (closed, with its local cluster, at
-    the end), or None for `workers=0` without a scheduler: this process."""
+    """Where several passes over the logs run: None for `workers=0` without a scheduler
+    (this process, serially), LocalThreads for a local cluster of threads, else a Dask
+    client (closed, with its local cluster, at the end). ValueError without Dask."""
     if workers == 0 and scheduler is None:
         yield None
+        return
+    if scheduler is None and not processes:
+        try:
+            import dask.threaded  # noqa: F401
+        except ImportError:
+            raise ValueError(NO_DASK) from None
+        yield LocalThreads(workers or os.cpu_count() or 1)
         return
     client, cluster = dask_client(workers, scheduler, processes)
     try:
@@ -105,11 +123,9 @@ def map_logs(
     try:
         if client is None:
             for i, path in enumerate(paths):
-                try:
-                    result = fn(path, *args)
-                except Exception as exc:  # as a cluster gives it: the log's result
-                    result = exc
-                got(i, result)
+                got(i, _result(fn, path, args))
+        elif isinstance(client, LocalThreads):
+            _on_threads(client.threads, fn, paths, args, got)
         else:
             _on_cluster(client, fn, paths, args, got)
     except KeyboardInterrupt:
@@ -117,6 +133,35 @@ def map_logs(
     finally:
         bar.close()
     return [done[i] for i in range(len(paths))]
+
+
+def _result(fn: Callable[..., Any], path: str, args: tuple) -> Any:
+    """fn(path, *args), or the exception it raised: as a cluster gives it, the log's result."""
+    try:
+        return fn(path, *args)
+    except Exception as exc:
+        return exc
+
+
+def _on_threads(threads: int, fn: Callable[..., Any], paths: list[str], args: tuple, got) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from dask.threaded import get
+
+    def posttask(key, result, dsk, state, worker_id) -> None:  # in this thread, as each task ends
+        got(key[1], result)
+
+    graph = {("log", i): (partial(_result, fn, path, args),) for i, path in enumerate(paths)}
+    # dask.local's callbacks (start, start_state, pretask, posttask, finish), given to this
+    # run only: not Callback's global registry, which another thread's run would share
+    this_run_only = (None, None, None, posttask, None)
+    # dask.local gives the pool no more tasks than it has threads: after Ctrl-C (raised
+    # in this thread) only the logs under way run on, and nothing new starts
+    pool = ThreadPoolExecutor(threads, thread_name_prefix="sbw-can-fleet")
+    try:
+        get(graph, list(graph), pool=pool, callbacks=[this_run_only])
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _on_cluster(client: Any, fn: Callable[..., Any], paths: list[str], args: tuple, got) -> None:
