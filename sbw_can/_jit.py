@@ -38,5 +38,8 @@ KERNEL_SOURCES = (
     _ROOT / "_jit.py",
     *(_ROOT / "bus" / m for m in ("wire.py", "crc.py", "frames.py", "candump.py", "contract.py")),
     *(_ROOT / "diag" / m for m in ("feed.py", "sampling.py", "inputs.py")),
-    *(_ROOT / "sim" / m for m in ("emulator.py", "plant.py", "eps.py", "scenario.py", "params.py")),
+    *(
+        _ROOT / "sim" / m
+        for m in ("emulator.py", "plant.py", "eps.py", "scenario.py", "params.py", "bounds.py")
+    ),
 )

@@ -11,7 +11,8 @@ import sys
 import numpy as np
 import pytest
 
-from sbw_can.sim.campaign import GAIN_GRID, N_RES, line_bound
+from sbw_can.sim.bounds import line_bound
+from sbw_can.sim.campaign import GAIN_GRID, N_RES
 from sbw_can.sim.thresholds import LogSamples, bin_sums, log_stats
 from tests.fleet_support import fault_free_logs
 
@@ -102,3 +103,17 @@ def test_without_the_fleet_extra_many_logs_run_here_and_a_cluster_asked_for_name
     assert r.returncode == 2 and "sbw-can[fleet]" in r.stderr and not (tmp_path / "x.toml").exists()
     one = without_dask("replay", fleet / "a" / "run0.log", "--json")  # one log needs no Dask
     assert one.returncode == 0 and json.loads(one.stdout)["frames"] > 0, one.stderr
+
+
+def test_the_compiled_line_bound_is_the_array_expression_bit_for_bit():
+    """bounds.line_bound against max_k(f[k, j] - e[k] g) written as numpy arrays: equal
+    bits on random samples of either sign, strided views and one sample; no sample is an
+    error, as numpy's max of nothing."""
+    rng = np.random.default_rng(21)
+    gains = rng.uniform(0.0, 3.0, size=(5, 37))
+    for n in (1, 2, 311, 4000):
+        f, e = rng.normal(size=(n, 10))[:, ::2], rng.normal(size=2 * n)[::2]
+        ref = np.stack([(f[:, j, None] - e[:, None] * gains[j][None, :]).max(axis=0) for j in range(5)])
+        assert np.array_equal(line_bound(f, e, gains), ref)
+    with pytest.raises(ValueError, match="no sample"):
+        line_bound(np.zeros((0, 5)), np.zeros(0), gains)

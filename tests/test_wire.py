@@ -125,3 +125,43 @@ def test_layout_refuses_what_it_cannot_carry(tmp_path):
     )
     with pytest.raises(ValueError, match="float"):
         wire.compile_layout(Contract(cantools.database.load_file(str(path)), path))
+
+
+def test_a_signal_over_a_log_is_cantools_of_its_frames_whose_crc_holds(contract, layout, ids, tmp_path):
+    """signal_series (one compiled pass a block of frames) against the references frame by
+    frame: a yaw-rate frame counts when its id and length are ESC_Yaw's and autosar-e2e's
+    CRC agrees, and its value is cantools' decoding; other ids, short frames, remote
+    frames and corrupted ones are left out; times in log order."""
+    from sbw_can.bus.logs import signal_series
+
+    rng = np.random.default_rng(5)
+    msg = contract.db.get_message_by_name("ESC_Yaw")
+    tx = Transmitter(layout)
+    lines, ref_t, ref_v = [], [], []
+    for k in range(3000):
+        t = 0.01 * k
+        _, good = tx.encode("ESC_Yaw", {"YawRate": float(rng.uniform(-60, 60)), "LatAccel": 0.5})
+        data = bytearray(good)
+        kind = k % 9
+        if kind == 3:  # a corrupted byte: the CRC fails unless the flip happens to keep it
+            data[int(rng.integers(1, 8))] ^= int(rng.integers(1, 256))
+        if kind == 5:
+            lines.append(f"({t:.6f}) vcan0 {ids.yaw:03X}#{data[:6].hex().upper()}")  # short
+            continue
+        if kind == 6:
+            lines.append(f"({t:.6f}) vcan0 {ids.yaw:03X}#R")  # remote
+            continue
+        if kind == 7:
+            lines.append(f"({t:.6f}) vcan0 {ids.speed:03X}#{data.hex().upper()}")  # another id
+            continue
+        lines.append(f"({t:.6f}) vcan0 {ids.yaw:03X}#{data.hex().upper()}")
+        check = bytearray(data)
+        e2e_p01_protect(check, ids.yaw, data_id_mode=E2E_P01_DATAID_BOTH, increment_counter=False)
+        if check[0] == data[0]:
+            ref_t.append(float(f"{t:.6f}"))
+            ref_v.append(msg.decode(bytes(data), decode_choices=False, scaling=True)["YawRate"])
+    path = tmp_path / "yaw.log"
+    path.write_text("\n".join(lines) + "\n")
+    t, v = signal_series(path, layout, "ESC_Yaw", "YawRate")
+    assert 1600 < len(ref_t) < 2000  # six kinds of nine kept, most corrupted ones dropped
+    assert t.tolist() == ref_t and v.tolist() == ref_v

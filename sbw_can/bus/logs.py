@@ -334,21 +334,17 @@ def signal_series(path: Path, layout: Layout, message: str, signal: str) -> tupl
     from sbw_can.bus import wire
 
     m = layout.index(message)
-    frame_id, length, first, count = (int(v) for v in layout.msg_i[m, : wire.M_PROT])
-    col = layout.signal(message, signal)
-    out = np.zeros(max(count, 1))
-    ts: list[float] = []
-    vals: list[float] = []
+    row = int(layout.msg_i[m, wire.M_FIRST]) + layout.signal(message, signal)  # its row of sig_i
     fr = Frames.empty(BLOCK_FRAMES)
+    t_block, v_block = np.empty(BLOCK_FRAMES), np.empty(BLOCK_FRAMES)
+    ts, vals = [np.empty(0)], [np.empty(0)]
     reader = open_log(path)
     while k := reader.read(fr):
-        for j in np.flatnonzero((fr.ids[:k] == frame_id) & (fr.dlen[:k] == length) & (fr.flags[:k] == 0)):
-            data = fr.data[j, :8]
-            if wire.checksum_ok(layout.msg_i, m, data, length):
-                wire.decode_into(layout.sig_i, layout.sig_f, first, count, data, out, 0)
-                ts.append(float(fr.ts[j]))
-                vals.append(float(out[col]))
-    return np.array(ts), np.array(vals)
+        n = wire.decode_signal_rows(layout.msg_i, layout.sig_i, layout.sig_f, m, row, fr.ts, fr.ids, fr.flags,
+                                    fr.dlen, fr.data, k, t_block, v_block)  # fmt: skip
+        ts.append(t_block[:n].copy())
+        vals.append(v_block[:n].copy())
+    return np.concatenate(ts), np.concatenate(vals)
 
 
 def white_noise_rms(values: np.ndarray) -> float:

@@ -231,6 +231,23 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
 
 
 @kernel
+def decode_signal_rows(msg_i, sig_i, sig_f, m, row, ts, ids, flags, dlen, data, k, out_t, out_v):
+    """Of frames 0..k-1, those of message m (its id and length, no flag) whose checksum
+    holds: their times into out_t and signal row's value (DBC units, as decode_into
+    gives it) into out_v, in order; returns how many."""
+    n = 0
+    length = msg_i[m, M_LEN]
+    for j in range(k):
+        if ids[j] != msg_i[m, M_ID] or dlen[j] != length or flags[j] != 0:
+            continue
+        if checksum_ok(msg_i, m, data[j], length):
+            out_t[n] = ts[j]
+            out_v[n] = _raw(sig_i, row, _word(data[j])) * sig_f[row, S_SCALE] + sig_f[row, S_OFFSET]
+            n += 1
+    return n
+
+
+@kernel
 def _raw(sig_i, row, w):
     """Signal row's raw value (signed as the DBC says) in the frame's word w."""
     n = sig_i[row, S_NBITS]

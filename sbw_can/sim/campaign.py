@@ -21,6 +21,7 @@ import numpy as np
 
 import firmware_model as fm
 import firmware_model.layout as fm_layout
+from sbw_can.sim.bounds import line_bound
 from sbw_can.sim.design import SLOW_KEYS, DesignChoice, choice_from_settings, design
 from sbw_can.sim.params import load_settings, load_vehicle
 from sbw_can.sim.plant import default_sensors as plant_sensors
@@ -99,12 +100,6 @@ class NoFaultStats:
     by_maneuver: np.ndarray
     slow_bound: np.ndarray | None = None
     slow_mean_command: np.ndarray | None = None
-
-
-def line_bound(f: np.ndarray, e: np.ndarray, gains: np.ndarray) -> np.ndarray:
-    """max_k(f[k, j] - g e[k]) per column j of f and candidate g of gains[j]: the lowest
-    thr0 of each line thr0 + g e above every sample."""
-    return np.stack([(f[:, j, None] - e[:, None] * gains[j][None, :]).max(axis=0) for j in range(f.shape[1])])
 
 
 def stats_job(args: tuple[DesignChoice, Scenario]) -> tuple:

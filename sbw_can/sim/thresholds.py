@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sbw_can.sim.bounds import line_bound
 from sbw_can.sim.calibration import settings_path
 from sbw_can.sim.campaign import (
     CAL_SEEDS,
@@ -35,7 +36,6 @@ from sbw_can.sim.campaign import (
     SlowThresholds,
     Thresholds,
     fit_thresholds,
-    line_bound,
     no_fault_stats,
 )
 from sbw_can.sim.design import SLOW_KEYS, DesignChoice, choice_from_settings
@@ -279,7 +279,7 @@ class BinSums:
 
     count: np.ndarray  # (bins,) ACTIVE steps
     peak: np.ndarray  # (bins, N_RES) max |rho_j'|
-    bound: np.ndarray  # (bins, N_RES, candidates) max(|rho_j'| - g E), campaign.line_bound
+    bound: np.ndarray  # (bins, N_RES, candidates) max(|rho_j'| - g E), bounds.line_bound
     sum_e: np.ndarray  # (bins,) sum of E
     slow_bound: np.ndarray | None = None  # (bins, len(SLOW_RESIDUALS), candidates)
     sum_level: np.ndarray | None = None  # (bins,) sum of the command's slow level
