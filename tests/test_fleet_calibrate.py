@@ -115,5 +115,8 @@ def test_the_compiled_line_bound_is_the_array_expression_bit_for_bit():
         f, e = rng.normal(size=(n, 10))[:, ::2], rng.normal(size=2 * n)[::2]
         ref = np.stack([(f[:, j, None] - e[:, None] * gains[j][None, :]).max(axis=0) for j in range(5)])
         assert np.array_equal(line_bound(f, e, gains), ref)
+    f[7, 1] = np.nan  # a NaN sample poisons its column's bounds, as in numpy, and no other
+    got = line_bound(f, e, gains)
+    assert np.isnan(got[1]).all() and not np.isnan(np.delete(got, 1, axis=0)).any()
     with pytest.raises(ValueError, match="no sample"):
         line_bound(np.zeros((0, 5)), np.zeros(0), gains)

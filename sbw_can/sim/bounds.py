@@ -22,7 +22,7 @@ def _line_bound_into(f, e, gains, out):
         for j in range(f.shape[1]):
             for c in range(gains.shape[1]):
                 v = f[k, j] - e[k] * gains[j, c]
-                if v > out[j, c]:
+                if v > out[j, c] or v != v:  # a NaN sample stays NaN, as numpy's max keeps it
                     out[j, c] = v
 
 
