@@ -160,6 +160,12 @@ def test_the_command_writes_parquet_and_csv_and_resumes(logs, tmp_path):
         [*sbw, str(logs), "--output", str(tmp_path / "x.log")], capture_output=True, text=True
     )
     assert bad.returncode == 2 and "FLEET.parquet" in bad.stderr
+    (tmp_path / "d.csv").mkdir()
+    for where, why in (("nodir/f.parquet", "no such directory"), ("d.parquet", "d.csv: it is a directory")):
+        bad = subprocess.run([*sbw, str(logs), "--workers", "0", "--output", str(tmp_path / where)],
+                             capture_output=True, text=True)  # fmt: skip
+        assert bad.returncode == 2 and why in bad.stderr and "Traceback" not in bad.stderr, bad.stderr
+        assert "logs:" not in bad.stdout  # refused before any log was replayed
     for shape in (["--processes", "--workers", "0"], ["--processes", "--scheduler", "tcp://127.0.0.1:1"]):
         bad = subprocess.run([*sbw, str(logs), *shape], capture_output=True, text=True)
         assert bad.returncode == 2 and "--processes shapes a local cluster" in bad.stderr, bad.stderr

@@ -92,6 +92,10 @@ def _check(args: argparse.Namespace) -> None:
         raise ValueError(f"--output {args.output}: a fleet run writes its table, FLEET.parquet and FLEET.csv")
     if args.resume and args.output is None:
         raise ValueError("--resume needs the --output table whose logs it skips")
+    if args.output is not None:
+        from sbw_can.fleet.table import check_writable
+
+        check_writable(args.output)
     try:
         import pyarrow  # noqa: F401
     except ImportError:
@@ -120,8 +124,11 @@ def run_replay(args: argparse.Namespace) -> int:
         nonlocal next_write
         rows.append(row)
         if args.output is not None and time.monotonic() >= next_write:
-            table.write(rows, args.output)
             next_write = time.monotonic() + TABLE_EVERY_S
+            try:
+                table.write(rows, args.output)
+            except ValueError as exc:  # the rows stay here; the next write, or the last, may succeed
+                print(f"sbw-can replay: {exc}; the run goes on", file=sys.stderr)
 
     status = 0
     bar = on_terminal(args)

@@ -8,6 +8,7 @@ column that differs from run to run; every other column is the log's alone.
 from __future__ import annotations
 
 import csv
+import os
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -63,7 +64,8 @@ def paths_of(stem: Path) -> tuple[Path, Path]:
 
 def write(rows: list[dict[str, Any]], stem: Path) -> tuple[Path, Path]:
     """The rows, sorted by path, into STEM.parquet and STEM.csv (each written to a
-    temporary name and renamed: an interrupted write leaves the last table whole)."""
+    temporary name and renamed: an interrupted write leaves the last table whole).
+    ValueError naming the file when it cannot be written."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
@@ -71,15 +73,33 @@ def write(rows: list[dict[str, Any]], stem: Path) -> tuple[Path, Path]:
     parquet, csv_path = paths_of(stem)
     table = pa.Table.from_pylist(rows, schema=_schema())
     tmp = parquet.with_name(f".{parquet.name}.tmp")
-    pq.write_table(table, tmp)
-    tmp.replace(parquet)
-    tmp = csv_path.with_name(f".{csv_path.name}.tmp")
-    with open(tmp, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(COLUMNS))
-        w.writeheader()
-        w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
-    tmp.replace(csv_path)
+    try:
+        pq.write_table(table, tmp)
+        tmp.replace(parquet)
+        tmp = csv_path.with_name(f".{csv_path.name}.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(COLUMNS))
+            w.writeheader()
+            w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
+        tmp.replace(csv_path)
+    except OSError as exc:  # pyarrow's errors on a file are OSErrors too
+        tmp.unlink(missing_ok=True)
+        raise ValueError(f"cannot write the fleet table {tmp.name.removeprefix('.').removesuffix('.tmp')}: "
+                         f"{exc.strerror or exc}") from exc  # fmt: skip
     return parquet, csv_path
+
+
+def check_writable(stem: Path) -> None:
+    """ValueError unless the table's two files can be written where `stem` says: checked
+    before a run, not found out after its hours of replay."""
+    for path in paths_of(stem):
+        if path.is_dir():
+            raise ValueError(f"cannot write the fleet table {path}: it is a directory")
+        parent = Path(os.path.realpath(path)).parent
+        if not parent.is_dir():
+            raise ValueError(f"cannot write the fleet table {path}: no such directory {parent}")
+        if not os.access(parent, os.W_OK | os.X_OK):
+            raise ValueError(f"cannot write the fleet table {path}: {parent} is not writable")
 
 
 def read(stem: Path) -> list[dict[str, Any]]:
