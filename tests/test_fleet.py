@@ -225,3 +225,48 @@ def test_without_the_extra_a_clear_message(logs, monkeypatch):
     monkeypatch.setitem(sys.modules, "dask.threaded", None)
     with pytest.raises(ValueError, match=r"pip install 'sbw-can\[fleet\]'"), session(2, None):
         pass
+
+
+def test_a_log_the_monitor_never_watched_is_not_diagnosed_not_none(tmp_path):
+    """Four logs: a drive the monitor watches; an empty file (no step); the drive's yaw-rate
+    frames alone (no actuator frame: INPUT_INVALID throughout); a drive at 2 m/s, under
+    the calibration's 3 m/s (steps, none ACTIVE). The last three are rows with `sbw-can
+    replay LOG`'s reason (its exit 3), an empty diagnosis and no place among the
+    diagnoses; evaluate injects no fault into them and counts them apart from the clean
+    hours."""
+    layout = load_layout()
+    d = tmp_path / "logs"
+    d.mkdir()
+    write_log(measurements(Scenario(duration_s=3.0, seed=8), 0.005), layout, 0.005, d / "a_watched.log")
+    write_log(measurements(Scenario(duration_s=3.0, seed=9, speed_m_s=2.0), 0.005), layout, 0.005,
+              d / "d_slow.log")  # fmt: skip
+    (d / "b_empty.log").write_text("")
+    yaw = f" {layout.frame_id('ESC_Yaw'):03X}#"
+    lines = (d / "a_watched.log").read_text().splitlines()
+    (d / "c_yaw_only.log").write_text("\n".join(x for x in lines if yaw in x) + "\n")
+    rows = run(expand([str(d)]), ReplaySettings(), workers=2)
+    by = {Path(r["path"]).stem: r for r in rows}
+    assert by["a_watched"]["not_diagnosed"] == "" and by["a_watched"]["diagnosis"] == "NONE"
+    assert by["b_empty"]["not_diagnosed"].endswith("the log holds no CAN frame")
+    assert by["b_empty"]["not_diagnosed"].startswith("no monitor step, as the steps follow SBW_Actuator")
+    yaw_only = by["c_yaw_only"]["not_diagnosed"]
+    assert "none ACTIVE; its states: INPUT_INVALID (SBW_Actuator NO_NEW_DATA" in yaw_only
+    assert by["d_slow"]["not_diagnosed"].startswith("the monitor took 600 steps but none ACTIVE")
+    assert "SUSPENDED (speed outside the calibrated 3-40 m/s" in by["d_slow"]["not_diagnosed"]
+    for name in ("b_empty", "c_yaw_only", "d_slow"):
+        r = by[name]
+        assert r["diagnosis"] == "" and r["error"] == ""
+        alone = subprocess.run([sys.executable, "-m", "sbw_can", "replay", r["path"]], capture_output=True,
+                               text=True)  # fmt: skip
+        assert alone.returncode == 3
+        said = alone.stderr.splitlines()[0].rstrip(".")
+        assert said == f"sbw-can replay: {Path(r['path']).name}: no diagnosis: {r['not_diagnosed']}"
+    s = table.summary(rows)
+    assert (s["replayed"], s["not_diagnosed"], s["diagnoses"]) == (4, 3, {"NONE": 1})
+    ev = tmp_path / "ev"
+    done = subprocess.run([sys.executable, "-m", "sbw_can", "evaluate", str(d), "--output", str(ev), "--json",
+                           "--workers", "0"], capture_output=True, text=True)  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["fault_free"]["logs"] == 1 and out["fault_free"]["not_diagnosed"] == 3
+    assert all(f["runs"] == 1 for f in out["faults"].values())  # the watched log's only

@@ -174,7 +174,9 @@ def run_logs(args: argparse.Namespace) -> int:
         return 0
     f = out["fault_free"]
     print(f"{f['logs']} logs as recorded, {f['bus_hours']:.3f} h: {f['false_alarms']} false alarms"
-          + ("" if out["unreadable"] == 0 else f"; {out['unreadable']} logs unreadable"))  # fmt: skip
+          + ("" if out["unreadable"] == 0 else f"; {out['unreadable']} logs unreadable")
+          + ("" if f["not_diagnosed"] == 0 else f"; {f['not_diagnosed']} logs not diagnosed, no fault "
+             "injected (the monitor was never ACTIVE on them: runs.csv says why)"))  # fmt: skip
     for name, g in out["faults"].items():
         delay = "" if g["delay_median_s"] is None else f", delay median {g['delay_median_s']:.3f} s"
         errors = f", {g['error']} not run (see runs.csv)" if g["error"] else ""

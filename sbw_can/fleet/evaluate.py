@@ -25,7 +25,9 @@ EXPECTED = {
 }  # fmt: skip
 # The paper's fault sizes (sbw_can.sim.scenario.DEFAULT_MAGNITUDE) in the monitor's terms
 PAPER_FAULTS = (("steer-angle-bias", 1.0), ("yaw-rate-bias", 2.8), ("current-sensor-bias", 5.0))
-VERDICTS = ("named", "unisolated", "missed", "wrong_component", "early", "clean", "false_alarm", "error")
+VERDICTS = ("named", "unisolated", "missed", "wrong_component", "early", "clean", "false_alarm",
+            "not_diagnosed", "error")  # fmt: skip
+NOT_A_VERDICT = ("not_diagnosed", "error")  # the monitor never ran ACTIVE on the log; it could not run
 
 
 @dataclass(frozen=True)
@@ -54,12 +56,19 @@ def verdict(fault: str, diagnosis: str, detection_s: float | None, onset_abs_s: 
 
 def _run(base: dict[str, Any], fault: str, magnitude: float, row: dict[str, Any], onset_abs: float | None):
     diagnosis, t = row["diagnosis"], row["detection_time_s"]
-    v = "error" if row["error"] else verdict(fault, diagnosis, t, onset_abs)
+    v = (
+        "error"
+        if row["error"]
+        else "not_diagnosed"
+        if row["not_diagnosed"]
+        else verdict(fault, diagnosis, t, onset_abs)
+    )
     delay = None if v != "named" or t is None or onset_abs is None else round(t - onset_abs, 6)
     return {**base, "fault": fault, "magnitude": magnitude, "expected": EXPECTED.get(fault, "NONE"),
             "diagnosis": diagnosis, "verdict": v, "detection_time_s": t, "delay_s": delay,
             "onset_s": None if onset_abs is None else round(onset_abs - base["log_start_s"], 6),
-            "bus_s": row["bus_s"], "e2e_errors": row["e2e_errors"], "error": row["error"]}  # fmt: skip
+            "bus_s": row["bus_s"], "e2e_errors": row["e2e_errors"], "not_diagnosed": row["not_diagnosed"],
+            "error": row["error"]}  # fmt: skip
 
 
 def _not_run(clean: dict[str, Any], fault: str, magnitude: float, error: str) -> dict[str, Any]:
@@ -78,7 +87,7 @@ def evaluate_log(path: str, s: EvaluateSettings) -> list[dict[str, Any]]:
     clean = replay_row(path, s.replay)
     base = {"path": path, "profile": clean["profile"], "log_start_s": 0.0}
     rows = [_run(base, "none", 0.0, clean, None)]
-    if clean["error"]:
+    if clean["error"] or clean["not_diagnosed"]:  # a fault injected would be no more diagnosed
         return rows
     prof, key = vehicle_key(s.replay.profile, s.replay.key_dir)
     onset = s.onset_s if s.onset_s is not None else round(clean["bus_s"] / 2, 3)
@@ -107,11 +116,12 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Per fault and magnitude: runs by verdict and the named runs' delays; the logs as
     recorded: their hours and false alarms per hour."""
     out: dict[str, Any] = {"faults": {}}
-    clean = [r for r in rows if r["fault"] == "none" and r["verdict"] != "error"]
+    clean = [r for r in rows if r["fault"] == "none" and r["verdict"] not in NOT_A_VERDICT]
     hours = sum(r["bus_s"] or 0.0 for r in clean) / 3600
     alarms = sum(r["verdict"] == "false_alarm" for r in clean)
     out["fault_free"] = {
         "logs": len(clean), "bus_hours": round(hours, 4), "false_alarms": alarms,
+        "not_diagnosed": sum(r["fault"] == "none" and r["verdict"] == "not_diagnosed" for r in rows),
         "false_alarms_per_hour": round(alarms / hours, 4) if hours > 0 else None,
     }  # fmt: skip
     for fault, magnitude in sorted({(r["fault"], r["magnitude"]) for r in rows if r["fault"] != "none"}):
@@ -119,7 +129,7 @@ def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
         delays = sorted(r["delay_s"] for r in runs if r["delay_s"] is not None)
         by = Counter(r["verdict"] for r in runs)
         out["faults"][f"{fault} {magnitude:g}"] = {
-            "runs": len(runs), **{v: by[v] for v in VERDICTS[:5]}, "error": by["error"],
+            "runs": len(runs), **{v: by[v] for v in VERDICTS[:5]}, **{v: by[v] for v in NOT_A_VERDICT},
             "delay_median_s": round(statistics.median(delays), 4) if delays else None,
             "delay_max_s": round(delays[-1], 4) if delays else None,
         }  # fmt: skip

@@ -21,9 +21,10 @@ COLUMNS = {
     "frames": ("int64", "frames read"),
     "steps": ("int64", "monitor steps taken"),
     "bus_s": ("float64", "bus time stepped: steps x T_s"),
-    "diagnosis": ("string", "the first diagnosis latched (NONE: none)"),
+    "diagnosis": ("string", "the first diagnosis latched (NONE: none; empty: not diagnosed, or unreadable)"),
     "detection_time_s": ("float64", "its time on the log's clock (empty: none)"),
     "detection_step": ("int64", "its step"),
+    "not_diagnosed": ("string", "why the monitor diagnosed nothing: no step, or none ACTIVE (empty: it ran)"),
     "sessions": ("int64", "sessions in the log (its clock jumped between them)"),
     "transitions": ("int64", "status, diagnosis and time-base transitions"),
     "e2e_errors": ("int64", "input frames failing E2E, checksum, counter, length or authentication"),
@@ -45,7 +46,7 @@ def row_of_error(path: str, profile: Any, exc: BaseException, wall_s: float) -> 
     row: dict[str, Any] = {c: None for c in COLUMNS}
     row.update(path=path, profile=profile.name if profile is not None else "sbw", truncated=False)
     row.update({c: 0 for c, (t, _) in COLUMNS.items() if t == "int64" and c != "detection_step"})
-    row.update(diagnosis="", error=f"{type(exc).__name__}: {exc}", wall_s=round(wall_s, 4))
+    row.update(diagnosis="", not_diagnosed="", error=f"{type(exc).__name__}: {exc}", wall_s=round(wall_s, 4))
     return row
 
 
@@ -119,15 +120,18 @@ def read(stem: Path) -> list[dict[str, Any]]:
 
 
 def summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The fleet's figures: logs, frames, diagnoses by kind, logs with errors."""
+    """The fleet's figures: logs, frames, diagnoses by kind (of the logs the monitor ran
+    on: a log it never took ACTIVE is not diagnosed, not NONE), logs with errors."""
     ok = [r for r in rows if not r["error"]]
+    ran = [r for r in ok if not r["not_diagnosed"]]
     return {
         "logs": len(rows),
         "replayed": len(ok),
         "unreadable": len(rows) - len(ok),
+        "not_diagnosed": len(ok) - len(ran),
         "frames": sum(r["frames"] for r in rows),
         "bus_hours": round(sum(r["bus_s"] or 0.0 for r in ok) / 3600, 4),
-        "diagnoses": dict(sorted(Counter(r["diagnosis"] for r in ok).items())),
+        "diagnoses": dict(sorted(Counter(r["diagnosis"] for r in ran).items())),
         "e2e_errors": sum(r["e2e_errors"] for r in rows),
         "auth_failed": sum(r["auth_failed"] for r in rows),
         "malformed_lines": sum(r["malformed_lines"] for r in rows),

@@ -63,6 +63,7 @@ def replay_row(path: str, settings: ReplaySettings) -> dict[str, Any]:
     """The row of the log at `path`: its frames, steps, diagnosis and errors."""
     from sbw_can.bus.logs import LogError
     from sbw_can.bus.secured_inputs import InputGuard
+    from sbw_can.cli.replay import not_diagnosed
     from sbw_can.diag.replay import replay, summary
 
     t0 = time.perf_counter()
@@ -74,15 +75,18 @@ def replay_row(path: str, settings: ReplaySettings) -> dict[str, Any]:
         return row_of_error(path, profile, exc, time.perf_counter() - t0)
     s = summary(engine, report)
     auth = guard.counts() if guard is not None else {}
+    why = not_diagnosed(Path(path), engine, report, layout)  # as `sbw-can replay LOG` says it
+    why = None if why is None else why.splitlines()[0].removeprefix("no diagnosis: ").rstrip(".")
     return {
         "path": path,
         "profile": profile.name if profile is not None else "sbw",
         "frames": s["frames"],
         "steps": s["steps"],
         "bus_s": round(s["steps"] * cal.T_s_s, 6),
-        "diagnosis": s["diagnosis"],
+        "diagnosis": s["diagnosis"] if why is None else "",  # not NONE: nothing was watched
         "detection_time_s": s["detection_time_s"],
         "detection_step": s["detection_step"],
+        "not_diagnosed": why or "",
         "sessions": len(s["sessions"]),
         "transitions": len(s["transitions"]),
         "e2e_errors": s["e2e_errors"],
