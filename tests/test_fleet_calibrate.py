@@ -31,16 +31,21 @@ def fleet(tmp_path_factory):
 
 
 def test_the_cluster_writes_the_file_one_process_writes(fleet, tmp_path):
-    here, there = tmp_path / "here.toml", tmp_path / "there.toml"
+    """One process, two threads (the default local cluster) and two worker processes
+    write the same file, bit for bit, and report the same fit."""
+    here = tmp_path / "here.toml"
     a = sbw("calibrate", fleet, "--output", here, "--workers", "0", "--json")
     assert a.returncode == 0, a.stderr
-    b = sbw("calibrate", fleet / "a", f"{fleet}/b/*", "--output", there, "--workers", "2", "--processes",
-            "--json")  # fmt: skip
-    assert b.returncode == 0, b.stderr
-    ra, rb = json.loads(a.stdout), json.loads(b.stdout)
-    assert ra["logs"] == rb["logs"] == 10
-    assert here.read_text() == there.read_text()  # thresholds, CUSUM and provenance, bit for bit
-    assert {k: v for k, v in ra.items() if k != "output"} == {k: v for k, v in rb.items() if k != "output"}
+    ra = json.loads(a.stdout)
+    for shape in (["--workers", "2"], ["--workers", "2", "--processes"]):
+        there = tmp_path / f"there{len(shape)}.toml"
+        b = sbw("calibrate", fleet / "a", f"{fleet}/b/*", "--output", there, *shape, "--json")
+        assert b.returncode == 0, b.stderr
+        rb = json.loads(b.stdout)
+        assert ra["logs"] == rb["logs"] == 10
+        assert here.read_text() == there.read_text()  # thresholds, CUSUM and provenance, bit for bit
+        rb.pop("output")
+        assert {k: v for k, v in ra.items() if k != "output"} == rb
     covered = [(b["from_m_s"], b["to_m_s"]) for b in ra["bins"] if b["calibrated"]]
     assert len(covered) == 2 and all(lo < v < hi for v, (lo, hi) in zip((15, 25), covered, strict=True))
     assert ra["held_out"][0]["log"].endswith("run4.log") and ra["held_out"][1]["log"].endswith("run9.log.gz")
