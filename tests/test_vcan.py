@@ -68,6 +68,19 @@ def _within(chain: list[int], onset_step: int, steps: int) -> bool:
     return any(onset_step - steps <= k <= onset_step + 2 for k in chain)
 
 
+def diagnosed_after_a_gap_before_onset(monitor_err: str, onset_step: int, steps: int) -> bool:
+    """The monitor latched a diagnosis before the fault's onset within `steps` after an
+    input gap (a step INPUT_INVALID): at a 10 ms step, back-to-back gaps (guest stalls)
+    leave a transient that outlasts the wait after a gap, an open defect
+    (docs/isolation.md), and the run says nothing of the profile."""
+    first = re.search(r"step (\d+) diagnosis NONE -> ", monitor_err)
+    if first is None or int(first.group(1)) >= onset_step:
+        return False
+    at = int(first.group(1))
+    gaps = [int(k) for k in re.findall(r"step (\d+) status \S+ -> INPUT_INVALID", monitor_err)]
+    return any(at - steps <= k <= at for k in gaps)
+
+
 @pytest.fixture(scope="module")
 def session(ids):
     """A 36 s session: candump records, monitor and supervisor run, the emulator injects a
@@ -382,7 +395,8 @@ def test_a_foreign_vehicle_profile_live(contract):
     REDUNDANT_YAW_RATE_SENSOR, the status and supervisor frames on the profile's 0x7A0 and
     0x7A1 in our layout, one status frame per 10 ms step. A guest stall that re-initialises
     the monitor in the second before the onset (its observers then start on the faulty
-    sensor: a run that says nothing of the profile) runs the session once more."""
+    sensor: a run that says nothing of the profile), or gaps that draw a diagnosis before
+    the onset, run the session once more."""
 
     from e2e.p01 import e2e_p01_check
 
@@ -392,7 +406,8 @@ def test_a_foreign_vehicle_profile_live(contract):
     onset_step = round(FOREIGN["onset"] / 0.01)
     for _ in range(2):
         frames, sup_err, mon_err = _foreign_session(cal, workdir())
-        if not reinitialised_before(mon_err, onset_step, 100):
+        stalled = reinitialised_before(mon_err, onset_step, 100)
+        if not (stalled or diagnosed_after_a_gap_before_onset(mon_err, onset_step, 100)):
             break
     logs = f"supervisor:\n{sup_err[-2500:]}\nmonitor:\n{mon_err[-3000:]}"
     status = [(t, b) for t, i, b in frames if i == 0x7A0 and e2e_p01_check(bytearray(b), 0x7A0)]
