@@ -233,8 +233,8 @@ def decode_into(sig_i, sig_f, first, count, data, out, o):
 @kernel
 def decode_signal_rows(msg_i, sig_i, sig_f, m, row, ts, ids, flags, dlen, data, k, out_t, out_v):
     """Of frames 0..k-1, those of message m (its id and length, no flag) whose checksum
-    holds: their times into out_t and signal row's value (DBC units, as decode_into
-    gives it) into out_v, in order; returns how many."""
+    holds: their times into out_t and signal row's value (DBC units) into out_v, in
+    order; returns how many."""
     n = 0
     length = msg_i[m, M_LEN]
     for j in range(k):
@@ -242,7 +242,7 @@ def decode_signal_rows(msg_i, sig_i, sig_f, m, row, ts, ids, flags, dlen, data, 
             continue
         if checksum_ok(msg_i, m, data[j], length):
             out_t[n] = ts[j]
-            out_v[n] = _raw(sig_i, row, _word(data[j])) * sig_f[row, S_SCALE] + sig_f[row, S_OFFSET]
+            decode_into(sig_i, sig_f, row, 1, data[j], out_v, n)  # the one signal, from row
             n += 1
     return n
 

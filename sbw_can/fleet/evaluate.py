@@ -56,13 +56,12 @@ def verdict(fault: str, diagnosis: str, detection_s: float | None, onset_abs_s: 
 
 def _run(base: dict[str, Any], fault: str, magnitude: float, row: dict[str, Any], onset_abs: float | None):
     diagnosis, t = row["diagnosis"], row["detection_time_s"]
-    v = (
-        "error"
-        if row["error"]
-        else "not_diagnosed"
-        if row["not_diagnosed"]
-        else verdict(fault, diagnosis, t, onset_abs)
-    )
+    if row["error"]:
+        v = "error"
+    elif row["not_diagnosed"]:
+        v = "not_diagnosed"
+    else:
+        v = verdict(fault, diagnosis, t, onset_abs)
     delay = None if v != "named" or t is None or onset_abs is None else round(t - onset_abs, 6)
     return {**base, "fault": fault, "magnitude": magnitude, "expected": EXPECTED.get(fault, "NONE"),
             "diagnosis": diagnosis, "verdict": v, "detection_time_s": t, "delay_s": delay,

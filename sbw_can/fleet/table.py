@@ -73,10 +73,12 @@ def write(rows: list[dict[str, Any]], stem: Path) -> tuple[Path, Path]:
     rows = sorted(rows, key=lambda r: r["path"])
     parquet, csv_path = paths_of(stem)
     table = pa.Table.from_pylist(rows, schema=_schema())
+    target = parquet
     tmp = parquet.with_name(f".{parquet.name}.tmp")
     try:
         pq.write_table(table, tmp)
         tmp.replace(parquet)
+        target = csv_path
         tmp = csv_path.with_name(f".{csv_path.name}.tmp")
         with open(tmp, "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(COLUMNS))
@@ -85,8 +87,7 @@ def write(rows: list[dict[str, Any]], stem: Path) -> tuple[Path, Path]:
         tmp.replace(csv_path)
     except OSError as exc:  # pyarrow's errors on a file are OSErrors too
         tmp.unlink(missing_ok=True)
-        raise ValueError(f"cannot write the fleet table {tmp.name.removeprefix('.').removesuffix('.tmp')}: "
-                         f"{exc.strerror or exc}") from exc  # fmt: skip
+        raise ValueError(f"cannot write the fleet table {target}: {exc.strerror or exc}") from exc
     return parquet, csv_path
 
 
