@@ -7,6 +7,7 @@ column that differs from run to run; every other column is the log's alone.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 from collections import Counter
@@ -86,7 +87,8 @@ def write(rows: list[dict[str, Any]], stem: Path) -> tuple[Path, Path]:
             w.writerows({k: ("" if v is None else v) for k, v in r.items()} for r in rows)
         tmp.replace(csv_path)
     except OSError as exc:  # pyarrow's errors on a file are OSErrors too
-        tmp.unlink(missing_ok=True)
+        with contextlib.suppress(OSError):  # the temporary may be what could not be made
+            tmp.unlink(missing_ok=True)
         raise ValueError(f"cannot write the fleet table {target}: {exc.strerror or exc}") from exc
     return parquet, csv_path
 
